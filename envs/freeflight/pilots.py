@@ -1,0 +1,54 @@
+"""A hand-written pilot: a baseline that needs no training, with SB3's ``predict`` signature."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from freeflight import scenario as sc
+
+
+class HeuristicPilot:
+    """Fly straight at the goal at full speed; turn away from, and slow for, an intruder that comes close in front.
+
+    It reads a ``"knn"`` observation with absolute positions (the registered default), so it works
+    wherever an SB3 model does: ``action, _ = pilot.predict(obs)``.
+
+    :param k_neighbors: intruders in the observation.
+    :param avoid_distance: px within which an intruder ahead triggers avoidance.
+    """
+
+    def __init__(self, k_neighbors: int = 3, avoid_distance: float = 60.0) -> None:
+        self.k_neighbors = k_neighbors
+        self.avoid_distance = avoid_distance
+
+    def act(self, obs: np.ndarray) -> int:
+        k = self.k_neighbors
+        own = obs[4 * k :]
+        x, y = own[0] * sc.AIRSPACE_SIZE, own[1] * sc.AIRSPACE_SIZE
+        heading = own[5] * 2 * math.pi
+        goal_x, goal_y = own[6] * sc.AIRSPACE_SIZE, own[7] * sc.AIRSPACE_SIZE
+        bearing = _wrap(math.atan2(goal_y - y, goal_x - x) - heading)
+        speed, turn = 2, 1 if abs(bearing) < sc.HEADING_STEP else (0 if bearing > 0 else 2)
+        nearest = obs[:4].astype(np.float64) * sc.AIRSPACE_SIZE
+        dx, dy = nearest[0] - x, nearest[1] - y
+        if math.hypot(dx, dy) < self.avoid_distance:
+            relative = _wrap(math.atan2(dy, dx) - heading)
+            if abs(relative) < math.pi / 2:  # ahead: turn away from its side and slow down
+                speed, turn = 0, 2 if relative > 0 else 0
+        return 3 * speed + turn
+
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any | None]:
+        """SB3-style prediction for one observation or a batch."""
+        obs = np.asarray(observation)
+        if obs.ndim == 1:
+            return np.array(self.act(obs)), None
+        return np.array([self.act(o) for o in obs]), None
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
