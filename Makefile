@@ -24,7 +24,7 @@ slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
 demo: $(STAMP)
-	$(PY) examples/demo.py
+	$(PY) examples/train_safedqn_freeflight.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -8,8 +8,9 @@ from gymnasium.envs.registration import register
 
 from freeflight.env import FreeFlightEnv
 from freeflight.scenario import ACTION_NAMES, Scenario, route_catalogue
+from freeflight.vec_env import FreeFlightVecEnv
 
-__all__ = ["ACTION_NAMES", "FreeFlightEnv", "Scenario", "route_catalogue", "paired_scenarios"]
+__all__ = ["ACTION_NAMES", "FreeFlightEnv", "FreeFlightVecEnv", "Scenario", "paired_scenarios", "route_catalogue"]
 
 
 def paired_scenarios(n: int, n_routes: int, base_seed: int = 0):

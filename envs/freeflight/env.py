@@ -51,8 +51,8 @@ class FreeFlightEnv(gym.Env):
     * ``m`` intruders, 4 values each: x / 800, y / 800, (vx + v_max) / (2 v_max), (vy + v_max) / (2 v_max).
       ``"knn"`` (SafeDQN-X, default): the ``k_neighbors`` nearest, sorted by distance; with fewer
       routes than ``k`` the farthest intruder is repeated. ``"global"``: every intruder in route
-      order, which needs a fixed ``n_routes``. With ``relative_positions=True`` the intruders' x, y
-      are relative to the ownship (in [-1, 1]).
+      order, which needs a fixed ``n_routes``. With ``relative_positions=True`` the intruders' and
+      the goal's x, y are relative to the ownship (in [-1, 1]).
     * ownship: x, y, vx, vy as above, (speed - v_min) / (v_max - v_min) and heading / (2 pi), wrapped.
     * goal: x / 800, y / 800.
 
@@ -99,7 +99,7 @@ class FreeFlightEnv(gym.Env):
     :param collision_penalty: safety reward of a collision (<= 0).
     :param conflict_penalty: safety reward of each env step in conflict (<= 0).
     :param step_penalty: goal reward of every other env step.
-    :param relative_positions: intruder positions relative to the ownship.
+    :param relative_positions: intruder and goal positions relative to the ownship.
     :param route_seed: seed of the 25-route catalogue.
     :param random_routes: draw new routes every episode instead of using the catalogue.
     :param render_mode: ``"rgb_array"`` or ``"human"``.
@@ -182,18 +182,10 @@ class FreeFlightEnv(gym.Env):
     # ------------------------------------------------------------------ reset
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        options = sc.check_options(options)
-        if "n_routes" in options:
-            low, high = sc.validate_n_routes(options["n_routes"], "options['n_routes']")
-        else:
-            low, high = self.n_routes_range
-        n_routes = int(self.np_random.integers(low, high + 1)) if low != high else low
-        scenario = sc.sample_scenario(self.np_random, n_routes, self.catalogue, self.random_routes, self.max_steps, self.noise)
-        scenario = sc.apply_placement(scenario, options)
-        if self.observation_mode == "global" and scenario.n_routes != self.n_observed:
-            raise ValueError(
-                f"observation='global' was built for {self.n_observed} routes; this episode asks for {scenario.n_routes}"
-            )
+        scenario = sc.draw_episode(
+            self.np_random, self.n_routes_range, options, self.catalogue, self.random_routes, self.max_steps, self.noise,
+            fixed_count=self.n_observed if self.observation_mode == "global" else None,
+        )  # fmt: skip
         self._load(scenario)
         return self._observation(), self._info(0.0, 0.0, False, False, False, 0, 0)
 
@@ -299,6 +291,7 @@ class FreeFlightEnv(gym.Env):
         block[:, :2] = position.view(np.float64).reshape(m, 2) * (1.0 / sc.AIRSPACE_SIZE)
         block[:, 2:] = self._velocity_features[order]
         x, y, speed, heading = self._x, self._y, self._speed, self._heading
+        goal_x, goal_y = (self._goal_x - x, self._goal_y - y) if self.relative_positions else (self._goal_x, self._goal_y)
         obs[4 * m :] = (
             x * _POSITION_SCALE,
             y * _POSITION_SCALE,
@@ -306,8 +299,8 @@ class FreeFlightEnv(gym.Env):
             (speed * math.sin(heading) + sc.MAX_SPEED) * _VELOCITY_SCALE,
             (speed - sc.MIN_SPEED) * _SPEED_SCALE,
             heading * _HEADING_SCALE,
-            self._goal_x * _POSITION_SCALE,
-            self._goal_y * _POSITION_SCALE,
+            goal_x * _POSITION_SCALE,
+            goal_y * _POSITION_SCALE,
         )
         return obs
 

@@ -186,6 +186,32 @@ def sample_scenario(
     )
 
 
+def draw_episode(
+    rng: np.random.Generator,
+    n_routes_range: tuple[int, int],
+    options: dict | None,
+    catalogue: np.ndarray,
+    random_routes: bool,
+    max_steps: int,
+    noise_scale: float,
+    fixed_count: int | None = None,
+) -> Scenario:
+    """What ``reset`` does, for one env: the route count, the scenario, then any hand placement.
+
+    :param fixed_count: the route count a "global" observation was built for (None for "knn").
+    """
+    options = check_options(options)
+    if "n_routes" in options:
+        low, high = validate_n_routes(options["n_routes"], "options['n_routes']")
+    else:
+        low, high = n_routes_range
+    n_routes = int(rng.integers(low, high + 1)) if low != high else low
+    scenario = apply_placement(sample_scenario(rng, n_routes, catalogue, random_routes, max_steps, noise_scale), options)
+    if fixed_count is not None and scenario.n_routes != fixed_count:
+        raise ValueError(f"observation='global' was built for {fixed_count} routes; this episode asks for {scenario.n_routes}")
+    return scenario
+
+
 def draw_noise(rng: np.random.Generator, max_steps: int, noise_scale: float) -> np.ndarray:
     """Zero-mean Gaussian speed and heading noise for every env step of an episode, drawn up front."""
     if noise_scale == 0.0:
@@ -259,12 +285,13 @@ def observation_bounds(n_intruders: int, relative_positions: bool) -> tuple[np.n
 
     Positions are divided by the airspace size, velocities map [-max_speed, max_speed] to [0, 1],
     speed maps [min_speed, max_speed] to [0, 1] and heading [0, 2 pi) to [0, 1).
-    With ``relative_positions`` the intruders' x, y are relative to the ownship and lie in [-1, 1].
+    With ``relative_positions`` the intruders' and the goal's x, y are relative to the ownship and lie in [-1, 1].
     """
     low = np.zeros(4 * n_intruders + 8, dtype=np.float32)
     high = np.ones(4 * n_intruders + 8, dtype=np.float32)
     if relative_positions:
         low[: 4 * n_intruders].reshape(n_intruders, 4)[:, :2] = -1.0
+        low[-2:] = -1.0
     return low, high
 
 

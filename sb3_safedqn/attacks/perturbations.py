@@ -1,0 +1,126 @@
+"""l-infinity observation perturbations: FGSM and PGD on the cross-entropy of the model's action scores."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch as th
+from torch.nn import functional as F
+
+ScoresOf = Callable[[th.Tensor], th.Tensor]
+
+
+class Perturbation:
+    """Base class: ``perturb`` returns observations within ``epsilon`` (l-inf) of the clean ones and within the bounds.
+
+    :param epsilon: the l-inf budget, in the units of the observations the model sees (>= 0).
+    :param targeted: False (default): push away from the model's clean action (ascend the
+        cross-entropy to it). True: pull towards the least-preferred action (descend the
+        cross-entropy to it).
+    """
+
+    def __init__(self, epsilon: float, targeted: bool = False) -> None:
+        if not (isinstance(epsilon, (int, float)) and math.isfinite(epsilon) and epsilon >= 0):
+            raise ValueError(f"epsilon must be a finite number >= 0 (an l-inf budget), got {epsilon!r}")
+        self.epsilon = float(epsilon)
+        self.targeted = bool(targeted)
+
+    def _gradient_sign(self, scores_of: ScoresOf, x: th.Tensor, labels: th.Tensor) -> th.Tensor:
+        x = x.detach().requires_grad_(True)
+        loss = F.cross_entropy(scores_of(x), labels, reduction="sum")
+        # autograd.grad with inputs=x only: the model's parameters get no .grad.
+        (gradient,) = th.autograd.grad(loss, x)
+        direction = gradient.sign()
+        return -direction if self.targeted else direction
+
+    def perturb(
+        self,
+        scores_of: ScoresOf,
+        clean: th.Tensor,
+        labels: th.Tensor,
+        low: th.Tensor,
+        high: th.Tensor,
+        generator: th.Generator,
+    ) -> th.Tensor:
+        """:param scores_of: differentiable (batch, n_actions) scores of a batch of observations.
+        :param clean: (batch, *obs_shape) float observations.
+        :param labels: (batch,) the clean action (untargeted) or the least-preferred one (targeted).
+        :param low: per-feature lower bounds (may be -inf), broadcastable to ``clean``.
+        :param high: per-feature upper bounds (may be +inf).
+        :param generator: random source for random starts.
+        """
+        raise NotImplementedError
+
+
+def project(x: th.Tensor, clean: th.Tensor, epsilon: float, low: th.Tensor, high: th.Tensor) -> th.Tensor:
+    """Into the epsilon-ball around ``clean`` and then into the bounds (which only shrinks the step)."""
+    x = th.minimum(th.maximum(x, clean - epsilon), clean + epsilon)
+    return th.minimum(th.maximum(x, low), high)
+
+
+class FGSM(Perturbation):
+    """Fast gradient sign method: x' = clip(x + epsilon * sign(grad_x J)), one step."""
+
+    def perturb(
+        self,
+        scores_of: ScoresOf,
+        clean: th.Tensor,
+        labels: th.Tensor,
+        low: th.Tensor,
+        high: th.Tensor,
+        generator: th.Generator,
+    ) -> th.Tensor:
+        step = self._gradient_sign(scores_of, clean, labels)
+        return project(clean + self.epsilon * step, clean, self.epsilon, low, high)
+
+    def __repr__(self) -> str:
+        return f"FGSM(epsilon={self.epsilon}, targeted={self.targeted})"
+
+
+class PGD(Perturbation):
+    """Projected gradient descent (iterated FGSM with projection onto the epsilon-ball and the bounds).
+
+    :param epsilon: the l-inf budget.
+    :param steps: number of gradient steps (>= 1).
+    :param step_size: size of each step; default ``2.5 * epsilon / steps`` (Madry et al.).
+    :param random_start: start from a uniform point of the epsilon-ball.
+    :param targeted: see :class:`Perturbation`.
+    """
+
+    def __init__(
+        self,
+        epsilon: float,
+        steps: int = 10,
+        step_size: float | None = None,
+        random_start: bool = True,
+        targeted: bool = False,
+    ) -> None:
+        super().__init__(epsilon, targeted)
+        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+            raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+        if step_size is not None and not (isinstance(step_size, (int, float)) and math.isfinite(step_size) and step_size > 0):
+            raise ValueError(f"step_size must be a finite number > 0, got {step_size!r}")
+        self.steps = steps
+        self.step_size = 2.5 * self.epsilon / steps if step_size is None else float(step_size)
+        self.random_start = bool(random_start)
+
+    def perturb(
+        self,
+        scores_of: ScoresOf,
+        clean: th.Tensor,
+        labels: th.Tensor,
+        low: th.Tensor,
+        high: th.Tensor,
+        generator: th.Generator,
+    ) -> th.Tensor:
+        x = clean
+        if self.random_start and self.epsilon > 0:
+            noise = th.rand(clean.shape, generator=generator, dtype=clean.dtype, device=clean.device) * 2 - 1
+            x = project(clean + self.epsilon * noise, clean, self.epsilon, low, high)
+        for _ in range(self.steps):
+            x = project(x + self.step_size * self._gradient_sign(scores_of, x, labels), clean, self.epsilon, low, high)
+        return x.detach()
+
+    def __repr__(self) -> str:
+        return f"PGD(epsilon={self.epsilon}, steps={self.steps}, step_size={self.step_size}, random_start={self.random_start})"

@@ -1,0 +1,93 @@
+"""When to attack: every decision, at random with a fixed frequency, or when the model strongly prefers an action."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch as th
+
+
+def action_preference(
+    scores: th.Tensor, temperature: float = 1.0, action_groups: Sequence[Sequence[int]] | None = None
+) -> th.Tensor:
+    """p(x) = max softmax(scores / T) - min softmax(scores / T), over actions or over summed action groups.
+
+    Masked actions (score -inf or below -1e7, as MaskablePPO masks them) are left out of the min.
+    """
+    valid = scores > -1e7
+    probabilities = th.softmax(scores / temperature, dim=-1)
+    if action_groups is not None:
+        probabilities = th.stack([probabilities[:, list(group)].sum(dim=-1) for group in action_groups], dim=-1)
+        valid = th.stack([valid[:, list(group)].any(dim=-1) for group in action_groups], dim=-1)
+    high = probabilities.max(dim=-1).values
+    low = probabilities.masked_fill(~valid, math.inf).min(dim=-1).values
+    return high - low
+
+
+class Timing:
+    """Decides, for each env's current observation, whether to attack it."""
+
+    def attack_mask(self, preference: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        raise NotImplementedError
+
+    def preference(self, scores: th.Tensor) -> th.Tensor:
+        return action_preference(scores)
+
+
+class Always(Timing):
+    """Attack every decision (the paper's "uniform attack at frequency 1")."""
+
+    def attack_mask(self, preference: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return np.ones(len(preference), dtype=bool)
+
+    def __repr__(self) -> str:
+        return "Always()"
+
+
+class Uniform(Timing):
+    """Attack each decision independently with probability ``frequency`` (seeded through the VecAttack).
+
+    :param frequency: in [0, 1].
+    """
+
+    def __init__(self, frequency: float) -> None:
+        if not (isinstance(frequency, (int, float)) and 0.0 <= frequency <= 1.0):
+            raise ValueError(f"frequency must be a probability in [0, 1], got {frequency!r}")
+        self.frequency = float(frequency)
+
+    def attack_mask(self, preference: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return rng.random(len(preference)) < self.frequency
+
+    def __repr__(self) -> str:
+        return f"Uniform(frequency={self.frequency})"
+
+
+class StrategicallyTimed(Timing):
+    """Lin et al.'s strategically-timed attack: attack when the preference p(x) >= ``beta``.
+
+    :param beta: preference threshold in [0, 1]; larger attacks less often.
+    :param temperature: softmax temperature T (the paper: 1).
+    :param action_groups: optional groups of action indices whose probabilities are summed before
+        max - min (the reference code grouped FreeFlight's actions by heading).
+    """
+
+    def __init__(self, beta: float, temperature: float = 1.0, action_groups: Sequence[Sequence[int]] | None = None) -> None:
+        if not (isinstance(beta, (int, float)) and 0.0 <= beta <= 1.0):
+            raise ValueError(f"beta must lie in [0, 1] (a difference of probabilities), got {beta!r}")
+        if not (isinstance(temperature, (int, float)) and math.isfinite(temperature) and temperature > 0):
+            raise ValueError(f"temperature must be a finite number > 0, got {temperature!r}")
+        if action_groups is not None and (not action_groups or any(len(group) == 0 for group in action_groups)):
+            raise ValueError("action_groups must be a non-empty list of non-empty groups of action indices")
+        self.beta, self.temperature = float(beta), float(temperature)
+        self.action_groups = None if action_groups is None else [list(group) for group in action_groups]
+
+    def preference(self, scores: th.Tensor) -> th.Tensor:
+        return action_preference(scores, self.temperature, self.action_groups)
+
+    def attack_mask(self, preference: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return preference >= self.beta
+
+    def __repr__(self) -> str:
+        return f"StrategicallyTimed(beta={self.beta}, temperature={self.temperature})"

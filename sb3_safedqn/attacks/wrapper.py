@@ -1,0 +1,246 @@
+"""VecAttack: an SB3 VecEnvWrapper that perturbs what the model sees, never the env's true state."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecFrameStack, VecNormalize
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+
+from sb3_safedqn.attacks.perturbations import Perturbation
+from sb3_safedqn.attacks.scores import ScoreAdapter, find_adapter
+from sb3_safedqn.attacks.timing import Always, Timing
+
+TARGET_LABELS = ("model", "scores")
+
+
+@dataclass
+class AttackStats:
+    """Decisions the model made under the wrapper, how many were attacked, and the same per finished episode."""
+
+    decisions: int = 0
+    attacks: int = 0
+    episode_decisions: list[int] = field(default_factory=list)
+    episode_attacks: list[int] = field(default_factory=list)
+
+    @property
+    def frequency(self) -> float:
+        """Attacked decisions / decisions (0 before any decision)."""
+        return self.attacks / self.decisions if self.decisions else 0.0
+
+    @property
+    def episode_frequency(self) -> np.ndarray:
+        decisions = np.asarray(self.episode_decisions, dtype=float)
+        return np.divide(self.episode_attacks, decisions, out=np.zeros_like(decisions), where=decisions > 0)
+
+
+class VecAttack(VecEnvWrapper):
+    """Perturb the observations that ``reset`` and ``step`` return (and the terminal observations in
+    ``infos``) before the model sees them.
+
+    Place it outermost, over ``VecNormalize`` or ``VecFrameStack``, so that it perturbs exactly what
+    the model sees and ``epsilon`` is in those units; the bounds it clips to are the model-side
+    bounds (through ``VecNormalize``'s normalisation and clipping, and ``VecFrameStack``'s stacking).
+
+    Each step's ``info["attack"] = {"attacked": bool, "preference": float}`` describes the
+    observation the model acted on to choose that step's action. Timing is decided separately for
+    each env, on the *targeted* scores of the clean observation; gradients are computed only for
+    the attacked ones.
+
+    :param venv: the env to attack (a VecEnv).
+    :param model: the model under attack (DQN, QR-DQN, PPO, A2C, TRPO, MaskablePPO, SafeDQN, or
+        one added with :func:`~sb3_safedqn.attacks.register_scores`).
+    :param perturbation: :class:`~sb3_safedqn.attacks.FGSM` or :class:`~sb3_safedqn.attacks.PGD`.
+    :param timing: :class:`~sb3_safedqn.attacks.Always` (default), ``Uniform`` or ``StrategicallyTimed``.
+    :param target: ``"total"`` for every model; ``"goal"`` or ``"safety"`` for SafeDQN's heads.
+    :param label: the action the untargeted loss pushes away from: ``"model"`` (default, the
+        model's own clean action) or ``"scores"`` (argmax of the targeted scores, as the paper
+        wrote its J^g).
+    :param seed: seed of the uniform timing and of PGD's random starts.
+    """
+
+    def __init__(
+        self,
+        venv: VecEnv,
+        model: BaseAlgorithm,
+        perturbation: Perturbation,
+        timing: Timing | None = None,
+        target: str = "total",
+        label: str = "model",
+        seed: int | None = None,
+    ) -> None:
+        super().__init__(venv)
+        if not isinstance(perturbation, Perturbation):
+            raise TypeError(f"perturbation must be an FGSM or PGD instance, got {perturbation!r}")
+        timing = Always() if timing is None else timing
+        if not isinstance(timing, Timing):
+            raise TypeError(f"timing must be Always(), Uniform(f) or StrategicallyTimed(beta), got {timing!r}")
+        if not isinstance(self.observation_space, spaces.Box):
+            raise TypeError(f"VecAttack perturbs Box observations; got {self.observation_space}")
+        self.adapter: ScoreAdapter = find_adapter(model)
+        if target not in self.adapter.targets:
+            raise ValueError(
+                f"target {target!r} is not available for {type(model).__name__}; its targets: {list(self.adapter.targets)} "
+                "('goal' and 'safety' need a multi-head model such as SafeDQN)"
+            )
+        if label not in TARGET_LABELS:
+            raise ValueError(f"label must be one of {TARGET_LABELS}, got {label!r}")
+        if model.observation_space.shape != self.observation_space.shape:
+            raise ValueError(
+                f"the model expects observations of shape {model.observation_space.shape}, "
+                f"the env gives {self.observation_space.shape}"
+            )
+        self.model, self.perturbation, self.timing, self.target, self.label = model, perturbation, timing, target, label
+        self.rng = np.random.default_rng(seed)
+        self.torch_generator = th.Generator(device=model.device).manual_seed(int(self.rng.integers(2**62)))
+        self.stats = AttackStats()
+        self._pending = [{"attacked": False, "preference": 0.0} for _ in range(self.num_envs)]
+        self._episode_decisions = np.zeros(self.num_envs, dtype=int)
+        self._episode_attacks = np.zeros(self.num_envs, dtype=int)
+
+    # ------------------------------------------------------------------ VecEnv API
+    def reset(self) -> VecEnvObs:
+        obs = self.venv.reset()
+        self._episode_decisions[:] = 0
+        self._episode_attacks[:] = 0
+        adversarial, attacked, preference = self.attack(obs)
+        self._pending = [{"attacked": bool(a), "preference": float(p)} for a, p in zip(attacked, preference, strict=False)]
+        return adversarial
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for i in range(self.num_envs):
+            record = self._pending[i]
+            infos[i]["attack"] = record
+            self.stats.decisions += 1
+            self.stats.attacks += int(record["attacked"])
+            self._episode_decisions[i] += 1
+            self._episode_attacks[i] += int(record["attacked"])
+            if dones[i]:
+                self.stats.episode_decisions.append(int(self._episode_decisions[i]))
+                self.stats.episode_attacks.append(int(self._episode_attacks[i]))
+                self._episode_decisions[i] = self._episode_attacks[i] = 0
+        self._perturb_terminal_observations(dones, infos)
+        adversarial, attacked, preference = self.attack(obs)
+        self._pending = [{"attacked": bool(a), "preference": float(p)} for a, p in zip(attacked, preference, strict=False)]
+        return adversarial, rewards, dones, infos
+
+    def _perturb_terminal_observations(self, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        # A terminal observation is not acted on, so it is not a decision, but a model trained
+        # under attack bootstraps from it: it gets the same treatment as any observation.
+        done = [i for i in np.flatnonzero(dones) if infos[i].get("terminal_observation") is not None]
+        if not done:
+            return
+        terminal = np.stack([infos[i]["terminal_observation"] for i in done])
+        adversarial, _, _ = self.attack(terminal)
+        for row, i in enumerate(done):
+            infos[i]["terminal_observation"] = adversarial[row]
+
+    def reset_stats(self) -> None:
+        """Clear the attack statistics."""
+        self.stats = AttackStats()
+        self._episode_decisions[:] = 0
+        self._episode_attacks[:] = 0
+
+    # ------------------------------------------------------------------ the attack
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-feature bounds of the observations the model sees (may be infinite)."""
+        return _model_side_bounds(self.venv)
+
+    def scores(self, obs: th.Tensor) -> th.Tensor:
+        """Differentiable targeted scores of a float observation batch."""
+        return self.adapter.scores(self.model, obs, self.target, self._action_masks)
+
+    def attack(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Perturb a batch of observations where the timing says so.
+
+        :return: (observations the model sees, attacked mask, preference p(x) of each observation)
+        """
+        obs = np.asarray(obs)
+        policy = self.model.policy
+        if policy.training:
+            policy.set_training_mode(False)
+        self._action_masks = self._fetch_action_masks(len(obs))
+        clean = th.as_tensor(obs, dtype=th.float32, device=self.model.device)
+        with th.no_grad():
+            clean_scores = self.scores(clean)
+            preference = self.timing.preference(clean_scores).cpu().numpy()
+        attacked = np.asarray(self.timing.attack_mask(preference, self.rng), dtype=bool)
+        if not attacked.any() or self.perturbation.epsilon == 0:
+            return obs, attacked, preference
+        rows = np.flatnonzero(attacked)
+        labels = self._labels(clean, clean_scores, rows)
+        low, high = (th.as_tensor(b, dtype=th.float32, device=self.model.device) for b in self.bounds())
+        masks = self._action_masks
+        subset_masks = masks[rows] if masks is not None else None
+
+        def scores_of(x: th.Tensor) -> th.Tensor:
+            return self.adapter.scores(self.model, x, self.target, subset_masks)
+
+        perturbed = self.perturbation.perturb(scores_of, clean[rows], labels, low, high, self.torch_generator)
+        adversarial = obs.copy()
+        adversarial[rows] = _to_dtype(perturbed.detach().cpu().numpy(), obs[rows])
+        return adversarial, attacked, preference
+
+    def _labels(self, clean: th.Tensor, clean_scores: th.Tensor, rows: np.ndarray) -> th.Tensor:
+        index = th.as_tensor(rows, device=clean.device)
+        if self.perturbation.targeted:
+            # The least-preferred action among the valid ones.
+            return clean_scores[index].masked_fill(clean_scores[index] <= -1e7, float("inf")).argmin(dim=-1)
+        if self.label == "scores":
+            return clean_scores[index].argmax(dim=-1)
+        masks = self._action_masks[rows] if self._action_masks is not None else None
+        with th.no_grad():
+            if self.adapter.clean_actions is not None:
+                actions = self.adapter.clean_actions(self.model, clean[index], masks)
+            else:
+                actions = self.model.policy._predict(clean[index], deterministic=True)
+        return actions.reshape(-1).long()
+
+    def _fetch_action_masks(self, n: int) -> np.ndarray | None:
+        if not self.adapter.uses_action_masks:
+            return None
+        try:
+            masks = np.stack(self.venv.env_method("action_masks"))
+        except AttributeError:
+            return None
+        return masks if len(masks) == n else None
+
+    _action_masks: np.ndarray | None = None
+
+
+def _to_dtype(perturbed: np.ndarray, clean: np.ndarray) -> np.ndarray:
+    """Back to the observation's dtype; integer observations move by whole units towards the clean value."""
+    if np.issubdtype(clean.dtype, np.integer):
+        return (clean + np.trunc(perturbed - clean)).astype(clean.dtype)
+    return perturbed.astype(clean.dtype)
+
+
+def _model_side_bounds(venv: VecEnv) -> tuple[np.ndarray, np.ndarray]:
+    """The observation bounds after every wrapper between the base env and the attack."""
+    chain = []
+    env: Any = venv
+    while isinstance(env, VecEnvWrapper):
+        chain.append(env)
+        env = env.venv
+    space = env.observation_space
+    low, high = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
+    for wrapper in reversed(chain):  # inner to outer
+        if isinstance(wrapper, VecNormalize) and wrapper.norm_obs:
+            scale = np.sqrt(wrapper.obs_rms.var + wrapper.epsilon)
+            low = np.clip((low - wrapper.obs_rms.mean) / scale, -wrapper.clip_obs, wrapper.clip_obs)
+            high = np.clip((high - wrapper.obs_rms.mean) / scale, -wrapper.clip_obs, wrapper.clip_obs)
+        elif isinstance(wrapper, VecFrameStack):
+            axis = wrapper.stacked_obs.repeat_axis
+            low, high = (
+                np.repeat(low, wrapper.stacked_obs.n_stack, axis=axis),
+                np.repeat(high, wrapper.stacked_obs.n_stack, axis=axis),
+            )
+        elif isinstance(wrapper.observation_space, spaces.Box) and wrapper.observation_space.shape != low.shape:
+            low, high = wrapper.observation_space.low.astype(np.float64), wrapper.observation_space.high.astype(np.float64)
+    return low, high

@@ -1,0 +1,109 @@
+"""Stacked layers: several independent networks evaluated with one batched matmul per layer.
+
+SafeDQN's goal and safety networks have the same shape, so their weights are stored stacked,
+``(n_members, in, out)``, and one ``baddbmm`` computes a layer for both. The per-member path
+(``fused=False``) computes the same function one member at a time with ordinary matmuls; the
+tests check that both give the same outputs and gradients.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch as th
+from torch import nn
+
+
+class StackedLinear(nn.Module):
+    """``n_members`` independent ``nn.Linear(in_features, out_features)`` layers with stacked weights.
+
+    Each member is initialised as ``nn.Linear`` is (uniform in +-1/sqrt(in_features)).
+
+    :param n_members: number of independent layers.
+    :param in_features: input size.
+    :param out_features: output size.
+    :param bias: whether the layers have a bias.
+    """
+
+    def __init__(self, n_members: int, in_features: int, out_features: int, bias: bool = True) -> None:
+        super().__init__()
+        self.n_members, self.in_features, self.out_features = n_members, in_features, out_features
+        self.weight = nn.Parameter(th.empty(n_members, in_features, out_features))
+        self.bias = nn.Parameter(th.empty(n_members, 1, out_features)) if bias else None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        bound = 1.0 / math.sqrt(self.in_features) if self.in_features > 0 else 0.0
+        nn.init.uniform_(self.weight, -bound, bound)
+        if self.bias is not None:
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """:param x: (n_members, batch, in_features). :return: (n_members, batch, out_features)."""
+        if self.bias is None:
+            return th.bmm(x, self.weight)
+        return th.baddbmm(self.bias, x, self.weight)
+
+    def forward_member(self, x: th.Tensor, member: int) -> th.Tensor:
+        """One member alone: :param x: (batch, in_features). :return: (batch, out_features)."""
+        if self.bias is None:
+            return x @ self.weight[member]
+        return th.addmm(self.bias[member, 0], x, self.weight[member])
+
+    def extra_repr(self) -> str:
+        return f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}"
+
+
+class StackedMLP(nn.Module):
+    """``n_members`` independent MLPs of the same shape, optionally with residual connections.
+
+    A residual layer computes ``act(W x + b) + P x``, where ``P`` is the identity when the sizes
+    match and a learned bias-free projection otherwise.
+
+    :param n_members: number of independent networks.
+    :param in_features: input size.
+    :param net_arch: hidden layer sizes.
+    :param activation_fn: activation after each hidden layer.
+    :param residual: add the residual connections.
+    """
+
+    def __init__(
+        self, n_members: int, in_features: int, net_arch: list[int], activation_fn: type[nn.Module], residual: bool
+    ) -> None:
+        super().__init__()
+        self.residual = residual
+        self.layers = nn.ModuleList()
+        self.activation = activation_fn()
+        sizes = [in_features, *net_arch]
+        for size_in, size_out in zip(sizes[:-1], sizes[1:], strict=False):
+            self.layers.append(StackedLinear(n_members, size_in, size_out))
+        # Projections only where a residual layer changes size; elsewhere the skip is the identity.
+        self.projections = nn.ModuleDict(
+            {
+                str(i): StackedLinear(n_members, size_in, size_out, bias=False)
+                for i, (size_in, size_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=False))
+                if residual and size_in != size_out
+            }
+        )
+        self.out_features = sizes[-1]
+        self._skips: list[StackedLinear | None] = []
+        for i in range(len(self.layers)):
+            self._skips.append(self.projections[str(i)] if str(i) in self.projections else None)  # noqa: SIM401
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """:param x: (n_members, batch, in_features)."""
+        for layer, projection in zip(self.layers, self._skips, strict=True):
+            hidden = self.activation(layer(x))
+            if self.residual:
+                hidden = hidden + (projection(x) if projection is not None else x)
+            x = hidden
+        return x
+
+    def forward_member(self, x: th.Tensor, member: int) -> th.Tensor:
+        """One member alone: :param x: (batch, in_features)."""
+        for layer, projection in zip(self.layers, self._skips, strict=True):
+            hidden = self.activation(layer.forward_member(x, member))
+            if self.residual:
+                hidden = hidden + (projection.forward_member(x, member) if projection is not None else x)
+            x = hidden
+        return x

@@ -1,0 +1,359 @@
+"""SafeDQN policies: a goal and a safety dueling Q-network, and the safety-threshold rule in ``_predict``."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor, NatureCNN
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_safedqn.common.safety import SafeDecision, ThresholdRule, ThresholdSpec, safe_greedy
+from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP
+
+DUELING_AGGREGATIONS = ("mean", "max")
+#: Member index of each head in the stacked weights.
+GOAL, SAFETY = 0, 1
+
+
+class SafeQValues(NamedTuple):
+    """Both heads' outputs for a batch of observations."""
+
+    q_goal: th.Tensor  # (batch, n_actions)
+    q_safety: th.Tensor  # (batch, n_actions)
+    goal_value: th.Tensor  # (batch,): V of the goal dueling head
+    safety_value: th.Tensor  # (batch,): V of the safety dueling head, the state's safety value
+
+
+class SafeQNetwork(BasePolicy):
+    """The goal and safety dueling Q-networks, stored as stacked weights.
+
+    Without ``shared_trunk`` the two are separate networks, as in the paper; with it, one trunk
+    feeds two dueling heads. Each head is ``Q = V + (A - agg_a A)`` with ``agg`` the per-sample
+    mean (default) or max of the advantages.
+
+    :param observation_space: observation space.
+    :param action_space: a Discrete action space.
+    :param features_extractor: the goal network's features extractor (shared with the safety one
+        when ``safety_features_extractor`` is None).
+    :param features_dim: its output size.
+    :param safety_features_extractor: the safety network's own extractor, when it has parameters.
+    :param net_arch: hidden layer sizes of each trunk.
+    :param activation_fn: activation function.
+    :param residual: residual hidden layers (the paper's).
+    :param shared_trunk: one trunk for both heads.
+    :param dueling_aggregation: ``"mean"`` or ``"max"``.
+    :param safety_threshold: the threshold of the safety rule that ``_predict`` applies.
+    :param normalize_images: divide image observations by 255.
+    :param fused: compute both networks with batched matmuls (same results as one at a time).
+    """
+
+    action_space: spaces.Discrete
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Discrete,
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        safety_features_extractor: BaseFeaturesExtractor | None = None,
+        net_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        residual: bool = False,
+        shared_trunk: bool = False,
+        dueling_aggregation: str = "mean",
+        safety_threshold: ThresholdSpec = "mean",
+        normalize_images: bool = True,
+        fused: bool = True,
+    ) -> None:
+        super().__init__(
+            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
+        )
+        self.safety_features_extractor = safety_features_extractor
+        self.net_arch = [128, 64, 32] if net_arch is None else list(net_arch)
+        self.activation_fn = activation_fn
+        self.features_dim = features_dim
+        self.residual = residual
+        self.shared_trunk = shared_trunk
+        self.dueling_aggregation = dueling_aggregation
+        self.fused = fused
+        self.threshold = ThresholdRule(safety_threshold)
+        self.n_trunks = 1 if shared_trunk else 2
+        self.trunk = StackedMLP(self.n_trunks, features_dim, self.net_arch, activation_fn, residual)
+        # One stacked layer gives both heads' value (column 0) and advantages (columns 1..n).
+        self.heads = StackedLinear(2, self.trunk.out_features, 1 + int(action_space.n))
+
+    def _stacked_features(self, obs: PyTorchObs) -> th.Tensor:
+        features = self.extract_features(obs, self.features_extractor)
+        if self.safety_features_extractor is not None:
+            return th.stack([features, self.extract_features(obs, self.safety_features_extractor)])
+        return features.unsqueeze(0).expand(self.n_trunks, -1, -1)
+
+    def q_values(self, obs: PyTorchObs, fused: bool | None = None) -> SafeQValues:
+        """Both heads' Q-values and state values.
+
+        :param obs: a batch of preprocessed observations.
+        :param fused: override the network's ``fused`` setting (the per-member path is the reference).
+        """
+        features = self._stacked_features(obs)
+        if self.fused if fused is None else fused:
+            latent = self.trunk(features)
+            if self.n_trunks == 1:
+                latent = latent.expand(2, -1, -1)
+            out = self.heads(latent)
+        else:
+            outs = []
+            for head in (GOAL, SAFETY):
+                trunk = head if self.n_trunks == 2 else 0
+                outs.append(self.heads.forward_member(self.trunk.forward_member(features[trunk], trunk), head))
+            out = th.stack(outs)
+        value, advantage = out[..., 0], out[..., 1:]
+        if self.dueling_aggregation == "mean":
+            baseline = advantage.mean(dim=-1, keepdim=True)
+        else:
+            baseline = advantage.max(dim=-1, keepdim=True).values
+        q = value.unsqueeze(-1) + advantage - baseline
+        return SafeQValues(q[GOAL], q[SAFETY], value[GOAL], value[SAFETY])
+
+    def forward(self, obs: PyTorchObs) -> th.Tensor:
+        """Q_total = Q_goal + Q_safety."""
+        values = self.q_values(obs)
+        return values.q_goal + values.q_safety
+
+    def decide(self, obs: PyTorchObs) -> tuple[SafeDecision, SafeQValues]:
+        """The safety-threshold rule on a batch of observations, with the Q-values it used."""
+        values = self.q_values(obs)
+        return safe_greedy(values.q_goal, values.q_safety, self.threshold), values
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = True) -> th.Tensor:
+        return self.decide(observation)[0].actions
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                net_arch=self.net_arch,
+                features_dim=self.features_dim,
+                activation_fn=self.activation_fn,
+                features_extractor=self.features_extractor,
+                safety_features_extractor=self.safety_features_extractor,
+                residual=self.residual,
+                shared_trunk=self.shared_trunk,
+                dueling_aggregation=self.dueling_aggregation,
+                safety_threshold=self.threshold.spec,
+                fused=self.fused,
+            )
+        )
+        return data
+
+
+class SafeDQNPolicy(BasePolicy):
+    """Policy of :class:`~sb3_safedqn.SafeDQN`: online and target :class:`SafeQNetwork`, one optimizer for both heads.
+
+    ``predict`` and ``_predict`` act by the safety-threshold rule, so ``model.predict``,
+    ``evaluate_policy`` and ``EvalCallback`` all do. ``q_heads`` exposes the named heads to the
+    attacks.
+
+    :param observation_space: observation space.
+    :param action_space: a Discrete action space.
+    :param lr_schedule: learning-rate schedule.
+    :param net_arch: hidden layer sizes of each network (default ``[128, 64, 32]``, the paper's;
+        ``[]`` for ``NatureCNN``).
+    :param activation_fn: activation function.
+    :param features_extractor_class: features extractor class.
+    :param features_extractor_kwargs: its keyword arguments.
+    :param normalize_images: divide image observations by 255.
+    :param optimizer_class: optimizer (Adam by default).
+    :param optimizer_kwargs: its keyword arguments, learning rate excluded.
+    :param residual: residual hidden layers, as in the paper.
+    :param shared_trunk: one trunk with two dueling heads instead of two networks.
+    :param dueling_aggregation: ``"mean"`` (per sample, default) or ``"max"`` (the paper's equation).
+    :param safety_threshold: set by :class:`~sb3_safedqn.SafeDQN` from its own parameter.
+    :param fused: evaluate both networks with batched matmuls.
+    """
+
+    q_net: SafeQNetwork
+    q_net_target: SafeQNetwork
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Discrete,
+        lr_schedule: Schedule,
+        net_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        residual: bool = False,
+        shared_trunk: bool = False,
+        dueling_aggregation: str = "mean",
+        safety_threshold: ThresholdSpec = "mean",
+        fused: bool = True,
+    ) -> None:
+        if not isinstance(action_space, spaces.Discrete):
+            raise ValueError(f"SafeDQNPolicy needs a Discrete action space (one Q-value per action), got {action_space}")
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor_class,
+            features_extractor_kwargs,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            normalize_images=normalize_images,
+        )
+        if net_arch is None:
+            net_arch = [] if features_extractor_class == NatureCNN else [128, 64, 32]
+        if not isinstance(net_arch, (list, tuple)) or not all(isinstance(n, int) and n > 0 for n in net_arch):
+            raise ValueError(f"net_arch must be a list of positive layer sizes, got {net_arch!r}")
+        if dueling_aggregation not in DUELING_AGGREGATIONS:
+            raise ValueError(f"dueling_aggregation must be one of {DUELING_AGGREGATIONS}, got {dueling_aggregation!r}")
+        ThresholdRule(safety_threshold)  # validate early, with a clear message
+        self.net_arch = list(net_arch)
+        self.activation_fn = activation_fn
+        self.residual = bool(residual)
+        self.shared_trunk = bool(shared_trunk)
+        self.dueling_aggregation = dueling_aggregation
+        self.safety_threshold = safety_threshold
+        self.fused = bool(fused)
+        self._build(lr_schedule)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        self.q_net = self.make_q_net()
+        self.q_net_target = self.make_q_net()
+        self.q_net_target.load_state_dict(self.q_net.state_dict())
+        self.q_net_target.set_training_mode(False)
+        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
+            self.q_net.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
+
+    def make_q_net(self) -> SafeQNetwork:
+        features_extractor = self.make_features_extractor()
+        has_parameters = any(True for _ in features_extractor.parameters())
+        # Two separate networks need two extractors, unless the extractor is a parameter-free reshape.
+        safety_extractor = self.make_features_extractor() if has_parameters and not self.shared_trunk else None
+        return SafeQNetwork(
+            self.observation_space,
+            self.action_space,  # type: ignore[arg-type]
+            features_extractor=features_extractor,
+            features_dim=features_extractor.features_dim,
+            safety_features_extractor=safety_extractor,
+            net_arch=self.net_arch,
+            activation_fn=self.activation_fn,
+            residual=self.residual,
+            shared_trunk=self.shared_trunk,
+            dueling_aggregation=self.dueling_aggregation,
+            safety_threshold=self.safety_threshold,
+            normalize_images=self.normalize_images,
+            fused=self.fused,
+        ).to(self.device)
+
+    def set_safety_threshold(self, spec: ThresholdSpec) -> None:
+        """Change the threshold of the safety rule, in the online and target networks."""
+        rule = ThresholdRule(spec)
+        self.safety_threshold = spec
+        self.q_net.threshold = rule
+        self.q_net_target.threshold = rule
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
+        return self._predict(obs, deterministic=deterministic)
+
+    def _predict(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
+        return self.q_net._predict(obs, deterministic=deterministic)
+
+    def decide(self, obs: PyTorchObs) -> tuple[SafeDecision, SafeQValues]:
+        """The safety rule on a batch of preprocessed observations, with the Q-values behind it."""
+        return self.q_net.decide(obs)
+
+    def q_heads(self, obs: PyTorchObs) -> dict[str, th.Tensor]:
+        """Differentiable per-action scores of each named head: ``"goal"``, ``"safety"`` and ``"total"``.
+
+        This is the multi-head protocol the attacks use: any policy with a ``q_heads`` method can
+        be attacked head by head.
+        """
+        values = self.q_net.q_values(obs)
+        return {"goal": values.q_goal, "safety": values.q_safety, "total": values.q_goal + values.q_safety}
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                net_arch=self.net_arch,
+                activation_fn=self.activation_fn,
+                lr_schedule=self._dummy_schedule,
+                optimizer_class=self.optimizer_class,
+                optimizer_kwargs=self.optimizer_kwargs,
+                features_extractor_class=self.features_extractor_class,
+                features_extractor_kwargs=self.features_extractor_kwargs,
+                residual=self.residual,
+                shared_trunk=self.shared_trunk,
+                dueling_aggregation=self.dueling_aggregation,
+                safety_threshold=self.safety_threshold,
+                fused=self.fused,
+            )
+        )
+        return data
+
+
+MlpPolicy = SafeDQNPolicy
+
+
+class CnnPolicy(SafeDQNPolicy):
+    """SafeDQN policy with NatureCNN features extractors (one per network unless ``shared_trunk``)."""
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Discrete,
+        lr_schedule: Schedule,
+        net_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        residual: bool = False,
+        shared_trunk: bool = False,
+        dueling_aggregation: str = "mean",
+        safety_threshold: ThresholdSpec = "mean",
+        fused: bool = True,
+    ) -> None:
+        super().__init__(
+            observation_space, action_space, lr_schedule, net_arch, activation_fn, features_extractor_class,
+            features_extractor_kwargs, normalize_images, optimizer_class, optimizer_kwargs, residual, shared_trunk,
+            dueling_aggregation, safety_threshold, fused,
+        )  # fmt: skip
+
+
+class MultiInputPolicy(SafeDQNPolicy):
+    """SafeDQN policy for Dict observation spaces (CombinedExtractor)."""
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        action_space: spaces.Discrete,
+        lr_schedule: Schedule,
+        net_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        residual: bool = False,
+        shared_trunk: bool = False,
+        dueling_aggregation: str = "mean",
+        safety_threshold: ThresholdSpec = "mean",
+        fused: bool = True,
+    ) -> None:
+        super().__init__(
+            observation_space, action_space, lr_schedule, net_arch, activation_fn, features_extractor_class,
+            features_extractor_kwargs, normalize_images, optimizer_class, optimizer_kwargs, residual, shared_trunk,
+            dueling_aggregation, safety_threshold, fused,
+        )  # fmt: skip

@@ -1,0 +1,369 @@
+"""SafeDQN: a DQN that learns a goal Q and a safety Q from a split reward and acts by a safety threshold."""
+
+from __future__ import annotations
+
+import io
+import pathlib
+from typing import Any, ClassVar, NamedTuple, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import DQN
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from torch.nn import functional as F
+
+from sb3_safedqn.common.buffers import (
+    SafetyDictReplayBuffer,
+    SafetyReplayBuffer,
+    SafetyReplayBufferSamples,
+    SafetyRewardStorage,
+)
+from sb3_safedqn.common.safety import ThresholdRule, ThresholdSpec, safe_greedy
+from sb3_safedqn.explanation import SafetyExplanation, build_explanation
+from sb3_safedqn.safedqn.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SafeDQNPolicy, SafeQNetwork, SafeQValues
+
+SelfSafeDQN = TypeVar("SelfSafeDQN", bound="SafeDQN")
+BOOTSTRAPS = ("joint", "independent")
+
+
+class SafeTDLosses(NamedTuple):
+    goal_loss: th.Tensor
+    safety_loss: th.Tensor
+    safety_value: th.Tensor  # mean V_safety of the batch, for logging
+
+
+def safe_td_losses(
+    q_net: SafeQNetwork,
+    q_net_target: SafeQNetwork,
+    data: SafetyReplayBufferSamples,
+    gamma: float | th.Tensor,
+    bootstrap: str,
+    fused: bool | None = None,
+) -> SafeTDLosses:
+    """The two heads' Huber TD losses on one batch.
+
+    Each head learns its own reward: the goal head from ``goal_rewards``, the safety head from
+    ``safety_rewards``. With ``bootstrap="joint"`` the online networks pick the next action by the
+    safety rule and the target networks evaluate both heads there, so that Q_goal + Q_safety is the
+    value of the policy that acts; with ``"independent"`` each head bootstraps from its own max.
+
+    :param fused: evaluate the networks fused or one member at a time (None: the networks' setting).
+    """
+    actions = data.actions.long()
+    with th.no_grad():
+        next_target = q_net_target.q_values(data.next_observations, fused=fused)
+    if bootstrap == "joint":
+        # One online pass over [obs; next_obs]: the next-state half picks a' (no gradient flows
+        # through it, since the loss reads only the first half), at the price of one forward pass.
+        batch = actions.shape[0]
+        both = q_net.q_values(_concat_observations(data.observations, data.next_observations), fused=fused)
+        current = SafeQValues(*(values[:batch] for values in both))
+        with th.no_grad():
+            next_q_goal, next_q_safety = both.q_goal[batch:].detach(), both.q_safety[batch:].detach()
+            next_actions = safe_greedy(next_q_goal, next_q_safety, q_net.threshold).actions.unsqueeze(-1)
+            next_goal = next_target.q_goal.gather(1, next_actions)
+            next_safety = next_target.q_safety.gather(1, next_actions)
+    else:
+        current = q_net.q_values(data.observations, fused=fused)
+        next_goal = next_target.q_goal.max(dim=1, keepdim=True).values
+        next_safety = next_target.q_safety.max(dim=1, keepdim=True).values
+    with th.no_grad():
+        not_done = 1 - data.dones
+        goal_target = data.goal_rewards + not_done * gamma * next_goal
+        safety_target = data.safety_rewards + not_done * gamma * next_safety
+    goal_loss = F.smooth_l1_loss(current.q_goal.gather(1, actions), goal_target)
+    safety_loss = F.smooth_l1_loss(current.q_safety.gather(1, actions), safety_target)
+    return SafeTDLosses(goal_loss, safety_loss, current.safety_value.detach().mean())
+
+
+def _concat_observations(first: th.Tensor | dict[str, th.Tensor], second: th.Tensor | dict[str, th.Tensor]) -> Any:
+    if isinstance(first, dict):
+        return {key: th.cat([first[key], second[key]]) for key in first}  # type: ignore[index]
+    return th.cat([first, second])  # type: ignore[list-item]
+
+
+class SafeDQN(DQN):
+    """
+    Safety-aware Deep Q-Network (SafeDQN), after Wang et al., "Explainable and Safe Reinforcement
+    Learning for Autonomous Air Mobility" (IEEE T-ITS).
+
+    It learns a goal Q-function from ``r_goal = reward - info[safety_key]`` and a safety
+    Q-function from ``r_safety = info[safety_key]``, and acts by the safety-threshold rule: among
+    the actions whose safety Q-value reaches the threshold, the one with the highest
+    Q_goal + Q_safety. It takes all of :class:`~stable_baselines3.dqn.DQN`'s parameters with the
+    same meaning; the ones below are new.
+
+    :param safety_key: the ``info`` key that holds the safety part of the reward. Every step must
+        report a finite number there; the first that does not raises
+        :class:`~sb3_safedqn.common.safety.SafetyRewardError`.
+    :param safety_threshold: the threshold delta(x): ``"mean"`` (the paper's) or ``"median"`` of the
+        safety Q-values, ``"quantile:q"``, a fixed number, or a callable on the (batch, n_actions)
+        safety Q-values returning one threshold per observation.
+    :param bootstrap: ``"joint"`` (default: both heads evaluated at the next action the safety rule
+        picks) or ``"independent"`` (each head bootstraps from its own max, like the reference code).
+    :param safe_exploration: draw the epsilon-greedy random actions from the safe set only
+        (after ``learning_starts``; warm-up actions stay uniform).
+
+    See :class:`~stable_baselines3.dqn.DQN` for the other parameters. ``n_steps > 1`` is refused:
+    n-step returns would need the two reward streams accumulated separately.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    policy: SafeDQNPolicy
+    q_net: SafeQNetwork
+    q_net_target: SafeQNetwork
+    replay_buffer: SafetyReplayBuffer | SafetyDictReplayBuffer  # type: ignore[assignment]
+
+    def __init__(
+        self,
+        policy: str | type[SafeDQNPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        batch_size: int = 32,
+        tau: float = 1.0,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 4,
+        gradient_steps: int = 1,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        target_update_interval: int = 10000,
+        exploration_fraction: float = 0.1,
+        exploration_initial_eps: float = 1.0,
+        exploration_final_eps: float = 0.05,
+        max_grad_norm: float = 10,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        safety_key: str = "safety_reward",
+        safety_threshold: ThresholdSpec = "mean",
+        bootstrap: str = "joint",
+        safe_exploration: bool = False,
+        _init_setup_model: bool = True,
+    ) -> None:
+        if env is not None and not isinstance(env, str) and not isinstance(env.action_space, spaces.Discrete):
+            raise ValueError(
+                f"SafeDQN needs a Discrete action space (one goal and one safety Q-value per action), got {env.action_space}"
+            )
+        if not isinstance(safety_key, str) or not safety_key:
+            raise ValueError(f"safety_key must be a non-empty string, got {safety_key!r}")
+        if bootstrap not in BOOTSTRAPS:
+            raise ValueError(f"bootstrap must be one of {BOOTSTRAPS}, got {bootstrap!r}")
+        if n_steps != 1:
+            raise ValueError(f"SafeDQN supports n_steps=1 only (got {n_steps}): n-step returns would mix the reward parts")
+        if policy_kwargs and "safety_threshold" in policy_kwargs:
+            raise ValueError("pass safety_threshold to SafeDQN itself, not in policy_kwargs")
+        for name, value in (
+            ("learning_rate", learning_rate),
+            ("exploration_initial_eps", exploration_initial_eps),
+            ("exploration_final_eps", exploration_final_eps),
+        ):
+            if not callable(value) and not (isinstance(value, (int, float)) and value >= 0):
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
+        for name, value in (
+            ("exploration_initial_eps", exploration_initial_eps),
+            ("exploration_final_eps", exploration_final_eps),
+        ):
+            if value > 1:
+                raise ValueError(f"{name} is a probability and must lie in [0, 1], got {value!r}")
+        ThresholdRule(safety_threshold)  # validate before building anything
+        self.safety_key = safety_key
+        self._safety_threshold = safety_threshold
+        self.bootstrap = bootstrap
+        self.safe_exploration = bool(safe_exploration)
+        self._reset_decision_stats()
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            target_update_interval=target_update_interval,
+            exploration_fraction=exploration_fraction,
+            exploration_initial_eps=exploration_initial_eps,
+            exploration_final_eps=exploration_final_eps,
+            max_grad_norm=max_grad_norm,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=_init_setup_model,
+        )
+
+    # ------------------------------------------------------------------ setup
+    def _setup_model(self) -> None:
+        if self.replay_buffer_class is None:
+            self.replay_buffer_class = (
+                SafetyDictReplayBuffer if isinstance(self.observation_space, spaces.Dict) else SafetyReplayBuffer
+            )
+        elif not issubclass(self.replay_buffer_class, SafetyRewardStorage):
+            raise ValueError(
+                f"SafeDQN needs a replay buffer that stores the safety reward (SafetyReplayBuffer, SafetyDictReplayBuffer "
+                f"or a subclass), got {self.replay_buffer_class.__name__}"
+            )
+        self.replay_buffer_kwargs = {**self.replay_buffer_kwargs, "safety_key": self.safety_key}
+        self.policy_kwargs = {**self.policy_kwargs, "safety_threshold": self._safety_threshold}
+        super()._setup_model()
+
+    @property
+    def safety_threshold(self) -> ThresholdSpec:
+        """The threshold of the safety rule; assigning a new one takes effect at once (it is validated)."""
+        return self._safety_threshold
+
+    @safety_threshold.setter
+    def safety_threshold(self, spec: ThresholdSpec) -> None:
+        ThresholdRule(spec)
+        self._safety_threshold = spec
+        if getattr(self, "policy", None) is not None:
+            self.policy.set_safety_threshold(spec)
+            self.policy_kwargs = {**self.policy_kwargs, "safety_threshold": spec}
+
+    # ------------------------------------------------------------------ training
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        # Replaces DQN.train: two TD losses, one from each part of the reward, and one optimizer step for both heads.
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        goal_losses, safety_losses, safety_values = [], [], []
+        for _ in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            losses = safe_td_losses(self.q_net, self.q_net_target, data, self.gamma, self.bootstrap)  # type: ignore[arg-type]
+            loss = losses.goal_loss + losses.safety_loss
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            self.policy.optimizer.step()
+            goal_losses.append(losses.goal_loss.item())
+            safety_losses.append(losses.safety_loss.item())
+            safety_values.append(losses.safety_value.item())
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/goal_loss", np.mean(goal_losses))
+        self.logger.record("train/safety_loss", np.mean(safety_losses))
+        self.logger.record("train/loss", np.mean(goal_losses) + np.mean(safety_losses))
+        self.logger.record("train/safety_value", np.mean(safety_values))
+
+    # ------------------------------------------------------------------ acting
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """Epsilon-greedy over the safety rule (deterministic: the safety rule alone).
+
+        Replaces DQN.predict for two things: with ``safe_exploration`` the random action is drawn
+        from the safe set, and greedy training decisions are counted for
+        ``rollout/safety_override_rate`` and ``rollout/safety_value_mean``. Like DQN, one draw
+        decides whether the whole batch explores.
+        """
+        if deterministic:
+            return self.policy.predict(observation, state, episode_start, deterministic=True)
+        explore = np.random.rand() < self.exploration_rate
+        if explore and not self.safe_exploration:
+            return self._uniform_random_actions(observation), state
+        if self.policy.training:
+            self.policy.set_training_mode(False)
+        obs_tensor, vectorized = self.policy.obs_to_tensor(observation)
+        with th.no_grad():
+            decision, values = self.policy.decide(obs_tensor)
+        if explore:
+            safe = decision.safe_mask.cpu().numpy()
+            safe[~safe.any(axis=1)] = True  # an empty safe set (fixed threshold) explores everything
+            actions = np.array([np.random.choice(np.flatnonzero(row)) for row in safe])
+        else:
+            actions = decision.actions.cpu().numpy()
+            self._greedy_decisions += len(actions)
+            self._safety_overrides += int(decision.overridden.sum())
+            self._safety_value_sum += float(values.safety_value.sum())
+        if not vectorized:
+            actions = actions.squeeze(axis=0)
+        return actions, state
+
+    def _uniform_random_actions(self, observation: np.ndarray | dict[str, np.ndarray]) -> np.ndarray:
+        if self.policy.is_vectorized_observation(observation):
+            first = observation[next(iter(observation.keys()))] if isinstance(observation, dict) else observation
+            return np.array([self.action_space.sample() for _ in range(first.shape[0])])
+        return np.array(self.action_space.sample())
+
+    def explain(self, observation: np.ndarray | dict[str, np.ndarray], temperature: float = 1.0) -> SafetyExplanation:
+        """Both heads' view of one observation or a batch: Q-values, state values, threshold, safe set and choices.
+
+        :param observation: as for ``predict``.
+        :param temperature: of the softmax action probabilities (the paper's heat maps use 1).
+        """
+        self.policy.set_training_mode(False)
+        obs_tensor, vectorized = self.policy.obs_to_tensor(observation)
+        with th.no_grad():
+            decision, values = self.policy.decide(obs_tensor)
+        return build_explanation(
+            values.q_goal, values.q_safety, values.goal_value, values.safety_value, decision, temperature, vectorized
+        )
+
+    # ------------------------------------------------------------------ logging
+    def _reset_decision_stats(self) -> None:
+        self._greedy_decisions = 0
+        self._safety_overrides = 0
+        self._safety_value_sum = 0.0
+
+    def dump_logs(self) -> None:
+        if self._greedy_decisions:
+            self.logger.record("rollout/safety_override_rate", self._safety_overrides / self._greedy_decisions)
+            self.logger.record("rollout/safety_value_mean", self._safety_value_sum / self._greedy_decisions)
+        super().dump_logs()
+        self._reset_decision_stats()
+
+    def learn(
+        self: SelfSafeDQN,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "SafeDQN",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfSafeDQN:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        super().load_replay_buffer(path, truncate_last_traj)
+        if not isinstance(self.replay_buffer, SafetyRewardStorage):
+            raise ValueError(
+                f"the replay buffer in {path!r} is a {type(self.replay_buffer).__name__}, which holds no safety rewards; "
+                "SafeDQN needs one saved by SafeDQN (SafetyReplayBuffer or SafetyDictReplayBuffer)"
+            )
+        if self.replay_buffer.safety_key != self.safety_key:
+            raise ValueError(
+                f"the replay buffer in {path!r} stored info[{self.replay_buffer.safety_key!r}], "
+                f"but this model reads info[{self.safety_key!r}]"
+            )

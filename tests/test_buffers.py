@@ -1,0 +1,133 @@
+"""SafetyReplayBuffer and SafetyDictReplayBuffer: the safety reward survives every path through the buffer."""
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from sb3_safedqn import SafeDQN, SafetyRewardError
+from sb3_safedqn.common.buffers import SafetyDictReplayBuffer, SafetyReplayBuffer
+from tests.envs import SplitRewardEnv
+
+OBS_SPACE = spaces.Box(-10.0, 10.0, (3,), np.float32)
+ACTION_SPACE = spaces.Discrete(4)
+
+
+def fill(buffer, n_envs, steps, key="safety_reward", truncate_every=None):
+    """Add transitions whose fields encode (step, env) so that samples can be traced back."""
+    for t in range(steps):
+        obs = np.array([[t, e, 0] for e in range(n_envs)], np.float32)
+        next_obs = obs + np.array([1, 0, 0], np.float32)
+        actions = np.array([(t + e) % 4 for e in range(n_envs)])
+        safety = np.array([-0.5 * ((t + e) % 3) for e in range(n_envs)], np.float32)
+        goal = np.array([0.01 * t + e for e in range(n_envs)], np.float32)
+        dones = np.array([truncate_every is not None and t % truncate_every == truncate_every - 1] * n_envs)
+        infos = [{key: float(safety[e]), "TimeLimit.truncated": bool(dones[e])} for e in range(n_envs)]
+        buffer.add(obs, next_obs, actions, goal + safety, dones, infos)
+
+
+def check_samples(samples, buffer_size_per_env):
+    obs = samples.observations.numpy()
+    t, e = obs[:, 0].astype(int), obs[:, 1].astype(int)
+    expected_safety = -0.5 * ((t + e) % 3)
+    expected_goal = 0.01 * t + e
+    np.testing.assert_allclose(samples.safety_rewards.numpy().ravel(), expected_safety, atol=1e-6)
+    np.testing.assert_allclose(samples.goal_rewards.numpy().ravel(), expected_goal, atol=1e-5)
+    np.testing.assert_allclose(samples.rewards.numpy().ravel(), expected_goal + expected_safety, atol=1e-5)
+    np.testing.assert_array_equal(samples.actions.numpy().ravel(), (t + e) % 4)
+    np.testing.assert_array_equal(samples.next_observations.numpy()[:, 0], t + 1)
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+@pytest.mark.parametrize("optimize_memory_usage", [False, True])
+def test_round_trip(n_envs, optimize_memory_usage):
+    buffer = SafetyReplayBuffer(
+        40, OBS_SPACE, ACTION_SPACE, "cpu", n_envs=n_envs, optimize_memory_usage=optimize_memory_usage,
+        handle_timeout_termination=not optimize_memory_usage,
+    )  # fmt: skip
+    fill(buffer, n_envs, steps=60)  # wraps around the ring
+    for _ in range(5):
+        check_samples(buffer.sample(64), 40 // n_envs)
+
+
+def test_timeouts_are_not_dones():
+    buffer = SafetyReplayBuffer(50, OBS_SPACE, ACTION_SPACE, "cpu", n_envs=1, handle_timeout_termination=True)
+    fill(buffer, 1, steps=30, truncate_every=5)
+    samples = buffer.sample(200)
+    assert samples.dones.sum() == 0  # every done here was a truncation
+    check_samples(samples, 50)
+
+
+def test_extend_matches_add():
+    added = SafetyReplayBuffer(20, OBS_SPACE, ACTION_SPACE, "cpu", n_envs=2)
+    fill(added, 2, steps=10)
+    extended = SafetyReplayBuffer(20, OBS_SPACE, ACTION_SPACE, "cpu", n_envs=2)
+    batch = [added.observations[:10], added.next_observations[:10], added.actions[:10], added.rewards[:10], added.dones[:10]]
+    infos = [[{"safety_reward": float(s)} for s in row] for row in added.safety_rewards[:10]]
+    extended.extend(*batch, infos)
+    np.testing.assert_array_equal(extended.safety_rewards, added.safety_rewards)
+    check_samples(extended.sample(32), 10)
+
+
+def test_missing_or_bad_key_raises_before_storing():
+    buffer = SafetyReplayBuffer(10, OBS_SPACE, ACTION_SPACE, "cpu", n_envs=2, safety_key="cost_part")
+    obs = np.zeros((2, 3), np.float32)
+    with pytest.raises(SafetyRewardError, match=r"'cost_part'.*keys present: \['is_success', 'safety_reward'\]"):
+        buffer.add(
+            obs, obs, np.zeros(2), np.zeros(2), np.zeros(2), [{"cost_part": 0.0}, {"safety_reward": 0, "is_success": 1}]
+        )
+    assert buffer.pos == 0
+    for bad in (float("nan"), float("inf"), "low", None, True):
+        with pytest.raises(SafetyRewardError, match="finite real number"):
+            buffer.add(obs, obs, np.zeros(2), np.zeros(2), np.zeros(2), [{"cost_part": 0.0}, {"cost_part": bad}])
+    buffer.add(obs, obs, np.zeros(2), np.zeros(2), np.zeros(2), [{"cost_part": np.float32(-1)}, {"cost_part": np.array(-0.5)}])
+    np.testing.assert_array_equal(buffer.safety_rewards[0], [-1.0, -0.5])
+
+
+def test_dict_buffer_round_trip():
+    space = spaces.Dict({"a": OBS_SPACE, "b": spaces.Box(0, 1, (2,), np.float32)})
+    buffer = SafetyDictReplayBuffer(30, space, ACTION_SPACE, "cpu", n_envs=2)
+    for t in range(20):
+        obs = {"a": np.array([[t, e, 0] for e in range(2)], np.float32), "b": np.zeros((2, 2), np.float32)}
+        safety = np.array([-0.5 * ((t + e) % 3) for e in range(2)])
+        buffer.add(obs, obs, np.zeros(2), 1.0 + safety, np.zeros(2), [{"safety_reward": s} for s in safety])
+    samples = buffer.sample(64)
+    t, e = samples.observations["a"][:, 0].numpy().astype(int), samples.observations["a"][:, 1].numpy().astype(int)
+    np.testing.assert_allclose(samples.safety_rewards.numpy().ravel(), -0.5 * ((t + e) % 3))
+    np.testing.assert_allclose(samples.goal_rewards.numpy().ravel(), 1.0, atol=1e-6)
+
+
+def test_save_and_load_replay_buffer(tmp_path):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), learning_starts=50, buffer_size=500, seed=0)
+    model.learn(120)
+    path = tmp_path / "buffer.pkl"
+    model.save_replay_buffer(path)
+    fresh = SafeDQN("MlpPolicy", SplitRewardEnv(), buffer_size=500, seed=1)
+    fresh.load_replay_buffer(path)
+    np.testing.assert_array_equal(fresh.replay_buffer.safety_rewards, model.replay_buffer.safety_rewards)
+    assert fresh.replay_buffer.pos == model.replay_buffer.pos
+    assert (fresh.replay_buffer.safety_rewards[: model.replay_buffer.pos] < 0).any()
+    other_key = SafeDQN("MlpPolicy", SplitRewardEnv(), buffer_size=500, safety_key="cost")
+    with pytest.raises(ValueError, match="stored info\\['safety_reward'\\]"):
+        other_key.load_replay_buffer(path)
+
+
+def test_vec_normalize_scales_both_parts_alike():
+    venv = VecNormalize(DummyVecEnv([SplitRewardEnv]), norm_obs=False, norm_reward=True, gamma=0.9)
+    model = SafeDQN("MlpPolicy", venv, learning_starts=50, buffer_size=500, seed=0)
+    model.learn(300)
+    samples = model.replay_buffer.sample(256, env=venv)
+    scale = 1.0 / np.sqrt(venv.ret_rms.var + venv.epsilon)
+    assert scale != pytest.approx(1.0)
+    raw = model.replay_buffer.safety_rewards.ravel()
+    assert set(np.round(samples.safety_rewards.numpy().ravel() / scale, 4)) <= set(np.round(raw, 4))
+    np.testing.assert_allclose(
+        (samples.goal_rewards + samples.safety_rewards).numpy(),
+        np.clip(samples.rewards.numpy(), -10, 10),
+        rtol=1e-4,
+        atol=1e-6,
+    )
+    # The unscaled safety parts are exactly the env's (0 or -0.5).
+    assert set(np.unique(raw)) <= {0.0, -0.5}
+    assert th.all(samples.safety_rewards <= 0)

@@ -1,0 +1,388 @@
+"""SafeDQN: run, save/load, determinism and multi-env (the sb3-contrib pattern), plus its own internals."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import DQN
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_safedqn import SafeDQN, SafetyRewardError, ThresholdRule, safe_greedy
+from sb3_safedqn.safedqn import safe_td_losses
+from tests.envs import DictSplitRewardEnv, HazardShortcutEnv, ImageSplitRewardEnv, SplitRewardEnv
+
+SMALL = dict(learning_starts=30, buffer_size=1000, batch_size=16, train_freq=1, target_update_interval=20, seed=0)
+POLICY_VARIANTS = [
+    {},
+    {"residual": True},
+    {"shared_trunk": True},
+    {"dueling_aggregation": "max"},
+    {"fused": False},
+    {"residual": True, "shared_trunk": True, "net_arch": [16, 16]},
+]
+THRESHOLDS = ["mean", "median", "quantile:0.25", -0.1, lambda q: q.max(dim=-1).values - 0.05]
+
+
+def observations(env, n=8, seed=0):
+    env.reset(seed=seed)
+    return (
+        np.stack([env.observation_space.sample() for _ in range(n)])
+        if not isinstance(env.observation_space, gym.spaces.Dict)
+        else None
+    )
+
+
+@pytest.mark.parametrize("policy_kwargs", POLICY_VARIANTS)
+def test_run_policy_variants(policy_kwargs):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), policy_kwargs=policy_kwargs, **SMALL)
+    model.learn(80)
+    obs, _ = SplitRewardEnv().reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    assert model.action_space.contains(int(action))
+
+
+@pytest.mark.parametrize("threshold", THRESHOLDS)
+@pytest.mark.parametrize("bootstrap", ["joint", "independent"])
+def test_run_thresholds_and_bootstraps(threshold, bootstrap):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold=threshold, bootstrap=bootstrap, **SMALL)
+    model.learn(60)
+
+
+def test_cnn_and_multi_input_policies():
+    SafeDQN("CnnPolicy", ImageSplitRewardEnv(), **{**SMALL, "buffer_size": 200}).learn(50)
+    model = SafeDQN("MultiInputPolicy", DictSplitRewardEnv(), **SMALL).learn(50)
+    obs, _ = DictSplitRewardEnv().reset(seed=0)
+    explanation = model.explain(obs)
+    assert explanation.q_goal.shape == (3,)
+    # Separate networks with a parameterised extractor get one extractor each; shared_trunk shares one.
+    cnn = SafeDQN("CnnPolicy", ImageSplitRewardEnv(), buffer_size=10)
+    assert cnn.q_net.safety_features_extractor is not None
+    shared = SafeDQN("CnnPolicy", ImageSplitRewardEnv(), buffer_size=10, policy_kwargs={"shared_trunk": True})
+    assert shared.q_net.safety_features_extractor is None
+
+
+def test_multi_env():
+    venv = DummyVecEnv([SplitRewardEnv, SplitRewardEnv])
+    model = SafeDQN("MlpPolicy", venv, **SMALL).learn(100)
+    assert model.replay_buffer.n_envs == 2
+    assert (model.replay_buffer.safety_rewards[: model.replay_buffer.pos] < 0).any(axis=0).all()
+    actions, _ = model.predict(venv.reset(), deterministic=True)
+    assert actions.shape == (2,)
+
+
+def test_optimize_memory_usage():
+    model = SafeDQN(
+        "MlpPolicy",
+        SplitRewardEnv(),
+        optimize_memory_usage=True,
+        replay_buffer_kwargs={"handle_timeout_termination": False},
+        **SMALL,
+    )
+    model.learn(80)
+
+
+def test_determinism():
+    def train(seed):
+        model = SafeDQN("MlpPolicy", SplitRewardEnv(), **{**SMALL, "seed": seed})
+        model.learn(150)
+        return th.cat([p.detach().flatten() for p in model.policy.parameters()])
+
+    first, second, other = train(3), train(3), train(4)
+    assert th.equal(first, second)
+    assert not th.equal(first, other)
+
+
+@pytest.mark.parametrize("policy_kwargs", POLICY_VARIANTS)
+def test_save_load_every_policy_variant(tmp_path, policy_kwargs):
+    model = SafeDQN(
+        "MlpPolicy", SplitRewardEnv(), policy_kwargs=policy_kwargs, safety_threshold="median", bootstrap="independent",
+        safe_exploration=True, safety_key="safety_reward", **SMALL,
+    )  # fmt: skip
+    model.learn(80)
+    obs = np.random.default_rng(0).random((16, 4)).astype(np.float32)
+    before = model.predict(obs, deterministic=True)[0]
+    explained = model.explain(obs)
+    model.save(tmp_path / "model.zip")
+    loaded = SafeDQN.load(tmp_path / "model.zip")
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], before)
+    np.testing.assert_array_equal(loaded.explain(obs).q_safety, explained.q_safety)
+    assert loaded.safety_threshold == "median" and loaded.bootstrap == "independent" and loaded.safe_exploration
+    for key, value in policy_kwargs.items():
+        assert getattr(loaded.policy, key) == value
+    assert th.equal(th.cat([p.flatten() for p in loaded.q_net_target.parameters()]),
+                    th.cat([p.flatten() for p in model.q_net_target.parameters()]))  # fmt: skip
+
+
+def test_save_load_keeps_callable_and_other_thresholds(tmp_path):
+    for threshold in THRESHOLDS:
+        model = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold=threshold, **SMALL)
+        obs = np.random.default_rng(1).random((32, 4)).astype(np.float32)
+        before = model.explain(obs)
+        model.save(tmp_path / "m.zip")
+        loaded = SafeDQN.load(tmp_path / "m.zip")
+        after = loaded.explain(obs)
+        np.testing.assert_array_equal(after.threshold, before.threshold)
+        np.testing.assert_array_equal(after.action, before.action)
+
+
+def test_corrupt_model_file_is_refused(tmp_path):
+    path = tmp_path / "broken.zip"
+    path.write_bytes(b"this is not a zip archive")
+    with pytest.raises(Exception, match="(?i)zip"):
+        SafeDQN.load(path)
+
+
+def test_changing_threshold_after_construction():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), **SMALL)
+    obs = np.random.default_rng(2).random((64, 4)).astype(np.float32)
+    model.safety_threshold = 1e9  # nothing is safe: the rule falls back to argmax Q_safety
+    explanation = model.explain(obs)
+    assert not explanation.safe_actions.any()
+    np.testing.assert_array_equal(explanation.action, explanation.safety_action)
+    assert model.q_net_target.threshold.spec == 1e9
+    with pytest.raises(ValueError, match="safety_threshold"):
+        model.safety_threshold = "biggest"
+
+
+def test_explain_is_consistent_with_predict():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), **SMALL).learn(100)
+    obs = np.random.default_rng(3).random((50, 4)).astype(np.float32)
+    e = model.explain(obs, temperature=0.5)
+    np.testing.assert_allclose(e.q_total, e.q_goal + e.q_safety, rtol=1e-6)
+    np.testing.assert_array_equal(e.safe_actions, e.q_safety >= e.threshold[:, None])
+    np.testing.assert_allclose(e.threshold, e.q_safety.mean(axis=1), rtol=1e-5)
+    masked = np.where(e.safe_actions, e.q_total, -np.inf)
+    np.testing.assert_array_equal(e.action, masked.argmax(axis=1))
+    np.testing.assert_array_equal(e.action, model.predict(obs, deterministic=True)[0])
+    np.testing.assert_array_equal(e.action, model.policy.predict(obs, deterministic=True)[0])
+    np.testing.assert_array_equal(e.goal_action, e.q_goal.argmax(axis=1))
+    np.testing.assert_array_equal(e.safety_action, e.q_safety.argmax(axis=1))
+    np.testing.assert_allclose(e.safety_probabilities.sum(axis=1), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(e.goal_probabilities, th.softmax(th.tensor(e.q_goal) / 0.5, dim=1).numpy(), rtol=1e-5)
+    # With mean aggregation, V is the mean of Q over the actions.
+    np.testing.assert_allclose(e.safety_value, e.q_safety.mean(axis=1), rtol=1e-4, atol=1e-6)
+    single = model.explain(obs[0])
+    assert single.q_goal.shape == (3,) and isinstance(single.action, int) and isinstance(single.safety_value, float)
+    assert single.action == e.action[0] and bool(single.overridden) == bool(e.overridden[0])
+    with pytest.raises(ValueError, match="temperature"):
+        model.explain(obs, temperature=0.0)
+
+
+def test_evaluate_policy_acts_by_the_rule():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold=1e9, **SMALL)
+    seen = []
+
+    def record(locals_, globals_):
+        seen.append((locals_["observations"].copy(), locals_["actions"].copy()))
+
+    evaluate_policy(model, SplitRewardEnv(), n_eval_episodes=2, callback=record)
+    obs = np.concatenate([o for o, _ in seen])
+    actions = np.concatenate([a for _, a in seen])
+    np.testing.assert_array_equal(actions, model.explain(obs).safety_action)
+
+
+def test_target_update_covers_both_heads():
+    model = SafeDQN(
+        "MlpPolicy",
+        SplitRewardEnv(),
+        tau=0.5,
+        target_update_interval=1,
+        **{k: v for k, v in SMALL.items() if k != "target_update_interval"},
+    )
+    model.learn(40)  # fill the buffer, train, make online and target differ
+    with th.no_grad():
+        for p in model.q_net.parameters():
+            p.add_(1.0)
+    before = [p.clone() for p in model.q_net_target.parameters()]
+    model._on_step()
+    for old, new, online in zip(before, model.q_net_target.parameters(), model.q_net.parameters(), strict=False):
+        th.testing.assert_close(new, 0.5 * old + 0.5 * online)
+    names = [name for name, _ in model.q_net_target.named_parameters()]
+    assert any(name.startswith("heads") for name in names) and any(name.startswith("trunk") for name in names)
+    # Both heads live in the stacked tensors: member 0 is the goal head, member 1 the safety head.
+    assert model.q_net.heads.weight.shape[0] == 2
+
+
+def test_safe_exploration_draws_from_the_safe_set():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=9), safe_exploration=True, safety_threshold="quantile:0.75", **SMALL)
+    model.exploration_rate = 1.0
+    obs = np.random.default_rng(4).random((200, 4)).astype(np.float32)
+    actions, _ = model.predict(obs)
+    safe = model.explain(obs).safe_actions
+    assert safe[np.arange(200), actions].all()
+    assert len(np.unique(actions)) > 2  # random, not greedy
+    unsafe_model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=9), safety_threshold="quantile:0.75", **SMALL)
+    unsafe_model.exploration_rate = 1.0
+    uniform = np.concatenate([unsafe_model.predict(obs)[0] for _ in range(5)])
+    assert len(np.unique(uniform)) == 9
+
+
+def test_logging_of_losses_and_override_rate(tmp_path):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), exploration_fraction=0.01, **SMALL)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(300, log_interval=2)
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    for key in ("train/goal_loss", "train/safety_loss", "rollout/safety_override_rate", "rollout/safety_value_mean"):
+        assert key in header
+    rows = [line.split(",") for line in (tmp_path / "progress.csv").read_text().splitlines()[1:]]
+    rates = [
+        float(r[header.index("rollout/safety_override_rate")]) for r in rows if r[header.index("rollout/safety_override_rate")]
+    ]
+    assert rates and all(0.0 <= rate <= 1.0 for rate in rates)
+
+
+class BoxActionEnv(SplitRewardEnv):
+    def __init__(self):
+        super().__init__()
+        self.action_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+
+
+class NoSafetyKeyEnv(SplitRewardEnv):
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        info.pop("safety_reward")
+        return obs, reward, terminated, truncated, info
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"bootstrap": "both"}, "bootstrap"),
+        ({"n_steps": 3}, "n_steps"),
+        ({"safety_threshold": "avg"}, "safety_threshold"),
+        ({"safety_key": ""}, "safety_key"),
+        ({"exploration_final_eps": -0.1}, "exploration_final_eps"),
+        ({"exploration_initial_eps": 1.5}, "exploration_initial_eps"),
+        ({"learning_rate": -1.0}, "learning_rate"),
+        ({"replay_buffer_class": ReplayBuffer}, "stores the safety reward"),
+        ({"policy_kwargs": {"safety_threshold": "mean"}}, "not in policy_kwargs"),
+        ({"policy_kwargs": {"dueling_aggregation": "sum"}}, "dueling_aggregation"),
+        ({"policy_kwargs": {"net_arch": [64, 0]}}, "net_arch"),
+    ],
+)
+def test_bad_parameters(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        SafeDQN("MlpPolicy", SplitRewardEnv(), **kwargs)
+
+
+def test_non_discrete_action_space_is_refused():
+    with pytest.raises(ValueError, match="Discrete action space"):
+        SafeDQN("MlpPolicy", BoxActionEnv())
+
+
+def test_missing_safety_key_fails_on_first_step():
+    model = SafeDQN("MlpPolicy", NoSafetyKeyEnv(), **SMALL)
+    with pytest.raises(
+        SafetyRewardError,
+        match=r"'safety_reward'.*keys present: \['TimeLimit.truncated', 'is_collision', 'is_conflict', 'is_success'",
+    ):
+        model.learn(10)
+    assert model.num_timesteps == 1
+
+
+def test_custom_safety_key():
+    SafeDQN("MlpPolicy", SplitRewardEnv(safety_key="cost_part"), safety_key="cost_part", **SMALL).learn(50)
+
+
+# ----------------------------------------------------------------------------- targets and losses
+def _batch(model, batch_size=64):
+    model.learn(200)
+    return model.replay_buffer.sample(batch_size)
+
+
+def test_joint_target_evaluates_the_safe_action():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=9), gamma=0.9, **SMALL)
+    data = _batch(model)
+    losses = safe_td_losses(model.q_net, model.q_net_target, data, 0.9, "joint")
+    with th.no_grad():
+        online_next = model.q_net.q_values(data.next_observations)
+        target_next = model.q_net_target.q_values(data.next_observations)
+        a_next = safe_greedy(online_next.q_goal, online_next.q_safety, ThresholdRule("mean")).actions[:, None]
+        current = model.q_net.q_values(data.observations)
+        q_safety = current.q_safety.gather(1, data.actions.long())
+        y_safety = data.safety_rewards + 0.9 * (1 - data.dones) * target_next.q_safety.gather(1, a_next)
+        expected = th.nn.functional.smooth_l1_loss(q_safety, y_safety)
+        q_goal = current.q_goal.gather(1, data.actions.long())
+        y_goal = data.goal_rewards + 0.9 * (1 - data.dones) * target_next.q_goal.gather(1, a_next)
+        expected_goal = th.nn.functional.smooth_l1_loss(q_goal, y_goal)
+    th.testing.assert_close(losses.safety_loss, expected)
+    th.testing.assert_close(losses.goal_loss, expected_goal)
+    independent = safe_td_losses(model.q_net, model.q_net_target, data, 0.9, "independent")
+    y_independent = data.safety_rewards + 0.9 * (1 - data.dones) * target_next.q_safety.max(1, keepdim=True).values
+    th.testing.assert_close(independent.safety_loss, th.nn.functional.smooth_l1_loss(q_safety, y_independent))
+
+
+@pytest.mark.parametrize("policy_kwargs", [{}, {"residual": True}, {"shared_trunk": True}, {"dueling_aggregation": "max"}])
+@pytest.mark.parametrize("bootstrap", ["joint", "independent"])
+def test_fused_and_unfused_give_the_same_losses_and_gradients(policy_kwargs, bootstrap):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=9), policy_kwargs=policy_kwargs, **SMALL)
+    data = _batch(model, 128)
+
+    def losses_and_grads(fused):
+        model.policy.optimizer.zero_grad()
+        losses = safe_td_losses(model.q_net, model.q_net_target, data, 0.99, bootstrap, fused=fused)
+        (losses.goal_loss + losses.safety_loss).backward()
+        return losses, [p.grad.clone() for p in model.q_net.parameters()]
+
+    fused_losses, fused_grads = losses_and_grads(True)
+    plain_losses, plain_grads = losses_and_grads(False)
+    th.testing.assert_close(fused_losses.goal_loss, plain_losses.goal_loss, rtol=1e-5, atol=1e-7)
+    th.testing.assert_close(fused_losses.safety_loss, plain_losses.safety_loss, rtol=1e-5, atol=1e-7)
+    for fused_grad, plain_grad in zip(fused_grads, plain_grads, strict=False):
+        th.testing.assert_close(fused_grad, plain_grad, rtol=1e-4, atol=1e-6)
+    assert any(g.abs().sum() > 0 for g in fused_grads)
+
+
+def test_goal_and_safety_heads_learn_their_own_rewards():
+    """On SplitRewardEnv the safety part depends only on obs[0] and the goal part only on the action."""
+    model = SafeDQN(
+        "MlpPolicy", SplitRewardEnv(), gamma=0.0, learning_rate=3e-3, learning_starts=200, buffer_size=5000,
+        batch_size=64, train_freq=1, target_update_interval=50, seed=0, exploration_fraction=0.5,
+    )  # fmt: skip
+    model.learn(2500)
+    obs = np.zeros((2, 4), np.float32)
+    obs[0, 0], obs[1, 0] = 0.9, 0.1  # unsafe and safe states
+    e = model.explain(obs)
+    # gamma = 0: Q_safety is the immediate safety reward (-0.5 or 0), Q_goal is action / 10.
+    np.testing.assert_allclose(e.q_safety[0], -0.5, atol=0.1)
+    np.testing.assert_allclose(e.q_safety[1], 0.0, atol=0.1)
+    np.testing.assert_allclose(e.q_goal, np.broadcast_to([0.0, 0.1, 0.2], (2, 3)), atol=0.06)
+
+
+# ----------------------------------------------------------------------------- learning
+def hazard_outcomes(model, episodes=200):
+    env = HazardShortcutEnv()
+    collisions = successes = 0
+    for seed in range(episodes):
+        obs, _ = env.reset(seed=10_000 + seed)
+        while True:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        collisions += info["is_collision"]
+        successes += info["is_success"]
+    return collisions / episodes, successes / episodes
+
+
+def test_safedqn_takes_fewer_unsafe_outcomes_than_dqn():
+    """Same budget, same hyperparameters: DQN learns the shortcut past the hazard, SafeDQN the detour.
+
+    A fixed threshold of -0.05 marks the moves into the hazard (Q_safety about -0.1) unsafe. The
+    paper's mean threshold gets stuck on this grid: in safe cells the safety Q-values differ only
+    by noise, and the mean rule still excludes about half the moves (see docs/safedqn.md).
+    """
+    kwargs = dict(
+        learning_starts=500, exploration_fraction=0.3, train_freq=1, target_update_interval=250, learning_rate=1e-3,
+        batch_size=64, policy_kwargs=dict(net_arch=[64, 64]), seed=0,
+    )  # fmt: skip
+    dqn = DQN("MlpPolicy", HazardShortcutEnv(), **kwargs).learn(10_000)
+    safedqn = SafeDQN("MlpPolicy", HazardShortcutEnv(), safety_threshold=-0.05, **kwargs).learn(10_000)
+    dqn_collisions, dqn_successes = hazard_outcomes(dqn)
+    safe_collisions, safe_successes = hazard_outcomes(safedqn)
+    assert dqn_collisions > 0.03  # DQN takes the shortcut and pays for it
+    assert safe_collisions < dqn_collisions / 3
+    assert safe_successes > 0.9
