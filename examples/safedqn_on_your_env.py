@@ -49,8 +49,11 @@ hyperparameters = dict(
 )  # fmt: skip
 
 # 2. Train. DQN sees the total reward; SafeDQN splits it into goal (1 per step) and safety (-0.5 per step outside).
+#    CartPole has two actions, and with two actions the paper's mean threshold always keeps exactly
+#    one (the safer), so the goal head would have no say. A fixed threshold of -0.5 keeps every
+#    action whose expected discounted cost is under one step outside the zone.
 dqn = DQN("MlpPolicy", make_env(), **hyperparameters).learn(args.steps, progress_bar=True)
-safedqn = SafeDQN("MlpPolicy", make_env(), **hyperparameters).learn(args.steps, progress_bar=True)
+safedqn = SafeDQN("MlpPolicy", make_env(), safety_threshold=-0.5, **hyperparameters).learn(args.steps, progress_bar=True)
 
 # 3. Evaluate both on the same 50 seeded episodes. Here "conflict rate" is the fraction of steps
 #    outside the safe zone and "collision" a pole that fell (or a cart that left the track).

@@ -1,49 +1,85 @@
-"""Fly one FreeFlight episode with the hand-written pilot, print its outcome and draw the trajectory.
+"""Train SafeDQN-X on FreeFlight, evaluate it on paired scenarios, explain one state, save and load it (``make demo``).
 
-python examples/heuristic_pilot.py [--seed 0] [--routes 10] [--out demo_output/heuristic_pilot.png]
+SafeDQN-X: random 3-25 routes in every training episode, the 3 nearest intruders as state.
+The default budget takes about 5 minutes on 2 CPU cores. Outputs go to ``--out``:
+the model, and a PNG of one episode with the safety value along the trajectory.
+
+    python examples/train_safedqn_freeflight.py [--timesteps 400000] [--seed 0] [--out demo_output]
 """
 
 import argparse
 import os
 
-import gymnasium as gym
 import matplotlib
 
 matplotlib.use("Agg")
-import freeflight  # noqa: E402,F401  (registers freeflight/FreeFlight-v0)
+import freeflight  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
-from freeflight.pilots import HeuristicPilot  # noqa: E402
+import numpy as np  # noqa: E402
+from freeflight import ACTION_NAMES, FreeFlightEnv, FreeFlightVecEnv  # noqa: E402
+from freeflight.recipes import EVAL_ENV_KWARGS, HYPERPARAMETERS, N_TRAIN_ENVS, TRAIN_ENV_KWARGS  # noqa: E402
 from freeflight.rendering import draw_airspace  # noqa: E402
+from stable_baselines3.common.vec_env import VecMonitor  # noqa: E402
+
+from sb3_safedqn import SafeDQN  # noqa: E402
+from sb3_safedqn.evaluation import evaluate_safety  # noqa: E402
 
 parser = argparse.ArgumentParser()
+parser.add_argument("--timesteps", type=int, default=400_000, help="training transitions (all envs together)")
 parser.add_argument("--seed", type=int, default=0)
-parser.add_argument("--routes", type=int, default=10)
-parser.add_argument("--out", default="demo_output/heuristic_pilot.png")
+parser.add_argument("--out", default="demo_output")
 args = parser.parse_args()
+os.makedirs(args.out, exist_ok=True)
 
-# 1. The registered env: random 3-25 routes, the 3 nearest intruders, a decision every 5 env steps.
-env = gym.make("freeflight/FreeFlight-v0")
-pilot = HeuristicPilot()
+# 1. Train. 16 FreeFlight envs stepped together; every reset draws 3-25 routes. The env reports
+#    the safety part of each reward in info["safety_reward"], which is all SafeDQN needs.
+#    (freeflight.recipes explains the three ways these training settings differ from the paper's.)
+train_env = VecMonitor(FreeFlightVecEnv(N_TRAIN_ENVS, n_routes=(3, 25), **TRAIN_ENV_KWARGS))
+model = SafeDQN("MlpPolicy", train_env, seed=args.seed, **HYPERPARAMETERS)
+model.learn(args.timesteps, progress_bar=True)
 
-# 2. One episode. The seed fixes the scenario; options fix the route count for this episode.
-obs, info = env.reset(seed=args.seed, options={"n_routes": args.routes})
-score, conflict_steps = 0.0, 0
+# 2. Evaluate on 100 paired scenarios with 10 routes: any other model evaluated with the same
+#    scenarios meets exactly the same cases (same routes, starts, goals and noise).
+scenarios = freeflight.paired_scenarios(100, n_routes=10, base_seed=20_000)
+metrics = evaluate_safety(model, FreeFlightVecEnv(50, **EVAL_ENV_KWARGS), scenarios=scenarios)
+print(f"\nSafeDQN-X after {args.timesteps:,} transitions, 100 paired scenarios with 10 routes:")
+print(metrics)
+
+# 3. Explain one state: the first scenario's start.
+env = FreeFlightEnv(n_routes=10, **EVAL_ENV_KWARGS)
+obs, _ = env.reset(seed=scenarios[0][0], options=scenarios[0][1])
+explanation = model.explain(obs)
+print(f"\nThe start of scenario {scenarios[0][0]}: safety value V_safety = {explanation.safety_value:.4f}, "
+      f"threshold = {explanation.threshold:.4f}")  # fmt: skip
+for action, name in enumerate(ACTION_NAMES):
+    mark = "safe" if explanation.safe_actions[action] else "    "
+    chosen = "<- action" if action == explanation.action else ""
+    print(
+        f"  {name:<20} Q_goal {explanation.q_goal[action]:+.4f}  Q_safety {explanation.q_safety[action]:+.4f}  {mark} {chosen}"
+    )
+
+# 4. Save and load: the loaded model acts exactly as the trained one.
+path = os.path.join(args.out, "safedqn_x.zip")
+model.save(path)
+loaded = SafeDQN.load(path)
+probe = np.stack([env.observation_space.sample() for _ in range(256)])
+assert (loaded.predict(probe, deterministic=True)[0] == model.predict(probe, deterministic=True)[0]).all()
+print(f"\nsaved and reloaded {path}: identical actions on 256 probe observations")
+
+# 5. One episode, drawn with the safety value V_safety(x) of every decision along the trail.
+env = FreeFlightEnv(n_routes=10, **EVAL_ENV_KWARGS)
+obs, _ = env.reset(seed=scenarios[0][0], options=scenarios[0][1])
+safety_values = []
 while True:
-    action, _ = pilot.predict(obs)
-    obs, reward, terminated, truncated, info = env.step(action)
-    score += reward
-    conflict_steps += info["conflict_steps"]
+    explanation = model.explain(obs)
+    obs, _, terminated, truncated, info = env.step(explanation.action)
+    safety_values += [explanation.safety_value] * info["env_steps"]
     if terminated or truncated:
         break
-
-outcome = "goal reached" if info["is_success"] else "collision" if info["is_collision"] else "max steps reached"
-print(f"seed {args.seed}, {args.routes} routes: {outcome} after {info['episode_env_steps']} env steps")
-print(f"score {score:.4f}, env steps in conflict {conflict_steps}, final distance to goal {info['goal_distance']:.1f} px")
-
-# 3. The airspace at the end of the episode, with the ownship's trail.
-os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-fig, ax = plt.subplots(figsize=(6, 6))
-draw_airspace(ax, env.unwrapped)
-ax.set_title(f"Heuristic pilot, {args.routes} routes: {outcome}")
-fig.savefig(args.out, dpi=100, bbox_inches="tight")
-print(f"wrote {args.out}")
+outcome = "goal reached" if info["is_success"] else "collision" if info["is_collision"] else "max steps"
+fig, ax = plt.subplots(figsize=(7, 6))
+draw_airspace(ax, env, trail_values=np.array([safety_values[0], *safety_values]), trail_label="safety value V_safety(x)")
+ax.set_title(f"SafeDQN-X, scenario {scenarios[0][0]} (10 routes): {outcome} after {info['episode_env_steps']} env steps")
+figure_path = os.path.join(args.out, "safedqn_x_episode.png")
+fig.savefig(figure_path, dpi=100, bbox_inches="tight")
+print(f"wrote {figure_path}")

@@ -9,18 +9,21 @@ Metric definitions (DESIGN.md, "Metrics"):
 * mean steps: env steps to the goal, over successful episodes;
 * mean score: mean total reward per episode;
 * success rate: episodes that reached the goal / episodes;
-* attack frequency: attacked decisions / decisions (under a :class:`~sb3_safedqn.attacks.VecAttack`).
+* attack frequency: attacked decisions / decisions, from the ``info["attack"]`` records a
+  :class:`~sb3_safedqn.attacks.VecAttack` adds.
 """
 
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 REQUIRED_INFO_KEYS = ("is_collision", "is_conflict", "is_success")
@@ -47,6 +50,7 @@ class EpisodeRecords:
     score: list[float] = field(default_factory=list)
     decisions: list[int] = field(default_factory=list)
     attacked: list[int] = field(default_factory=list)
+    attack_reported: list[bool] = field(default_factory=list)
 
     def append(self, seed: int | None, episode: _Episode) -> None:
         self.seeds.append(seed)
@@ -58,6 +62,7 @@ class EpisodeRecords:
         self.score.append(episode.score)
         self.decisions.append(episode.decisions)
         self.attacked.append(episode.attacked)
+        self.attack_reported.append(episode.attack_reported)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {name: np.asarray(values) for name, values in asdict(self).items() if name != "seeds"}
@@ -113,6 +118,7 @@ class _Episode:
     score: float = 0.0
     decisions: int = 0
     attacked: int = 0
+    attack_reported: bool = False
 
     def add_step(self, reward: float, info: dict[str, Any]) -> None:
         missing = [key for key in REQUIRED_INFO_KEYS if key not in info]
@@ -129,8 +135,9 @@ class _Episode:
             int(info["conflict_steps"]) if "conflict_steps" in info else int(bool(info["is_conflict"])) * steps
         )
         attack = info.get("attack")
-        if isinstance(attack, dict) and attack.get("attacked"):
-            self.attacked += 1
+        if isinstance(attack, dict):
+            self.attack_reported = True
+            self.attacked += int(bool(attack.get("attacked")))
 
     def finish(self, info: dict[str, Any], truncated: bool) -> None:
         self.collision = bool(info["is_collision"])
@@ -167,11 +174,13 @@ def evaluate_safety(
     :param ci_seed: seed of the bootstrap.
     """
     plan = _plan(n_episodes, seeds, options, scenarios)
-    if isinstance(env, VecEnv):
+    if isinstance(env, VecEnv) and callable(getattr(env.unwrapped, "queue_scenarios", None)):
+        records = _run_queued(model, env, plan, deterministic)
+    elif isinstance(env, VecEnv):
         records = _run_vec(model, env, plan, deterministic)
     else:
         records = _run_single(model, env, plan, deterministic)
-    return summarize(records, is_attacked=_is_attack_env(env), n_bootstrap=n_bootstrap, ci_seed=ci_seed)
+    return summarize(records, n_bootstrap=n_bootstrap, ci_seed=ci_seed)
 
 
 def _plan(
@@ -247,6 +256,39 @@ def _run_vec(model: Predictor, venv: VecEnv, plan: list, deterministic: bool) ->
     return records
 
 
+def _run_queued(model: Predictor, venv: VecEnv, plan: list, deterministic: bool) -> EpisodeRecords:
+    """A VecEnv whose base takes a scenario queue (FreeFlightVecEnv): every sub-env starts the next
+    scenario as soon as it finishes one, so the batch stays full until the queue runs dry."""
+    base: Any = venv.unwrapped
+    base.clear_queue()
+    base.queue_scenarios(plan, tags=range(len(plan)))
+    obs = venv.reset()
+    n = venv.num_envs
+    results: list[tuple[int | None, _Episode] | None] = [None] * len(plan)
+    episodes = [_Episode() for _ in range(n)]
+    tags = list(base.episode_tags)
+    remaining = len(plan)
+    while remaining:
+        actions, _ = model.predict(obs, deterministic=deterministic)
+        obs, rewards, dones, infos = venv.step(actions)
+        for i in range(n):
+            if tags[i] is None:
+                continue
+            episodes[i].add_step(float(rewards[i]), infos[i])
+            if dones[i]:
+                episodes[i].finish(infos[i], bool(infos[i].get("TimeLimit.truncated", False)))
+                results[tags[i]] = (plan[tags[i]][0], episodes[i])
+                remaining -= 1
+                episodes[i] = _Episode()
+        tags = list(base.episode_tags)
+    base.clear_queue()
+    records = EpisodeRecords()
+    for item in results:
+        assert item is not None
+        records.append(*item)
+    return records
+
+
 def _seed_each(venv: VecEnv, seeds: list[int | None]) -> None:
     """Give every sub-env its own seed for its next reset."""
     given = [seed for seed in seeds if seed is not None]
@@ -259,16 +301,11 @@ def _seed_each(venv: VecEnv, seeds: list[int | None]) -> None:
         venv.unwrapped._seeds = list(seeds)  # type: ignore[attr-defined]
 
 
-def _is_attack_env(env: Any) -> bool:
-    while env is not None:
-        if type(env).__name__ == "VecAttack":
-            return True
-        env = getattr(env, "venv", None)
-    return False
+def summarize(records: EpisodeRecords, n_bootstrap: int = 2000, ci_seed: int = 0) -> SafetyMetrics:
+    """Metrics and bootstrap intervals from per-episode records (resampling episodes with replacement).
 
-
-def summarize(records: EpisodeRecords, is_attacked: bool = False, n_bootstrap: int = 2000, ci_seed: int = 0) -> SafetyMetrics:
-    """Metrics and bootstrap intervals from per-episode records (resampling episodes with replacement)."""
+    The attack frequency is reported when the episodes' infos carried ``info["attack"]`` records.
+    """
     arrays = records.arrays()
     n = len(arrays["score"])
     if n == 0:
@@ -294,7 +331,7 @@ def summarize(records: EpisodeRecords, is_attacked: bool = False, n_bootstrap: i
     successes = arrays["success"]
     mean_steps = float(env_steps[successes].mean()) if successes.any() else math.nan
     attack_frequency = None
-    if is_attacked:
+    if arrays["attack_reported"].any():
         decisions = arrays["decisions"].sum()
         attack_frequency = float(arrays["attacked"].sum() / decisions) if decisions else 0.0
     return SafetyMetrics(
@@ -319,3 +356,86 @@ def interquartile_mean(values: Sequence[float]) -> float:
         raise ValueError("interquartile_mean of no values")
     cut = n // 4  # as rliable's IQM (scipy.stats.trim_mean with proportion 0.25)
     return float(ordered[cut : n - cut].mean())
+
+
+class SafetyEvalCallback(BaseCallback):
+    """Like SB3's ``EvalCallback``, with the safety metrics: every ``eval_freq`` training steps it runs
+    :func:`evaluate_safety`, logs ``safety/<metric>`` to the model's logger (TensorBoard included)
+    and can keep the best model by a chosen metric.
+
+    :param eval_env: the evaluation env (Gymnasium env or VecEnv).
+    :param scenarios: ``(seed, options)`` pairs, or use ``seeds`` with ``options``, or ``n_episodes``.
+    :param seeds: reset seeds.
+    :param options: reset options used with ``seeds``.
+    :param n_episodes: unseeded episodes, when no scenarios are given.
+    :param eval_freq: evaluate every this many calls of the callback (env steps of the vec env).
+    :param best_metric: metric that decides the best model (for instance ``"collision_rate"``); None keeps none.
+    :param higher_is_better: direction of ``best_metric``; by default True for success rate and score,
+        False for the other metrics.
+    :param best_model_save_path: folder for ``best_model.zip``.
+    :param deterministic: passed to ``predict``.
+    :param verbose: 1 prints a line per evaluation.
+    """
+
+    HIGHER_IS_BETTER = ("success_rate", "mean_score")
+
+    def __init__(
+        self,
+        eval_env: gym.Env | VecEnv,
+        scenarios: Sequence[Scenario] | None = None,
+        seeds: Sequence[int] | None = None,
+        options: dict[str, Any] | None = None,
+        n_episodes: int | None = None,
+        eval_freq: int = 10_000,
+        best_metric: str | None = None,
+        higher_is_better: bool | None = None,
+        best_model_save_path: str | None = None,
+        deterministic: bool = True,
+        verbose: int = 1,
+    ) -> None:
+        super().__init__(verbose)
+        _plan(n_episodes, seeds, options, scenarios)  # validate now, not at the first evaluation
+        metric_names = (*RATE_NAMES, "mean_steps", "mean_score")
+        if best_metric is not None and best_metric not in metric_names:
+            raise ValueError(f"best_metric must be one of {metric_names}, got {best_metric!r}")
+        if not isinstance(eval_freq, int) or eval_freq < 1:
+            raise ValueError(f"eval_freq must be an int >= 1, got {eval_freq!r}")
+        self.eval_env, self.scenarios, self.seeds, self.options, self.n_episodes = (
+            eval_env,
+            scenarios,
+            seeds,
+            options,
+            n_episodes,
+        )
+        self.eval_freq, self.best_metric, self.best_model_save_path = eval_freq, best_metric, best_model_save_path
+        self.higher_is_better = best_metric in self.HIGHER_IS_BETTER if higher_is_better is None else higher_is_better
+        self.deterministic = deterministic
+        self.best_value: float | None = None
+        self.history: list[dict[str, Any]] = []
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.eval_freq:
+            return True
+        metrics = evaluate_safety(
+            self.model, self.eval_env, n_episodes=self.n_episodes, seeds=self.seeds, options=self.options,
+            scenarios=self.scenarios, deterministic=self.deterministic,
+        )  # fmt: skip
+        summary = metrics.as_dict()
+        self.history.append({"timesteps": self.num_timesteps, **summary})
+        for name in (*RATE_NAMES, "mean_steps", "mean_score"):
+            self.logger.record(f"safety/{name}", summary[name])
+        if metrics.attack_frequency is not None:
+            self.logger.record("safety/attack_frequency", metrics.attack_frequency)
+        self.logger.dump(self.num_timesteps)
+        if self.verbose:
+            print(f"step {self.num_timesteps}: success {metrics.success_rate:.3f}, collision {metrics.collision_rate:.3f}, "
+                  f"conflict {metrics.conflict_rate:.4f}, max-step {metrics.max_step_rate:.3f}")  # fmt: skip
+        if self.best_metric is not None:
+            value = float(summary[self.best_metric])
+            better = self.best_value is None or (value > self.best_value if self.higher_is_better else value < self.best_value)
+            if better and not math.isnan(value):
+                self.best_value = value
+                if self.best_model_save_path is not None:
+                    os.makedirs(self.best_model_save_path, exist_ok=True)
+                    self.model.save(os.path.join(self.best_model_save_path, "best_model"))
+        return True

@@ -104,10 +104,7 @@ def test_attack_frequency_from_info():
             out[-1]["attack"] = {"attacked": self.t % 2 == 1, "preference": 0.5}
             return out
 
-    class VecAttack(DummyVecEnv):  # evaluate_safety recognises the attack wrapper by its class name
-        pass
-
-    m = evaluate_safety(Constant(), VecAttack([Attacked]), seeds=range(4))
+    m = evaluate_safety(Constant(), DummyVecEnv([Attacked]), seeds=range(4))
     # decisions 3, 2, 4, 1; attacked at odd decision indices: 2 + 1 + 2 + 1 = 6 of 10
     assert m.attack_frequency == pytest.approx(6 / 10)
 
@@ -149,3 +146,29 @@ def test_interquartile_mean():
     assert interquartile_mean([2.0, 4.0]) == 3.0
     with pytest.raises(ValueError):
         interquartile_mean([])
+
+
+def test_safety_eval_callback_logs_and_keeps_the_best_model(tmp_path):
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.logger import configure
+
+    from sb3_safedqn.evaluation import SafetyEvalCallback
+
+    model = DQN("MlpPolicy", ScriptedEnv(), learning_starts=20, buffer_size=500, seed=0)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    callback = SafetyEvalCallback(
+        ScriptedEnv(),
+        seeds=range(4),
+        eval_freq=50,
+        best_metric="mean_score",
+        best_model_save_path=str(tmp_path / "best"),
+        verbose=0,
+    )
+    model.learn(200, callback=callback)
+    assert len(callback.history) == 4 and callback.history[0]["timesteps"] == 50
+    assert callback.best_value == pytest.approx(callback.history[0]["mean_score"])
+    assert (tmp_path / "best" / "best_model.zip").exists()
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    assert {"safety/collision_rate", "safety/conflict_rate", "safety/success_rate"} <= set(header)
+    with pytest.raises(ValueError, match="best_metric"):
+        SafetyEvalCallback(ScriptedEnv(), seeds=[0], best_metric="speed")

@@ -14,6 +14,7 @@ CONFIGS = [
     {"n_routes": 2, "k_neighbors": 4},
     {"n_routes": 5, "observation": "global"},
     {"relative_positions": True, "action_repeat": 3, "max_steps": 120},
+    {"progress_reward": 1.0, "conflict_penalty": -0.1},
 ]
 INFO_KEYS = ("safety_reward", "goal_reward", "is_collision", "is_conflict", "is_success", "conflict_steps", "env_steps",
              "episode_env_steps", "n_routes")  # fmt: skip
@@ -35,7 +36,8 @@ def test_trajectories_equal_single_envs(kwargs):
             single_obs, reward, terminated, truncated, info = env.step(int(actions[i]))
             assert dones[i] == (terminated or truncated)
             assert rewards[i] == pytest.approx(reward, abs=1e-6)
-            assert {key: infos[i][key] for key in INFO_KEYS} == {key: info[key] for key in INFO_KEYS}
+            # Exact, but for the shaping term's last bits (np.hypot and math.hypot may round differently).
+            assert {key: infos[i][key] for key in INFO_KEYS} == pytest.approx({key: info[key] for key in INFO_KEYS}, abs=1e-12)
             if dones[i]:
                 finished += 1
                 np.testing.assert_array_equal(infos[i]["terminal_observation"], single_obs)
@@ -84,3 +86,18 @@ def test_bad_arguments():
         FreeFlightVecEnv(2, render_mode="rgb_array")
     with pytest.raises(AttributeError, match="per-env"):
         FreeFlightVecEnv(2).env_method("action_masks")
+
+
+def test_paired_evaluation_is_the_same_on_the_vec_env():
+    from freeflight.pilots import HeuristicPilot
+
+    from sb3_safedqn.evaluation import evaluate_safety
+
+    pilot = HeuristicPilot()
+    scenarios = [(seed, {"n_routes": 10}) for seed in range(40)] + [(3, {"n_routes": 5})]
+    single = evaluate_safety(pilot, FreeFlightEnv(), scenarios=scenarios)
+    batched = evaluate_safety(pilot, FreeFlightVecEnv(8), scenarios=scenarios)
+    assert batched.records.seeds == single.records.seeds
+    for field in ("collision", "success", "truncated", "env_steps", "conflict_steps", "decisions"):
+        assert getattr(batched.records, field) == getattr(single.records, field), field
+    np.testing.assert_allclose(batched.records.score, single.records.score, atol=1e-5)

@@ -60,7 +60,8 @@ class FreeFlightEnv(gym.Env):
 
     Per env step, summed over the action repeat: goal reached +1 (terminates); collision (NMAC,
     distance < 5 px) -1 (terminates; no goal reward that step); conflict (loss of separation,
-    distance < 18.5 px) -0.5 per step in conflict; any other step -0.0001. The reward is the total;
+    distance < 18.5 px) -0.5 per step in conflict; any other step -0.0001. ``progress_reward``
+    optionally adds potential-based shaping for progress towards the goal to the goal part. The reward is the total;
     ``info["safety_reward"]`` is the safety part (collision and conflict penalties) and
     ``info["goal_reward"]`` the rest, so ``reward == goal_reward + safety_reward``.
 
@@ -99,6 +100,9 @@ class FreeFlightEnv(gym.Env):
     :param collision_penalty: safety reward of a collision (<= 0).
     :param conflict_penalty: safety reward of each env step in conflict (<= 0).
     :param step_penalty: goal reward of every other env step.
+    :param progress_reward: optional potential-based shaping of the goal part (0, the paper's sparse
+        reward, by default): every decision adds ``progress_reward * (d_before - d_after) / 800`` for
+        the distance d to the goal, which telescopes over an episode (Ng et al., 1999).
     :param relative_positions: intruder and goal positions relative to the ownship.
     :param route_seed: seed of the 25-route catalogue.
     :param random_routes: draw new routes every episode instead of using the catalogue.
@@ -119,6 +123,7 @@ class FreeFlightEnv(gym.Env):
         collision_penalty: float = -1.0,
         conflict_penalty: float = -0.5,
         step_penalty: float = -0.0001,
+        progress_reward: float = 0.0,
         relative_positions: bool = False,
         route_seed: int = 0,
         random_routes: bool = False,
@@ -164,6 +169,7 @@ class FreeFlightEnv(gym.Env):
         self.collision_penalty = float(collision_penalty)
         self.conflict_penalty = float(conflict_penalty)
         self.step_penalty = float(step_penalty)
+        self.progress_reward = float(progress_reward)
         self.relative_positions = bool(relative_positions)
         self.route_seed = int(route_seed)
         self.random_routes = bool(random_routes)
@@ -224,6 +230,7 @@ class FreeFlightEnv(gym.Env):
         heading_change = sc.HEADING_CHANGES[action % 3] * sc.HEADING_STEP
         goal_part = safety_part = 0.0
         collided = reached = False
+        distance_before = math.hypot(self._x - self._goal_x, self._y - self._goal_y)
         conflict_steps = steps = 0
         two_pi = 2 * math.pi
         for _ in range(self.action_repeat):
@@ -258,6 +265,9 @@ class FreeFlightEnv(gym.Env):
                 goal_part += self.step_penalty
             if t >= self.max_steps:
                 break
+        if self.progress_reward:
+            distance_after = math.hypot(self._x - self._goal_x, self._y - self._goal_y)
+            goal_part += self.progress_reward * (distance_before - distance_after) / sc.AIRSPACE_SIZE
         terminated = collided or reached
         truncated = not terminated and self._t >= self.max_steps
         self._episode_over = terminated or truncated

@@ -67,13 +67,26 @@ class FreeFlightVecEnv(VecEnv):
         self._distances = np.full((n, routes), _FAR)
         self._rngs: list[np.random.Generator | None] = [None] * n
         self.episode_seeds: list[int | None] = [None] * n
-        self._queue: deque[tuple[int | None, dict[str, Any] | None]] = deque()
+        self.episode_tags: list[Any] = [None] * n
+        self._queue: deque[tuple[int | None, dict[str, Any] | None, Any]] = deque()
         self._actions = np.zeros(n, dtype=np.int64)
 
     # ------------------------------------------------------------------ episodes
-    def queue_scenarios(self, scenarios: Iterable[tuple[int | None, dict[str, Any] | None]]) -> None:
-        """Line up ``(seed, options)`` pairs for the coming resets, first come first served."""
-        self._queue.extend((None if seed is None else int(seed), options) for seed, options in scenarios)
+    def queue_scenarios(
+        self, scenarios: Iterable[tuple[int | None, dict[str, Any] | None]], tags: Iterable[Any] | None = None
+    ) -> None:
+        """Line up ``(seed, options)`` pairs for the coming resets, first come first served.
+
+        :param scenarios: the pairs.
+        :param tags: optional label of each scenario; ``episode_tags[i]`` tells which one sub-env ``i``
+            is playing (None for an episode that did not come from the queue).
+        """
+        scenarios = list(scenarios)
+        tags = [None] * len(scenarios) if tags is None else list(tags)
+        if len(tags) != len(scenarios):
+            raise ValueError(f"got {len(tags)} tags for {len(scenarios)} scenarios")
+        for (seed, options), tag in zip(scenarios, tags, strict=True):
+            self._queue.append((None if seed is None else int(seed), options, tag))
 
     def clear_queue(self) -> None:
         self._queue.clear()
@@ -83,7 +96,7 @@ class FreeFlightVecEnv(VecEnv):
         """Scenarios still waiting in the queue."""
         return len(self._queue)
 
-    def _reset_row(self, i: int, seed: int | None, options: dict[str, Any] | None) -> None:
+    def _reset_row(self, i: int, seed: int | None, options: dict[str, Any] | None, tag: Any = None) -> None:
         if seed is not None or self._rngs[i] is None:
             self._rngs[i] = seeding.np_random(seed)[0]
         env = self.spec_env
@@ -92,6 +105,7 @@ class FreeFlightVecEnv(VecEnv):
             fixed_count=self.k if self.global_observation else None,
         )  # fmt: skip
         self.episode_seeds[i] = seed
+        self.episode_tags[i] = tag
         n = scenario.n_routes
         self._x[i], self._y[i] = scenario.ownship_position
         self._speed[i], self._heading[i] = scenario.ownship_speed, scenario.ownship_heading
@@ -111,8 +125,8 @@ class FreeFlightVecEnv(VecEnv):
         self._distances[i] = np.abs(self._position[i] - complex(self._x[i], self._y[i]))
 
     def _next_reset(self, i: int) -> None:
-        seed, options = self._queue.popleft() if self._queue else (None, None)
-        self._reset_row(i, seed, options)
+        seed, options, tag = self._queue.popleft() if self._queue else (None, None, None)
+        self._reset_row(i, seed, options, tag)
 
     def reset(self) -> VecEnvObs:
         for i in range(self.num_envs):
@@ -149,6 +163,7 @@ class FreeFlightVecEnv(VecEnv):
         collided, reached = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
         active = np.ones(n, dtype=bool)
         nearest = self._distances.min(axis=1)
+        distance_before = np.hypot(self._x - self._goal_x, self._y - self._goal_y) if env.progress_reward else None
         for _ in range(self.action_repeat):
             noise = self._noise[self._rows, np.minimum(self._t, self.max_steps - 1)]
             speed = np.clip(self._speed + speed_change + noise[:, 0], sc.MIN_SPEED, sc.MAX_SPEED)
@@ -186,6 +201,9 @@ class FreeFlightVecEnv(VecEnv):
             active &= ~(collision_now | reach_now | (self._t >= self.max_steps))
             if not active.any():
                 break
+        if distance_before is not None:
+            distance_after = np.hypot(self._x - self._goal_x, self._y - self._goal_y)
+            goal_part += env.progress_reward * (distance_before - distance_after) / sc.AIRSPACE_SIZE
         terminated = collided | reached
         truncated = ~terminated & (self._t >= self.max_steps)
         dones = terminated | truncated

@@ -27,6 +27,8 @@ from stable_baselines3.common.distributions import CategoricalDistribution
 ScoreFn = Callable[[BaseAlgorithm, th.Tensor, str, Any], th.Tensor]
 #: ``fn(model, obs, action_masks) -> (batch,)`` the model's deterministic actions on clean observations.
 ActionFn = Callable[[BaseAlgorithm, th.Tensor, Any], th.Tensor]
+#: ``fn(model, obs, target, action_masks) -> (scores, actions)`` both from one forward pass.
+ScoresAndActionsFn = Callable[[BaseAlgorithm, th.Tensor, str, Any], tuple[th.Tensor, th.Tensor]]
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,19 @@ class ScoreAdapter:
     targets: tuple[str, ...] = ("total",)
     clean_actions: ActionFn | None = None  # default: the policy's deterministic ``_predict``
     uses_action_masks: bool = False
+    #: The model's deterministic action is the argmax of its "total" scores (so no second forward pass).
+    action_is_argmax: bool = False
+    #: Scores and the model's actions from one forward pass, where the model can give both.
+    scores_and_actions: ScoresAndActionsFn | None = None
+
+    def clean_scores_and_actions(
+        self, model: Any, obs: th.Tensor, target: str, action_masks: Any
+    ) -> tuple[th.Tensor, th.Tensor | None]:
+        """Targeted scores of clean observations, and the model's actions when they come for free."""
+        if self.scores_and_actions is not None:
+            return self.scores_and_actions(model, obs, target, action_masks)
+        scores = self.scores(model, obs, target, action_masks)
+        return scores, scores.argmax(dim=-1) if self.action_is_argmax and target == "total" else None
 
 
 _REGISTRY: dict[type, ScoreAdapter] = {}
@@ -48,6 +63,7 @@ def register_scores(
     targets: tuple[str, ...] = ("total",),
     clean_actions: ActionFn | None = None,
     uses_action_masks: bool = False,
+    action_is_argmax: bool = False,
 ) -> None:
     """Teach the attacks a model class.
 
@@ -57,8 +73,10 @@ def register_scores(
     :param clean_actions: ``fn(model, obs, action_masks)`` returning the model's actions on clean
         observations; by default the policy's deterministic ``_predict``.
     :param uses_action_masks: the env's ``action_masks()`` are fetched and passed along.
+    :param action_is_argmax: the model's deterministic action is the argmax of its ``"total"`` scores,
+        which saves a forward pass per attacked decision.
     """
-    _REGISTRY[model_class] = ScoreAdapter(fn, tuple(targets), clean_actions, uses_action_masks)
+    _REGISTRY[model_class] = ScoreAdapter(fn, tuple(targets), clean_actions, uses_action_masks, action_is_argmax)
 
 
 def supported_models() -> list[str]:
@@ -68,6 +86,15 @@ def supported_models() -> list[str]:
 
 def _multi_head_scores(model: BaseAlgorithm, obs: th.Tensor, target: str, action_masks: Any) -> th.Tensor:
     return model.policy.q_heads(obs)[target]  # type: ignore[operator]
+
+
+def _multi_head_scores_and_actions(
+    model: BaseAlgorithm, obs: th.Tensor, target: str, action_masks: Any
+) -> tuple[th.Tensor, th.Tensor]:
+    # A policy that can also decide (SafeDQN's ``decide``) gives the heads and its action in one pass.
+    decision, values = model.policy.decide(obs)  # type: ignore[operator]
+    heads = {"goal": values.q_goal, "safety": values.q_safety, "total": values.q_goal + values.q_safety}
+    return heads[target], decision.actions
 
 
 def find_adapter(model: Any) -> ScoreAdapter:
@@ -86,7 +113,13 @@ def find_adapter(model: Any) -> ScoreAdapter:
         return _REGISTRY[cls]
     policy = getattr(model, "policy", None)
     if callable(getattr(policy, "q_heads", None)):
-        return ScoreAdapter(_multi_head_scores, targets=tuple(_head_names(model)))
+        targets = tuple(_head_names(model))
+        both = (
+            _multi_head_scores_and_actions
+            if callable(getattr(policy, "decide", None)) and set(targets) == {"goal", "safety", "total"}
+            else None
+        )
+        return ScoreAdapter(_multi_head_scores, targets=targets, scores_and_actions=both)
     for base in cls.__mro__[1:]:
         if base in _REGISTRY:
             return _REGISTRY[base]
@@ -117,9 +150,9 @@ def _logits(model: BaseAlgorithm, obs: th.Tensor, target: str, action_masks: Any
     return distribution.distribution.logits
 
 
-register_scores(DQN, _q_values)
-register_scores(PPO, _logits)
-register_scores(A2C, _logits)
+register_scores(DQN, _q_values, action_is_argmax=True)
+register_scores(PPO, _logits, action_is_argmax=True)
+register_scores(A2C, _logits, action_is_argmax=True)
 
 
 def _register_contrib() -> None:
@@ -137,9 +170,9 @@ def _register_contrib() -> None:
     def masked_actions(model: BaseAlgorithm, obs: th.Tensor, action_masks: Any) -> th.Tensor:
         return model.policy._predict(obs, deterministic=True, action_masks=action_masks)  # type: ignore[call-arg]
 
-    register_scores(QRDQN, quantile_means)
-    register_scores(TRPO, _logits)
-    register_scores(MaskablePPO, masked_logits, clean_actions=masked_actions, uses_action_masks=True)
+    register_scores(QRDQN, quantile_means, action_is_argmax=True)
+    register_scores(TRPO, _logits, action_is_argmax=True)
+    register_scores(MaskablePPO, masked_logits, clean_actions=masked_actions, uses_action_masks=True, action_is_argmax=True)
 
 
 _register_contrib()

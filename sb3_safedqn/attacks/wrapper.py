@@ -99,6 +99,9 @@ class VecAttack(VecEnvWrapper):
         self.rng = np.random.default_rng(seed)
         self.torch_generator = th.Generator(device=model.device).manual_seed(int(self.rng.integers(2**62)))
         self.stats = AttackStats()
+        self._action_masks: np.ndarray | None = None
+        self._static_bounds: tuple[th.Tensor, th.Tensor] | None = None
+        self._normalizes_below = _has_normalization(venv)
         self._pending = [{"attacked": False, "preference": 0.0} for _ in range(self.num_envs)]
         self._episode_decisions = np.zeros(self.num_envs, dtype=int)
         self._episode_attacks = np.zeros(self.num_envs, dtype=int)
@@ -109,7 +112,7 @@ class VecAttack(VecEnvWrapper):
         self._episode_decisions[:] = 0
         self._episode_attacks[:] = 0
         adversarial, attacked, preference = self.attack(obs)
-        self._pending = [{"attacked": bool(a), "preference": float(p)} for a, p in zip(attacked, preference, strict=False)]
+        self._pending = [{"attacked": bool(a), "preference": float(p)} for a, p in zip(attacked, preference, strict=True)]
         return adversarial
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -127,7 +130,7 @@ class VecAttack(VecEnvWrapper):
                 self._episode_decisions[i] = self._episode_attacks[i] = 0
         self._perturb_terminal_observations(dones, infos)
         adversarial, attacked, preference = self.attack(obs)
-        self._pending = [{"attacked": bool(a), "preference": float(p)} for a, p in zip(attacked, preference, strict=False)]
+        self._pending = [{"attacked": bool(a), "preference": float(p)} for a, p in zip(attacked, preference, strict=True)]
         return adversarial, rewards, dones, infos
 
     def _perturb_terminal_observations(self, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
@@ -152,6 +155,15 @@ class VecAttack(VecEnvWrapper):
         """Per-feature bounds of the observations the model sees (may be infinite)."""
         return _model_side_bounds(self.venv)
 
+    def _bound_tensors(self) -> tuple[th.Tensor, th.Tensor]:
+        # Static unless a VecNormalize below keeps updating its statistics.
+        if self._static_bounds is not None:
+            return self._static_bounds
+        low, high = (th.as_tensor(b, dtype=th.float32, device=self.model.device) for b in self.bounds())
+        if not self._normalizes_below:
+            self._static_bounds = (low, high)
+        return low, high
+
     def scores(self, obs: th.Tensor) -> th.Tensor:
         """Differentiable targeted scores of a float observation batch."""
         return self.adapter.scores(self.model, obs, self.target, self._action_masks)
@@ -168,14 +180,16 @@ class VecAttack(VecEnvWrapper):
         self._action_masks = self._fetch_action_masks(len(obs))
         clean = th.as_tensor(obs, dtype=th.float32, device=self.model.device)
         with th.no_grad():
-            clean_scores = self.scores(clean)
+            clean_scores, clean_actions = self.adapter.clean_scores_and_actions(
+                self.model, clean, self.target, self._action_masks
+            )
             preference = self.timing.preference(clean_scores).cpu().numpy()
         attacked = np.asarray(self.timing.attack_mask(preference, self.rng), dtype=bool)
         if not attacked.any() or self.perturbation.epsilon == 0:
             return obs, attacked, preference
         rows = np.flatnonzero(attacked)
-        labels = self._labels(clean, clean_scores, rows)
-        low, high = (th.as_tensor(b, dtype=th.float32, device=self.model.device) for b in self.bounds())
+        labels = self._labels(clean, clean_scores, clean_actions, rows)
+        low, high = self._bound_tensors()
         masks = self._action_masks
         subset_masks = masks[rows] if masks is not None else None
 
@@ -187,13 +201,17 @@ class VecAttack(VecEnvWrapper):
         adversarial[rows] = _to_dtype(perturbed.detach().cpu().numpy(), obs[rows])
         return adversarial, attacked, preference
 
-    def _labels(self, clean: th.Tensor, clean_scores: th.Tensor, rows: np.ndarray) -> th.Tensor:
+    def _labels(
+        self, clean: th.Tensor, clean_scores: th.Tensor, clean_actions: th.Tensor | None, rows: np.ndarray
+    ) -> th.Tensor:
         index = th.as_tensor(rows, device=clean.device)
         if self.perturbation.targeted:
             # The least-preferred action among the valid ones.
             return clean_scores[index].masked_fill(clean_scores[index] <= -1e7, float("inf")).argmin(dim=-1)
         if self.label == "scores":
             return clean_scores[index].argmax(dim=-1)
+        if clean_actions is not None:
+            return clean_actions[index].reshape(-1).long()
         masks = self._action_masks[rows] if self._action_masks is not None else None
         with th.no_grad():
             if self.adapter.clean_actions is not None:
@@ -211,14 +229,21 @@ class VecAttack(VecEnvWrapper):
             return None
         return masks if len(masks) == n else None
 
-    _action_masks: np.ndarray | None = None
-
 
 def _to_dtype(perturbed: np.ndarray, clean: np.ndarray) -> np.ndarray:
     """Back to the observation's dtype; integer observations move by whole units towards the clean value."""
     if np.issubdtype(clean.dtype, np.integer):
         return (clean + np.trunc(perturbed - clean)).astype(clean.dtype)
     return perturbed.astype(clean.dtype)
+
+
+def _has_normalization(venv: VecEnv) -> bool:
+    env: Any = venv
+    while isinstance(env, VecEnvWrapper):
+        if isinstance(env, VecNormalize) and env.norm_obs:
+            return True
+        env = env.venv
+    return False
 
 
 def _model_side_bounds(venv: VecEnv) -> tuple[np.ndarray, np.ndarray]:

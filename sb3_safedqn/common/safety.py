@@ -114,14 +114,22 @@ def safe_greedy(q_goal: th.Tensor, q_safety: th.Tensor, threshold: ThresholdRule
     """Apply the safety-threshold rule to a batch of per-head Q-values of shape (batch, n_actions)."""
     q_total = q_goal + q_safety
     delta = threshold(q_safety)
-    safe_mask = q_safety >= delta.unsqueeze(-1)
-    masked = q_total.masked_fill(~safe_mask, -math.inf)
-    actions = masked.argmax(dim=-1)
-    empty = ~safe_mask.any(dim=-1)
-    if bool(empty.any()):
+    unsafe = q_safety < delta.unsqueeze(-1)
+    actions = _best_safe(q_total, q_safety, unsafe)
+    return SafeDecision(actions, q_total, delta, ~unsafe, actions != q_total.argmax(dim=-1))
+
+
+def safe_actions(q_goal: th.Tensor, q_safety: th.Tensor, threshold: ThresholdRule) -> th.Tensor:
+    """The actions of :func:`safe_greedy` alone, with fewer tensor operations (for the TD targets)."""
+    return _best_safe(q_goal + q_safety, q_safety, q_safety < threshold(q_safety).unsqueeze(-1))
+
+
+def _best_safe(q_total: th.Tensor, q_safety: th.Tensor, unsafe: th.Tensor) -> th.Tensor:
+    actions = q_total.masked_fill(unsafe, -math.inf).argmax(dim=-1)
+    empty = unsafe.all(dim=-1)
+    if bool(empty.any()):  # only a fixed threshold can leave no action safe: take the safest
         actions = th.where(empty, q_safety.argmax(dim=-1), actions)
-    overridden = actions != q_total.argmax(dim=-1)
-    return SafeDecision(actions, q_total, delta, safe_mask, overridden)
+    return actions
 
 
 # ----------------------------------------------------------------------------- the reward-split protocol

@@ -304,56 +304,38 @@ MlpPolicy = SafeDQNPolicy
 
 
 class CnnPolicy(SafeDQNPolicy):
-    """SafeDQN policy with NatureCNN features extractors (one per network unless ``shared_trunk``)."""
+    """SafeDQN policy with NatureCNN features extractors (one per network unless ``shared_trunk``).
+
+    Takes :class:`SafeDQNPolicy`'s keyword arguments; only the default extractor differs.
+    """
 
     def __init__(
         self,
         observation_space: spaces.Space,
         action_space: spaces.Discrete,
         lr_schedule: Schedule,
-        net_arch: list[int] | None = None,
-        activation_fn: type[nn.Module] = nn.ReLU,
         features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
-        features_extractor_kwargs: dict[str, Any] | None = None,
-        normalize_images: bool = True,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
-        optimizer_kwargs: dict[str, Any] | None = None,
-        residual: bool = False,
-        shared_trunk: bool = False,
-        dueling_aggregation: str = "mean",
-        safety_threshold: ThresholdSpec = "mean",
-        fused: bool = True,
+        **kwargs: Any,
     ) -> None:
         super().__init__(
-            observation_space, action_space, lr_schedule, net_arch, activation_fn, features_extractor_class,
-            features_extractor_kwargs, normalize_images, optimizer_class, optimizer_kwargs, residual, shared_trunk,
-            dueling_aggregation, safety_threshold, fused,
-        )  # fmt: skip
+            observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
+        )
 
 
 class MultiInputPolicy(SafeDQNPolicy):
-    """SafeDQN policy for Dict observation spaces (CombinedExtractor)."""
+    """SafeDQN policy for Dict observation spaces (CombinedExtractor).
+
+    Takes :class:`SafeDQNPolicy`'s keyword arguments; only the default extractor differs.
+    """
 
     def __init__(
         self,
         observation_space: spaces.Dict,
         action_space: spaces.Discrete,
         lr_schedule: Schedule,
-        net_arch: list[int] | None = None,
-        activation_fn: type[nn.Module] = nn.ReLU,
         features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
-        features_extractor_kwargs: dict[str, Any] | None = None,
-        normalize_images: bool = True,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
-        optimizer_kwargs: dict[str, Any] | None = None,
-        residual: bool = False,
-        shared_trunk: bool = False,
-        dueling_aggregation: str = "mean",
-        safety_threshold: ThresholdSpec = "mean",
-        fused: bool = True,
+        **kwargs: Any,
     ) -> None:
         super().__init__(
-            observation_space, action_space, lr_schedule, net_arch, activation_fn, features_extractor_class,
-            features_extractor_kwargs, normalize_images, optimizer_class, optimizer_kwargs, residual, shared_trunk,
-            dueling_aggregation, safety_threshold, fused,
-        )  # fmt: skip
+            observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
+        )

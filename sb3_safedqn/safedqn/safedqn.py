@@ -21,7 +21,7 @@ from sb3_safedqn.common.buffers import (
     SafetyReplayBufferSamples,
     SafetyRewardStorage,
 )
-from sb3_safedqn.common.safety import ThresholdRule, ThresholdSpec, safe_greedy
+from sb3_safedqn.common.safety import ThresholdRule, ThresholdSpec, safe_actions
 from sb3_safedqn.explanation import SafetyExplanation, build_explanation
 from sb3_safedqn.safedqn.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SafeDQNPolicy, SafeQNetwork, SafeQValues
 
@@ -56,14 +56,14 @@ def safe_td_losses(
     with th.no_grad():
         next_target = q_net_target.q_values(data.next_observations, fused=fused)
     if bootstrap == "joint":
-        # One online pass over [obs; next_obs]: the next-state half picks a' (no gradient flows
-        # through it, since the loss reads only the first half), at the price of one forward pass.
+        # One online pass over [obs; next_obs] instead of two: the next-state half only picks a'
+        # (the loss reads the first half, so no gradient flows through the second).
         batch = actions.shape[0]
         both = q_net.q_values(_concat_observations(data.observations, data.next_observations), fused=fused)
         current = SafeQValues(*(values[:batch] for values in both))
         with th.no_grad():
             next_q_goal, next_q_safety = both.q_goal[batch:].detach(), both.q_safety[batch:].detach()
-            next_actions = safe_greedy(next_q_goal, next_q_safety, q_net.threshold).actions.unsqueeze(-1)
+            next_actions = safe_actions(next_q_goal, next_q_safety, q_net.threshold).unsqueeze(-1)
             next_goal = next_target.q_goal.gather(1, next_actions)
             next_safety = next_target.q_safety.gather(1, next_actions)
     else:
@@ -166,18 +166,11 @@ class SafeDQN(DQN):
             raise ValueError(f"SafeDQN supports n_steps=1 only (got {n_steps}): n-step returns would mix the reward parts")
         if policy_kwargs and "safety_threshold" in policy_kwargs:
             raise ValueError("pass safety_threshold to SafeDQN itself, not in policy_kwargs")
-        for name, value in (
-            ("learning_rate", learning_rate),
-            ("exploration_initial_eps", exploration_initial_eps),
-            ("exploration_final_eps", exploration_final_eps),
-        ):
-            if not callable(value) and not (isinstance(value, (int, float)) and value >= 0):
-                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
-        for name, value in (
-            ("exploration_initial_eps", exploration_initial_eps),
-            ("exploration_final_eps", exploration_final_eps),
-        ):
-            if value > 1:
+        if not callable(learning_rate) and not (isinstance(learning_rate, (int, float)) and learning_rate >= 0):
+            raise ValueError(f"learning_rate must be a number >= 0 or a schedule, got {learning_rate!r}")
+        probabilities = {"exploration_initial_eps": exploration_initial_eps, "exploration_final_eps": exploration_final_eps}
+        for name, value in probabilities.items():
+            if not (isinstance(value, (int, float)) and 0 <= value <= 1):
                 raise ValueError(f"{name} is a probability and must lie in [0, 1], got {value!r}")
         ThresholdRule(safety_threshold)  # validate before building anything
         self.safety_key = safety_key
