@@ -23,6 +23,16 @@ from sb3_safedqn.attacks import FGSM, Always, StrategicallyTimed, VecAttack
 from sb3_safedqn.evaluation import evaluate_safety
 
 
+def clean_preferences(model: SafeDQN, n_envs: int, steps: int = 100) -> np.ndarray:
+    """The safety head's preferences p(x) along clean rollouts (an epsilon-0 attack perturbs nothing but reports them)."""
+    probe = VecAttack(FreeFlightVecEnv(n_envs, n_routes=10), model, FGSM(0.0), timing=Always(), target="safety", seed=0)
+    obs, preferences = probe.reset(), []
+    for _ in range(steps):
+        obs, _, _, infos = probe.step(model.predict(obs, deterministic=True)[0])
+        preferences.extend(info["attack"]["preference"] for info in infos)
+    return np.asarray(preferences)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenarios", type=int, default=300)
@@ -31,9 +41,7 @@ def main() -> None:
     args = parser.parse_args()
     model = SafeDQN("MlpPolicy", gym.make("freeflight/FreeFlight-v0"), buffer_size=10, seed=0)
     scenarios = freeflight.paired_scenarios(args.scenarios, 10, 30_000)
-    probe = VecAttack(FreeFlightVecEnv(args.n_envs), model, FGSM(0.03), timing=Always(), target="safety")
-    _, _, preference = probe.attack(probe.reset())
-    beta = float(np.percentile(preference, 85))
+    beta = float(np.percentile(clean_preferences(model, args.n_envs), 85))
     envs = {
         "clean": FreeFlightVecEnv(args.n_envs),
         "ST FGSM": VecAttack(FreeFlightVecEnv(args.n_envs), model, FGSM(0.03), StrategicallyTimed(beta), target="safety"),

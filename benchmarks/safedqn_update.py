@@ -6,6 +6,11 @@ past ``learning_starts``, chunks of ``learn`` alternate between the models. Also
 of one gradient step at batch 64, fused and unfused, against the reference implementation's
 80 ms (quoted from the issue, measured on our 2-core machines, not in this run).
 
+SafeDQN's policy uses Adam's fused kernel by default (``SafeDQNPolicy``; about 3x faster steps
+on these small networks); the "DQN + fused Adam" row gives SB3's DQN the same kernel, so the ratio
+against it isolates what the stacked goal and safety networks cost. The baseline is SB3's DQN as
+it ships.
+
     python benchmarks/safedqn_update.py [--chunk 3000] [--repeats 5]
 """
 
@@ -38,6 +43,13 @@ def main() -> None:
     )  # fmt: skip
     models = {
         "DQN": DQN("MlpPolicy", gym.make("freeflight/FreeFlight-v0"), **common),
+        # Not the baseline: SB3's DQN given the fused Adam kernel SafeDQN uses by default, to show
+        # how much of SafeDQN's speed comes from the optimizer rather than from the fused networks.
+        "DQN + fused Adam": DQN(
+            "MlpPolicy",
+            gym.make("freeflight/FreeFlight-v0"),
+            **{**common, "policy_kwargs": {"net_arch": [128, 64, 32], "optimizer_kwargs": {"fused": True}}},
+        ),
         "SafeDQN (fused)": SafeDQN("MlpPolicy", gym.make("freeflight/FreeFlight-v0"), **common),
         "SafeDQN (unfused)": SafeDQN(
             "MlpPolicy",

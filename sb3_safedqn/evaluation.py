@@ -241,7 +241,7 @@ def _run_vec(model: Predictor, venv: VecEnv, plan: list, deterministic: bool) ->
         episodes = [_Episode() for _ in range(n)]
         active = np.array([i < len(chunk) for i in range(n)])
         while active.any():
-            actions, _ = model.predict(obs, deterministic=deterministic)
+            actions = _predict_batch(model, venv, obs, deterministic)
             obs, rewards, dones, infos = venv.step(actions)
             for i in np.flatnonzero(active):
                 episodes[i].add_step(float(rewards[i]), infos[i])
@@ -269,7 +269,7 @@ def _run_queued(model: Predictor, venv: VecEnv, plan: list, deterministic: bool)
     tags = list(base.episode_tags)
     remaining = len(plan)
     while remaining:
-        actions, _ = model.predict(obs, deterministic=deterministic)
+        actions = _predict_batch(model, venv, obs, deterministic)
         obs, rewards, dones, infos = venv.step(actions)
         for i in range(n):
             if tags[i] is None:
@@ -287,6 +287,13 @@ def _run_queued(model: Predictor, venv: VecEnv, plan: list, deterministic: bool)
         assert item is not None
         records.append(*item)
     return records
+
+
+def _predict_batch(model: Predictor, venv: VecEnv, obs: Any, deterministic: bool) -> np.ndarray:
+    # Under an attack on this very model, the attack already knows the clean decisions of the rows it left alone.
+    if getattr(venv, "model", None) is model and callable(getattr(venv, "model_actions", None)):
+        return venv.model_actions(obs, deterministic=deterministic)  # type: ignore[attr-defined]
+    return model.predict(obs, deterministic=deterministic)[0]
 
 
 def _seed_each(venv: VecEnv, seeds: list[int | None]) -> None:

@@ -7,7 +7,7 @@ import torch as th
 from gymnasium import spaces
 from sb3_contrib import QRDQN, TRPO, MaskablePPO, RecurrentPPO
 from stable_baselines3 import A2C, DQN, PPO, SAC
-from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack, VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper, VecFrameStack, VecNormalize
 
 from sb3_safedqn import SafeDQN
 from sb3_safedqn.attacks import FGSM, PGD, StrategicallyTimed, Uniform, VecAttack, action_preference, register_scores
@@ -99,6 +99,59 @@ def test_step_and_reset_observations_are_perturbed_env_state_is_not():
             assert terminal.shape == (4,)
     assert env.stats.decisions == 24 and env.stats.attacks == 24 and env.stats.frequency == 1.0
     assert env.stats.episode_decisions == [10, 10]
+
+
+class KeepCleanTerminals(VecEnvWrapper):
+    """Records copies of the clean terminal observations before the attack above it perturbs them."""
+
+    def reset(self):
+        return self.venv.reset()
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        self.clean_terminals = {i: infos[i]["terminal_observation"].copy() for i in np.flatnonzero(dones)}
+        return obs, rewards, dones, infos
+
+
+def test_terminal_observations_are_perturbed_in_the_same_batch():
+    model = DQN("MlpPolicy", MixedBoundsEnv(), buffer_size=10)
+    recorder = KeepCleanTerminals(vec(MixedBoundsEnv, n=2))
+    env = VecAttack(recorder, model, FGSM(0.2))
+    obs, finished = env.reset(), 0
+    for _ in range(10):
+        obs, _, dones, infos = env.step(np.zeros(2, dtype=int))
+        for i, clean in recorder.clean_terminals.items():
+            difference = np.abs(infos[i]["terminal_observation"] - clean)
+            assert 0 < difference.max() <= 0.2 + 1e-6
+            finished += 1
+    assert finished == 2 and env.stats.decisions == 20  # terminal observations are not decisions
+
+
+def test_model_actions_reuses_clean_decisions_only_for_the_batch_it_returned():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), buffer_size=10, seed=0)
+    env = VecAttack(vec(SplitRewardEnv, n=4), model, FGSM(0.3), timing=Uniform(0.5), seed=1)
+    predict, rows_predicted = model.predict, []
+
+    def counting_predict(observation, *args, **kwargs):
+        rows_predicted.append(len(observation))
+        return predict(observation, *args, **kwargs)
+
+    obs, reused = env.reset(), 0
+    for _ in range(20):
+        expected, _ = predict(obs, deterministic=True)
+        model.predict = counting_predict
+        np.testing.assert_array_equal(env.model_actions(obs), expected)
+        predicted = sum(rows_predicted)
+        rows_predicted.clear()
+        np.testing.assert_array_equal(env.model_actions(obs.copy()), expected)  # another array: predict itself
+        assert rows_predicted == [4]
+        rows_predicted.clear()
+        model.predict = predict
+        obs, _, _, infos = env.step(expected)
+        # Only the rows attacked for this decision went through predict; the others were reused.
+        assert predicted == sum(info["attack"]["attacked"] for info in infos)
+        reused += 4 - predicted
+    assert 0 < reused < 80
 
 
 def test_uniform_frequency_converges_and_is_reproducible():
@@ -222,6 +275,8 @@ def test_every_supported_model_class(cls):
         obs = env.reset()
         for _ in range(5):
             actions, _ = model.predict(obs, deterministic=True)
+            # The reused clean decisions (unattacked rows) and the re-run (attacked rows) are what predict gives.
+            np.testing.assert_array_equal(env.model_actions(obs), actions)
             obs, _, _, infos = env.step(actions)
         assert env.stats.attacks == 10
         assert no_param_grads(model)

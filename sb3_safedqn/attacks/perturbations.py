@@ -72,7 +72,8 @@ class FGSM(Perturbation):
         generator: th.Generator,
     ) -> th.Tensor:
         step = self._gradient_sign(scores_of, clean, labels)
-        return project(clean + self.epsilon * step, clean, self.epsilon, low, high)
+        # A sign step of size epsilon never leaves the epsilon-ball: only the bounds need clipping.
+        return th.clamp(clean + self.epsilon * step, low, high)
 
     def __repr__(self) -> str:
         return f"FGSM(epsilon={self.epsilon}, targeted={self.targeted})"

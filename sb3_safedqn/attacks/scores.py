@@ -6,7 +6,9 @@ An adapter turns a batch of observations (a float tensor, in the units the model
 * DQN: Q-values; QR-DQN: the mean over quantiles;
 * PPO, A2C, TRPO (discrete actions): the action logits; MaskablePPO: the masked logits;
 * any model whose policy has ``q_heads(obs) -> {name: scores}`` (SafeDQN: ``"goal"``,
-  ``"safety"``, ``"total"``): the named head. A new multi-head model needs no change here.
+  ``"safety"``, ``"total"``): the named head. A new multi-head model needs no change here; if
+  its policy also has ``q_heads_and_actions(obs) -> (heads, actions)``, the attack takes the
+  model's clean actions from the same forward pass.
 
 ``register_scores(model_class, fn)`` adds a model class.
 """
@@ -91,10 +93,9 @@ def _multi_head_scores(model: BaseAlgorithm, obs: th.Tensor, target: str, action
 def _multi_head_scores_and_actions(
     model: BaseAlgorithm, obs: th.Tensor, target: str, action_masks: Any
 ) -> tuple[th.Tensor, th.Tensor]:
-    # A policy that can also decide (SafeDQN's ``decide``) gives the heads and its action in one pass.
-    decision, values = model.policy.decide(obs)  # type: ignore[operator]
-    heads = {"goal": values.q_goal, "safety": values.q_safety, "total": values.q_goal + values.q_safety}
-    return heads[target], decision.actions
+    # A policy that also offers ``q_heads_and_actions`` (SafeDQN's) gives the heads and its own action in one pass.
+    heads, actions = model.policy.q_heads_and_actions(obs)  # type: ignore[operator]
+    return heads[target], actions
 
 
 def find_adapter(model: Any) -> ScoreAdapter:
@@ -114,11 +115,7 @@ def find_adapter(model: Any) -> ScoreAdapter:
     policy = getattr(model, "policy", None)
     if callable(getattr(policy, "q_heads", None)):
         targets = tuple(_head_names(model))
-        both = (
-            _multi_head_scores_and_actions
-            if callable(getattr(policy, "decide", None)) and set(targets) == {"goal", "safety", "total"}
-            else None
-        )
+        both = _multi_head_scores_and_actions if callable(getattr(policy, "q_heads_and_actions", None)) else None
         return ScoreAdapter(_multi_head_scores, targets=targets, scores_and_actions=both)
     for base in cls.__mro__[1:]:
         if base in _REGISTRY:

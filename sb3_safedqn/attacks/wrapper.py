@@ -102,7 +102,11 @@ class VecAttack(VecEnvWrapper):
         self._action_masks: np.ndarray | None = None
         self._static_bounds: tuple[th.Tensor, th.Tensor] | None = None
         self._normalizes_below = _has_normalization(venv)
-        self._pending = [{"attacked": False, "preference": 0.0} for _ in range(self.num_envs)]
+        # What the model acted on at the last reset/step: reported in the next step's infos.
+        self._pending_attacked = np.zeros(self.num_envs, dtype=bool)
+        self._pending_preference = np.zeros(self.num_envs, dtype=np.float64)
+        self._returned: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
+        self._returned_terminal = np.empty((0, *self.observation_space.shape))
         self._episode_decisions = np.zeros(self.num_envs, dtype=int)
         self._episode_attacks = np.zeros(self.num_envs, dtype=int)
 
@@ -111,38 +115,64 @@ class VecAttack(VecEnvWrapper):
         obs = self.venv.reset()
         self._episode_decisions[:] = 0
         self._episode_attacks[:] = 0
-        adversarial, attacked, preference = self.attack(obs)
-        self._pending = [{"attacked": bool(a), "preference": float(p)} for a, p in zip(attacked, preference, strict=True)]
-        return adversarial
+        return self._attack_returned(obs)
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
-        for i in range(self.num_envs):
-            record = self._pending[i]
-            infos[i]["attack"] = record
-            self.stats.decisions += 1
-            self.stats.attacks += int(record["attacked"])
-            self._episode_decisions[i] += 1
-            self._episode_attacks[i] += int(record["attacked"])
-            if dones[i]:
-                self.stats.episode_decisions.append(int(self._episode_decisions[i]))
-                self.stats.episode_attacks.append(int(self._episode_attacks[i]))
-                self._episode_decisions[i] = self._episode_attacks[i] = 0
-        self._perturb_terminal_observations(dones, infos)
-        adversarial, attacked, preference = self.attack(obs)
-        self._pending = [{"attacked": bool(a), "preference": float(p)} for a, p in zip(attacked, preference, strict=True)]
-        return adversarial, rewards, dones, infos
-
-    def _perturb_terminal_observations(self, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        attacked, preference = self._pending_attacked, self._pending_preference
+        for info, was_attacked, value in zip(infos, attacked.tolist(), preference.tolist(), strict=True):
+            info["attack"] = {"attacked": was_attacked, "preference": value}
+        self.stats.decisions += self.num_envs
+        self.stats.attacks += int(attacked.sum())
+        self._episode_decisions += 1
+        self._episode_attacks += attacked
+        done = np.flatnonzero(dones)
+        if len(done):
+            self.stats.episode_decisions.extend(self._episode_decisions[done].tolist())
+            self.stats.episode_attacks.extend(self._episode_attacks[done].tolist())
+            self._episode_decisions[done] = self._episode_attacks[done] = 0
         # A terminal observation is not acted on, so it is not a decision, but a model trained
-        # under attack bootstraps from it: it gets the same treatment as any observation.
+        # under attack bootstraps from it: it gets the same treatment as any observation, in the
+        # same batch as the next observations (one forward pass for both).
         done = [i for i in np.flatnonzero(dones) if infos[i].get("terminal_observation") is not None]
         if not done:
-            return
+            return self._attack_returned(obs), rewards, dones, infos
         terminal = np.stack([infos[i]["terminal_observation"] for i in done])
-        adversarial, _, _ = self.attack(terminal)
+        adversarial = self._attack_returned(np.concatenate([obs, terminal.astype(obs.dtype, copy=False)]))
         for row, i in enumerate(done):
-            infos[i]["terminal_observation"] = adversarial[row]
+            infos[i]["terminal_observation"] = self._returned_terminal[row]
+        return adversarial, rewards, dones, infos
+
+    def _attack_returned(self, obs: np.ndarray) -> np.ndarray:
+        # The batch the model acts on next (its first num_envs rows; terminal observations may
+        # follow): keep what model_actions can reuse.
+        n = self.num_envs
+        adversarial, attacked, preference, clean_actions = self._attack(obs)
+        self._pending_attacked, self._pending_preference = attacked[:n], preference[:n]
+        self._returned_terminal = adversarial[n:]
+        self._returned = (adversarial[:n], None if clean_actions is None else clean_actions[:n])
+        return self._returned[0]
+
+    def model_actions(self, observation: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """The attacked model's actions on ``observation``, as ``model.predict`` gives them.
+
+        When ``observation`` is the batch this wrapper last returned and ``deterministic`` is
+        True, the decisions it already computed on the clean observations are reused for the
+        rows it did not attack, and the model is run on the attacked rows only. Evaluation
+        (:func:`~sb3_safedqn.evaluation.evaluate_safety`) calls this, so that a rarely-firing
+        attack costs little more than clean evaluation.
+
+        :param observation: a batch of observations, one per env.
+        :param deterministic: passed to ``model.predict``; only deterministic decisions are reused.
+        """
+        returned, clean_actions = self._returned
+        if observation is not returned or clean_actions is None or not deterministic:
+            return self.model.predict(observation, deterministic=deterministic)[0]
+        actions = clean_actions.copy()
+        rows = np.flatnonzero(self._pending_attacked)
+        if len(rows):
+            actions[rows] = self.model.predict(observation[rows], deterministic=True)[0]
+        return actions
 
     def reset_stats(self) -> None:
         """Clear the attack statistics."""
@@ -173,6 +203,11 @@ class VecAttack(VecEnvWrapper):
 
         :return: (observations the model sees, attacked mask, preference p(x) of each observation)
         """
+        return self._attack(obs)[:3]
+
+    def _attack(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        # Also returns the model's deterministic actions on the clean observations when they are
+        # known exactly as model.predict would give them (not with action masks, which predict does not see).
         obs = np.asarray(obs)
         policy = self.model.policy
         if policy.training:
@@ -185,8 +220,11 @@ class VecAttack(VecEnvWrapper):
             )
             preference = self.timing.preference(clean_scores).cpu().numpy()
         attacked = np.asarray(self.timing.attack_mask(preference, self.rng), dtype=bool)
+        reusable = None
+        if clean_actions is not None and self._action_masks is None:
+            reusable = clean_actions.cpu().numpy().reshape(len(obs), *self.action_space.shape)
         if not attacked.any() or self.perturbation.epsilon == 0:
-            return obs, attacked, preference
+            return obs, attacked, preference, reusable
         rows = np.flatnonzero(attacked)
         labels = self._labels(clean, clean_scores, clean_actions, rows)
         low, high = self._bound_tensors()
@@ -199,7 +237,7 @@ class VecAttack(VecEnvWrapper):
         perturbed = self.perturbation.perturb(scores_of, clean[rows], labels, low, high, self.torch_generator)
         adversarial = obs.copy()
         adversarial[rows] = _to_dtype(perturbed.detach().cpu().numpy(), obs[rows])
-        return adversarial, attacked, preference
+        return adversarial, attacked, preference, reusable
 
     def _labels(
         self, clean: th.Tensor, clean_scores: th.Tensor, clean_actions: th.Tensor | None, rows: np.ndarray

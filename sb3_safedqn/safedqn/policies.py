@@ -11,7 +11,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Combine
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_safedqn.common.safety import SafeDecision, ThresholdRule, ThresholdSpec, safe_greedy
+from sb3_safedqn.common.safety import SafeDecision, ThresholdRule, ThresholdSpec, safe_actions, safe_greedy
 from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP
 
 DUELING_AGGREGATIONS = ("mean", "max")
@@ -92,11 +92,12 @@ class SafeQNetwork(BasePolicy):
             return th.stack([features, self.extract_features(obs, self.safety_features_extractor)])
         return features.unsqueeze(0).expand(self.n_trunks, -1, -1)
 
-    def q_values(self, obs: PyTorchObs, fused: bool | None = None) -> SafeQValues:
-        """Both heads' Q-values and state values.
+    def stacked_q_values(self, obs: PyTorchObs, fused: bool | None = None) -> tuple[th.Tensor, th.Tensor]:
+        """Both heads' Q-values and state values, stacked along a first axis indexed by ``GOAL`` and ``SAFETY``.
 
         :param obs: a batch of preprocessed observations.
         :param fused: override the network's ``fused`` setting (the per-member path is the reference).
+        :return: Q-values (2, batch, n_actions) and state values (2, batch).
         """
         features = self._stacked_features(obs)
         if self.fused if fused is None else fused:
@@ -115,7 +116,15 @@ class SafeQNetwork(BasePolicy):
             baseline = advantage.mean(dim=-1, keepdim=True)
         else:
             baseline = advantage.max(dim=-1, keepdim=True).values
-        q = value.unsqueeze(-1) + advantage - baseline
+        return value.unsqueeze(-1) + advantage - baseline, value
+
+    def q_values(self, obs: PyTorchObs, fused: bool | None = None) -> SafeQValues:
+        """Both heads' Q-values and state values.
+
+        :param obs: a batch of preprocessed observations.
+        :param fused: override the network's ``fused`` setting (the per-member path is the reference).
+        """
+        q, value = self.stacked_q_values(obs, fused)
         return SafeQValues(q[GOAL], q[SAFETY], value[GOAL], value[SAFETY])
 
     def forward(self, obs: PyTorchObs) -> th.Tensor:
@@ -129,7 +138,9 @@ class SafeQNetwork(BasePolicy):
         return safe_greedy(values.q_goal, values.q_safety, self.threshold), values
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = True) -> th.Tensor:
-        return self.decide(observation)[0].actions
+        # The rule's actions alone: ``decide`` also builds the masks and statistics ``explain`` reports.
+        q, _ = self.stacked_q_values(observation)
+        return safe_actions(q[GOAL], q[SAFETY], self.threshold)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -229,7 +240,7 @@ class SafeDQNPolicy(BasePolicy):
         self.q_net_target.load_state_dict(self.q_net.state_dict())
         self.q_net_target.set_training_mode(False)
         self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
-            self.q_net.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+            self.q_net.parameters(), lr=lr_schedule(1), **_with_fused_adam(self.optimizer_class, self.optimizer_kwargs)
         )
 
     def make_q_net(self) -> SafeQNetwork:
@@ -252,6 +263,15 @@ class SafeDQNPolicy(BasePolicy):
             normalize_images=self.normalize_images,
             fused=self.fused,
         ).to(self.device)
+
+    def set_training_mode(self, mode: bool) -> None:
+        """Put the online network in training or evaluation mode; the target network stays in evaluation mode.
+
+        As DQNPolicy.set_training_mode does, and it halves the modules flipped at every switch
+        between acting and training.
+        """
+        self.q_net.set_training_mode(mode)
+        self.training = mode
 
     def set_safety_threshold(self, spec: ThresholdSpec) -> None:
         """Change the threshold of the safety rule, in the online and target networks."""
@@ -276,8 +296,14 @@ class SafeDQNPolicy(BasePolicy):
         This is the multi-head protocol the attacks use: any policy with a ``q_heads`` method can
         be attacked head by head.
         """
-        values = self.q_net.q_values(obs)
-        return {"goal": values.q_goal, "safety": values.q_safety, "total": values.q_goal + values.q_safety}
+        return self.q_heads_and_actions(obs)[0]
+
+    def q_heads_and_actions(self, obs: PyTorchObs) -> tuple[dict[str, th.Tensor], th.Tensor]:
+        """``q_heads`` and the actions of the safety rule, from one forward pass (the attacks' timing uses both)."""
+        q, _ = self.q_net.stacked_q_values(obs)
+        q_goal, q_safety = q[GOAL], q[SAFETY]
+        q_total = q_goal + q_safety
+        return {"goal": q_goal, "safety": q_safety, "total": q_total}, safe_actions(q_goal, q_safety, self.q_net.threshold)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -301,6 +327,19 @@ class SafeDQNPolicy(BasePolicy):
 
 
 MlpPolicy = SafeDQNPolicy
+
+
+def _with_fused_adam(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Adam's fused kernel by default: on these small networks the per-tensor loop of the default
+    implementation costs more than the forward pass (the fused step is about 3x faster on CPU).
+
+    Left alone when the optimizer is not Adam/AdamW, or when the user chose ``fused``,
+    ``foreach`` or ``differentiable`` themselves. The saved ``optimizer_kwargs`` stay the user's.
+    """
+    chosen = {"fused", "foreach", "differentiable"} & set(optimizer_kwargs)
+    if optimizer_class not in (th.optim.Adam, th.optim.AdamW) or chosen:
+        return dict(optimizer_kwargs)
+    return {**optimizer_kwargs, "fused": True}
 
 
 class CnnPolicy(SafeDQNPolicy):

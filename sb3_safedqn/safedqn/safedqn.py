@@ -23,7 +23,15 @@ from sb3_safedqn.common.buffers import (
 )
 from sb3_safedqn.common.safety import ThresholdRule, ThresholdSpec, safe_actions
 from sb3_safedqn.explanation import SafetyExplanation, build_explanation
-from sb3_safedqn.safedqn.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SafeDQNPolicy, SafeQNetwork, SafeQValues
+from sb3_safedqn.safedqn.policies import (
+    GOAL,
+    SAFETY,
+    CnnPolicy,
+    MlpPolicy,
+    MultiInputPolicy,
+    SafeDQNPolicy,
+    SafeQNetwork,
+)
 
 SelfSafeDQN = TypeVar("SelfSafeDQN", bound="SafeDQN")
 BOOTSTRAPS = ("joint", "independent")
@@ -52,31 +60,30 @@ def safe_td_losses(
 
     :param fused: evaluate the networks fused or one member at a time (None: the networks' setting).
     """
-    actions = data.actions.long()
+    # Both heads are computed stacked, (2, batch, n_actions) with GOAL and SAFETY first, so that
+    # the targets, the gathers and the Huber loss are one operation each for both.
+    batch = data.actions.shape[0]
+    actions = data.actions.long().view(1, batch, 1).expand(2, batch, 1)
     with th.no_grad():
-        next_target = q_net_target.q_values(data.next_observations, fused=fused)
+        next_target, _ = q_net_target.stacked_q_values(data.next_observations, fused=fused)
     if bootstrap == "joint":
         # One online pass over [obs; next_obs] instead of two: the next-state half only picks a'
         # (the loss reads the first half, so no gradient flows through the second).
-        batch = actions.shape[0]
-        both = q_net.q_values(_concat_observations(data.observations, data.next_observations), fused=fused)
-        current = SafeQValues(*(values[:batch] for values in both))
+        both, values = q_net.stacked_q_values(_concat_observations(data.observations, data.next_observations), fused=fused)
+        current, safety_value = both[:, :batch], values[SAFETY, :batch]
         with th.no_grad():
-            next_q_goal, next_q_safety = both.q_goal[batch:].detach(), both.q_safety[batch:].detach()
-            next_actions = safe_actions(next_q_goal, next_q_safety, q_net.threshold).unsqueeze(-1)
-            next_goal = next_target.q_goal.gather(1, next_actions)
-            next_safety = next_target.q_safety.gather(1, next_actions)
+            next_online = both[:, batch:].detach()
+            next_actions = safe_actions(next_online[GOAL], next_online[SAFETY], q_net.threshold)
+            next_value = next_target.gather(2, next_actions.view(1, batch, 1).expand(2, batch, 1))
     else:
-        current = q_net.q_values(data.observations, fused=fused)
-        next_goal = next_target.q_goal.max(dim=1, keepdim=True).values
-        next_safety = next_target.q_safety.max(dim=1, keepdim=True).values
+        current, values = q_net.stacked_q_values(data.observations, fused=fused)
+        safety_value = values[SAFETY]
+        next_value = next_target.max(dim=2, keepdim=True).values
     with th.no_grad():
-        not_done = 1 - data.dones
-        goal_target = data.goal_rewards + not_done * gamma * next_goal
-        safety_target = data.safety_rewards + not_done * gamma * next_safety
-    goal_loss = F.smooth_l1_loss(current.q_goal.gather(1, actions), goal_target)
-    safety_loss = F.smooth_l1_loss(current.q_safety.gather(1, actions), safety_target)
-    return SafeTDLosses(goal_loss, safety_loss, current.safety_value.detach().mean())
+        rewards = th.stack([data.goal_rewards, data.safety_rewards])  # (2, batch, 1), in GOAL, SAFETY order
+        target = rewards + (1 - data.dones) * gamma * next_value
+    losses = F.smooth_l1_loss(current.gather(2, actions), target, reduction="none").mean(dim=(1, 2))
+    return SafeTDLosses(losses[GOAL], losses[SAFETY], safety_value.detach().mean())
 
 
 def _concat_observations(first: th.Tensor | dict[str, th.Tensor], second: th.Tensor | dict[str, th.Tensor]) -> Any:
@@ -247,11 +254,13 @@ class SafeDQN(DQN):
             loss = losses.goal_loss + losses.safety_loss
             self.policy.optimizer.zero_grad()
             loss.backward()
-            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            th.nn.utils.clip_grad_norm_(self.q_net.parameters(), self.max_grad_norm)
             self.policy.optimizer.step()
-            goal_losses.append(losses.goal_loss.item())
-            safety_losses.append(losses.safety_loss.item())
-            safety_values.append(losses.safety_value.item())
+            logged = th.stack([losses.goal_loss, losses.safety_loss, losses.safety_value]).tolist()  # one sync, not three
+            goal_loss, safety_loss, safety_value = logged
+            goal_losses.append(goal_loss)
+            safety_losses.append(safety_loss)
+            safety_values.append(safety_value)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/goal_loss", np.mean(goal_losses))
