@@ -386,3 +386,20 @@ def test_safedqn_takes_fewer_unsafe_outcomes_than_dqn():
     assert dqn_collisions > 0.03  # DQN takes the shortcut and pays for it
     assert safe_collisions < dqn_collisions / 3
     assert safe_successes > 0.9
+
+
+def test_adam_is_fused_by_default_unless_the_user_chose_the_implementation():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), **SMALL)
+    assert model.policy.optimizer.defaults["fused"] is True
+    assert "fused" not in model.policy.optimizer_kwargs  # the user's kwargs are saved as given
+    chosen = SafeDQN("MlpPolicy", SplitRewardEnv(), policy_kwargs={"optimizer_kwargs": {"foreach": True}}, **SMALL)
+    assert not chosen.policy.optimizer.defaults["fused"] and chosen.policy.optimizer.defaults["foreach"]
+    sgd = SafeDQN("MlpPolicy", SplitRewardEnv(), policy_kwargs={"optimizer_class": th.optim.SGD}, **SMALL)
+    assert not sgd.policy.optimizer.defaults.get("fused")
+
+
+def test_target_network_stays_in_eval_mode_while_training():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), **SMALL)
+    model.policy.set_training_mode(True)
+    assert model.q_net.training and not model.q_net_target.training
+    assert not any(module.training for module in model.q_net_target.modules())
