@@ -285,6 +285,15 @@ def test_every_supported_model_class(cls):
         assert (preference >= 0).all()
 
 
+def test_action_masks_cover_the_terminal_rows_of_a_batch():
+    model = MaskablePPO("MlpPolicy", MaskedEnv(), n_steps=8, seed=0)
+    env = VecAttack(vec(MaskedEnv, n=2), model, FGSM(0.2))
+    masks = env._fetch_action_masks(3)  # two envs' next observations and one terminal observation
+    np.testing.assert_array_equal(masks[:2], [[True, True, False]] * 2)
+    np.testing.assert_array_equal(masks[2], [True, True, True])  # its mask is gone with the reset: no mask
+    assert env._fetch_action_masks(1) is None  # a batch that is not the envs' own: no masks
+
+
 def test_unsupported_models_are_refused():
     sac = SAC("MlpPolicy", gym.make("Pendulum-v1"), buffer_size=10)
     with pytest.raises(TypeError, match="Discrete action space.*Supported: .*DQN"):

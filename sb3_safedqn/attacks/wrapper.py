@@ -134,12 +134,12 @@ class VecAttack(VecEnvWrapper):
         # A terminal observation is not acted on, so it is not a decision, but a model trained
         # under attack bootstraps from it: it gets the same treatment as any observation, in the
         # same batch as the next observations (one forward pass for both).
-        done = [i for i in np.flatnonzero(dones) if infos[i].get("terminal_observation") is not None]
-        if not done:
+        with_terminal = [i for i in done if infos[i].get("terminal_observation") is not None]
+        if not with_terminal:
             return self._attack_returned(obs), rewards, dones, infos
-        terminal = np.stack([infos[i]["terminal_observation"] for i in done])
+        terminal = np.stack([infos[i]["terminal_observation"] for i in with_terminal])
         adversarial = self._attack_returned(np.concatenate([obs, terminal.astype(obs.dtype, copy=False)]))
-        for row, i in enumerate(done):
+        for row, i in enumerate(with_terminal):
             infos[i]["terminal_observation"] = self._returned_terminal[row]
         return adversarial, rewards, dones, infos
 
@@ -265,7 +265,11 @@ class VecAttack(VecEnvWrapper):
             masks = np.stack(self.venv.env_method("action_masks"))
         except AttributeError:
             return None
-        return masks if len(masks) == n else None
+        if n == len(masks):
+            return masks
+        if n > len(masks):  # terminal observations after the envs' rows: their masks went with the reset
+            return np.concatenate([masks, np.ones((n - len(masks), *masks.shape[1:]), dtype=masks.dtype)])
+        return None
 
 
 def _to_dtype(perturbed: np.ndarray, clean: np.ndarray) -> np.ndarray:
