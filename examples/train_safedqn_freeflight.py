@@ -1,7 +1,7 @@
 """Train SafeDQN-X on FreeFlight, evaluate it on paired scenarios, explain one state, save and load it (``make demo``).
 
 SafeDQN-X: random 3-25 routes in every training episode, the 3 nearest intruders as state.
-The default budget takes about 5 minutes on 2 CPU cores. Outputs go to ``--out``:
+The default budget takes 2-5 minutes on 2 CPU cores. Outputs go to ``--out``:
 the model, and a PNG of one episode with the safety value along the trajectory.
 
     python examples/train_safedqn_freeflight.py [--timesteps 400000] [--seed 0] [--out demo_output]
