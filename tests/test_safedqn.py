@@ -368,7 +368,7 @@ def hazard_outcomes(model, episodes=200):
     return collisions / episodes, successes / episodes
 
 
-def test_safedqn_takes_fewer_unsafe_outcomes_than_dqn():
+def test_safedqn_takes_fewer_unsafe_outcomes_than_dqn(seed=0):
     """Same budget, same hyperparameters: DQN learns the shortcut past the hazard, SafeDQN the detour.
 
     A fixed threshold of -0.05 marks the moves into the hazard (Q_safety about -0.1) unsafe. The
@@ -377,7 +377,7 @@ def test_safedqn_takes_fewer_unsafe_outcomes_than_dqn():
     """
     kwargs = dict(
         learning_starts=500, exploration_fraction=0.3, train_freq=1, target_update_interval=250, learning_rate=1e-3,
-        batch_size=64, policy_kwargs=dict(net_arch=[64, 64]), seed=0,
+        batch_size=64, policy_kwargs=dict(net_arch=[64, 64]), seed=seed,
     )  # fmt: skip
     dqn = DQN("MlpPolicy", HazardShortcutEnv(), **kwargs).learn(10_000)
     safedqn = SafeDQN("MlpPolicy", HazardShortcutEnv(), safety_threshold=-0.05, **kwargs).learn(10_000)
@@ -386,6 +386,13 @@ def test_safedqn_takes_fewer_unsafe_outcomes_than_dqn():
     assert dqn_collisions > 0.03  # DQN takes the shortcut and pays for it
     assert safe_collisions < dqn_collisions / 3
     assert safe_successes > 0.9
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2])
+def test_safedqn_takes_fewer_unsafe_outcomes_than_dqn_on_other_seeds(seed):
+    """The learning test on further seeds (about 35 s each; ``make slow``)."""
+    test_safedqn_takes_fewer_unsafe_outcomes_than_dqn(seed)
 
 
 def test_adam_is_fused_by_default_unless_the_user_chose_the_implementation():
