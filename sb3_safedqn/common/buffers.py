@@ -53,14 +53,32 @@ class SafetyRewardStorage:
     buffer_size: int
     pos: int
 
-    def _init_safety_storage(self, safety_key: str) -> None:
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        safety_key: str = "safety_reward",
+    ) -> None:
         if not isinstance(safety_key, str) or not safety_key:
             raise ValueError(f"safety_key must be a non-empty string, got {safety_key!r}")
+        # The SB3 buffer this is mixed into (ReplayBuffer or DictReplayBuffer) comes next in the MRO.
+        super().__init__(  # type: ignore[call-arg]
+            buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage, handle_timeout_termination
+        )
         self.safety_key = safety_key
         self.safety_rewards = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
 
-    def _store_safety(self, infos: list[dict[str, Any]]) -> None:
+    def add(
+        self, obs: Any, next_obs: Any, action: np.ndarray, reward: np.ndarray, done: np.ndarray, infos: list[dict[str, Any]]
+    ) -> None:
+        # First: a bad info raises before anything is stored.
         self.safety_rewards[self.pos] = extract_safety_rewards(infos, self.safety_key, self.n_envs)
+        super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]
 
     def _reward_parts(
         self, batch_inds: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None
@@ -84,34 +102,6 @@ class SafetyReplayBuffer(SafetyRewardStorage, ReplayBuffer):
 
     :param safety_key: the ``info`` key holding the safety part of the reward.
     """
-
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Space,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-        safety_key: str = "safety_reward",
-    ) -> None:
-        super().__init__(
-            buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage, handle_timeout_termination
-        )
-        self._init_safety_storage(safety_key)
-
-    def add(
-        self,
-        obs: np.ndarray,
-        next_obs: np.ndarray,
-        action: np.ndarray,
-        reward: np.ndarray,
-        done: np.ndarray,
-        infos: list[dict[str, Any]],
-    ) -> None:
-        self._store_safety(infos)  # first: a bad info raises before anything is stored
-        super().add(obs, next_obs, action, reward, done, infos)
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> SafetyReplayBufferSamples:  # type: ignore[override]
         # Rewrites ReplayBuffer._get_samples: it draws its env indices internally, and the safety
@@ -139,34 +129,6 @@ class SafetyDictReplayBuffer(SafetyRewardStorage, DictReplayBuffer):
 
     :param safety_key: the ``info`` key holding the safety part of the reward.
     """
-
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Dict,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-        safety_key: str = "safety_reward",
-    ) -> None:
-        super().__init__(
-            buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage, handle_timeout_termination
-        )
-        self._init_safety_storage(safety_key)
-
-    def add(  # type: ignore[override]
-        self,
-        obs: dict[str, np.ndarray],
-        next_obs: dict[str, np.ndarray],
-        action: np.ndarray,
-        reward: np.ndarray,
-        done: np.ndarray,
-        infos: list[dict[str, Any]],
-    ) -> None:
-        self._store_safety(infos)
-        super().add(obs, next_obs, action, reward, done, infos)
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> SafetyDictReplayBufferSamples:  # type: ignore[override]
         # Rewrites DictReplayBuffer._get_samples for the same reason as SafetyReplayBuffer._get_samples.
