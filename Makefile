@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	# The CPU build first: a bare torch requirement would pull a CUDA build of several GB.
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[tests]'
+	$(PY) -m pip install --quiet -e '.[tests,ray,zoo,stats,multiagent]'
 	touch $(STAMP)
 
 setup: $(STAMP)
