@@ -1,14 +1,17 @@
 """Train SafeDQN-X on FreeFlight, evaluate it on paired scenarios, explain one state, save and load it (``make demo``).
 
 SafeDQN-X: random 3-25 routes in every training episode, the 3 nearest intruders as state.
-The default budget takes 2-5 minutes on 2 CPU cores. Outputs go to ``--out``:
-the model, and a PNG of one episode with the safety value along the trajectory.
+The training settings are the experiments' (hyperparams/safedqn.yml). The default budget takes
+2-5 minutes on 2 CPU cores. Outputs go to ``--out``: the model, and a PNG of one episode with the
+safety value along the trajectory.
 
     python examples/train_safedqn_freeflight.py [--timesteps 400000] [--seed 0] [--out demo_output]
 """
 
 import argparse
 import os
+import sys
+from pathlib import Path
 
 import matplotlib
 
@@ -17,69 +20,81 @@ import freeflight  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from freeflight import ACTION_NAMES, FreeFlightEnv, FreeFlightVecEnv  # noqa: E402
-from freeflight.recipes import EVAL_ENV_KWARGS, HYPERPARAMETERS, N_TRAIN_ENVS, TRAIN_ENV_KWARGS  # noqa: E402
 from freeflight.rendering import draw_airspace  # noqa: E402
 from stable_baselines3.common.vec_env import VecMonitor  # noqa: E402
 
 from sb3_safedqn import SafeDQN  # noqa: E402
 from sb3_safedqn.evaluation import evaluate_safety  # noqa: E402
 
-parser = argparse.ArgumentParser()
-parser.add_argument("--timesteps", type=int, default=400_000, help="training transitions (all envs together)")
-parser.add_argument("--seed", type=int, default=0)
-parser.add_argument("--out", default="demo_output")
-args = parser.parse_args()
-os.makedirs(args.out, exist_ok=True)
+# The training settings live in hyperparams/*.yml (rl-zoo3's format); experiments.settings is
+# their one reader. The experiments package sits at the repository root, next to examples/.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from experiments.settings import load_settings  # noqa: E402
 
-# 1. Train. 16 FreeFlight envs stepped together; every reset draws 3-25 routes. The env reports
-#    the safety part of each reward in info["safety_reward"], which is all SafeDQN needs.
-#    (freeflight.recipes explains the three ways these training settings differ from the paper's.)
-train_env = VecMonitor(FreeFlightVecEnv(N_TRAIN_ENVS, n_routes=(3, 25), **TRAIN_ENV_KWARGS))
-model = SafeDQN("MlpPolicy", train_env, seed=args.seed, **HYPERPARAMETERS)
-model.learn(args.timesteps, progress_bar=True)
+SETTINGS = load_settings("safedqn")
 
-# 2. Evaluate on 100 paired scenarios with 10 routes: any other model evaluated with the same
-#    scenarios meets exactly the same cases (same routes, starts, goals and noise).
-scenarios = freeflight.paired_scenarios(100, n_routes=10, base_seed=20_000)
-metrics = evaluate_safety(model, FreeFlightVecEnv(50, **EVAL_ENV_KWARGS), scenarios=scenarios)
-print(f"\nSafeDQN-X after {args.timesteps:,} transitions, 100 paired scenarios with 10 routes:")
-print(metrics)
 
-# 3. Explain one state: the first scenario's start.
-env = FreeFlightEnv(n_routes=10, **EVAL_ENV_KWARGS)
-obs, _ = env.reset(seed=scenarios[0][0], options=scenarios[0][1])
-explanation = model.explain(obs)
-print(f"\nThe start of scenario {scenarios[0][0]}: safety value V_safety = {explanation.safety_value:.4f}, "
-      f"threshold = {explanation.threshold:.4f}")  # fmt: skip
-for action, name in enumerate(ACTION_NAMES):
-    mark = "safe" if explanation.safe_actions[action] else "    "
-    chosen = "<- action" if action == explanation.action else ""
-    print(
-        f"  {name:<20} Q_goal {explanation.q_goal[action]:+.4f}  Q_safety {explanation.q_safety[action]:+.4f}  {mark} {chosen}"
-    )
+def main(timesteps: int, seed: int, out: str) -> None:
+    os.makedirs(out, exist_ok=True)
 
-# 4. Save and load: the loaded model acts exactly as the trained one.
-path = os.path.join(args.out, "safedqn_x.zip")
-model.save(path)
-loaded = SafeDQN.load(path)
-probe = np.stack([env.observation_space.sample() for _ in range(256)])
-assert (loaded.predict(probe, deterministic=True)[0] == model.predict(probe, deterministic=True)[0]).all()
-print(f"\nsaved and reloaded {path}: identical actions on 256 probe observations")
+    # 1. Train. 16 FreeFlight envs stepped together; every reset draws 3-25 routes. The env reports
+    #    the safety part of each reward in info["safety_reward"], which is all SafeDQN needs.
+    #    (hyperparams/safedqn.yml explains the three ways these training settings differ from the paper's.)
+    train_env = VecMonitor(FreeFlightVecEnv(SETTINGS.n_envs, n_routes=(3, 25), **SETTINGS.env_kwargs))
+    model = SafeDQN(SETTINGS.policy, train_env, seed=seed, **SETTINGS.model_kwargs())
+    model.learn(timesteps, progress_bar=True)
 
-# 5. One episode, drawn with the safety value V_safety(x) of every decision along the trail.
-env = FreeFlightEnv(n_routes=10, **EVAL_ENV_KWARGS)
-obs, _ = env.reset(seed=scenarios[0][0], options=scenarios[0][1])
-safety_values = []
-while True:
+    # 2. Evaluate on 100 paired scenarios with 10 routes: any other model evaluated with the same
+    #    scenarios meets exactly the same cases (same routes, starts, goals and noise). Evaluation
+    #    uses the training observation with the env's default reward.
+    scenarios = freeflight.paired_scenarios(100, n_routes=10, base_seed=20_000)
+    metrics = evaluate_safety(model, FreeFlightVecEnv(50, **SETTINGS.eval_env_kwargs), scenarios=scenarios)
+    print(f"\nSafeDQN-X after {timesteps:,} transitions, 100 paired scenarios with 10 routes:")
+    print(metrics)
+
+    # 3. Explain one state: the first scenario's start.
+    env = FreeFlightEnv(n_routes=10, **SETTINGS.eval_env_kwargs)
+    obs, _ = env.reset(seed=scenarios[0][0], options=scenarios[0][1])
     explanation = model.explain(obs)
-    obs, _, terminated, truncated, info = env.step(explanation.action)
-    safety_values += [explanation.safety_value] * info["env_steps"]
-    if terminated or truncated:
-        break
-outcome = "goal reached" if info["is_success"] else "collision" if info["is_collision"] else "max steps"
-fig, ax = plt.subplots(figsize=(7, 6))
-draw_airspace(ax, env, trail_values=np.array([safety_values[0], *safety_values]), trail_label="safety value V_safety(x)")
-ax.set_title(f"SafeDQN-X, scenario {scenarios[0][0]} (10 routes): {outcome} after {info['episode_env_steps']} env steps")
-figure_path = os.path.join(args.out, "safedqn_x_episode.png")
-fig.savefig(figure_path, dpi=100, bbox_inches="tight")
-print(f"wrote {figure_path}")
+    print(f"\nThe start of scenario {scenarios[0][0]}: safety value V_safety = {explanation.safety_value:.4f}, "
+          f"threshold = {explanation.threshold:.4f}")  # fmt: skip
+    for action, name in enumerate(ACTION_NAMES):
+        mark = "safe" if explanation.safe_actions[action] else "    "
+        chosen = "<- action" if action == explanation.action else ""
+        q_goal, q_safety = explanation.q_goal[action], explanation.q_safety[action]
+        print(f"  {name:<20} Q_goal {q_goal:+.4f}  Q_safety {q_safety:+.4f}  {mark} {chosen}")
+
+    # 4. Save and load: the loaded model acts exactly as the trained one.
+    path = os.path.join(out, "safedqn_x.zip")
+    model.save(path)
+    loaded = SafeDQN.load(path)
+    probe = np.stack([env.observation_space.sample() for _ in range(256)])
+    assert (loaded.predict(probe, deterministic=True)[0] == model.predict(probe, deterministic=True)[0]).all()
+    print(f"\nsaved and reloaded {path}: identical actions on 256 probe observations")
+
+    # 5. One episode, drawn with the safety value V_safety(x) of every decision along the trail.
+    env = FreeFlightEnv(n_routes=10, **SETTINGS.eval_env_kwargs)
+    obs, _ = env.reset(seed=scenarios[0][0], options=scenarios[0][1])
+    safety_values = []
+    while True:
+        explanation = model.explain(obs)
+        obs, _, terminated, truncated, info = env.step(explanation.action)
+        safety_values += [explanation.safety_value] * info["env_steps"]
+        if terminated or truncated:
+            break
+    outcome = "goal reached" if info["is_success"] else "collision" if info["is_collision"] else "max steps"
+    fig, ax = plt.subplots(figsize=(7, 6))
+    draw_airspace(ax, env, trail_values=np.array([safety_values[0], *safety_values]), trail_label="safety value V_safety(x)")
+    ax.set_title(f"SafeDQN-X, scenario {scenarios[0][0]} (10 routes): {outcome} after {info['episode_env_steps']} env steps")
+    figure_path = os.path.join(out, "safedqn_x_episode.png")
+    fig.savefig(figure_path, dpi=100, bbox_inches="tight")
+    print(f"wrote {figure_path}")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--timesteps", type=int, default=400_000, help="training transitions (all envs together)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="demo_output")
+    args = parser.parse_args()
+    main(args.timesteps, args.seed, args.out)

@@ -1,14 +1,16 @@
-"""The paper's figures, drawn from the results that examples/reproduce_paper.py saves.
+"""The paper's figures, drawn from the results folder alone (``python -m experiments.paper --figures-only``).
 
-python examples/paper_figures.py [results]      # or: python examples/reproduce_paper.py --figures-only
+The output is byte-for-byte reproducible for a given matplotlib and FreeType: the Agg PNG writer
+stores no timestamp, matplotlib's own default style is used whatever the user's matplotlibrc says,
+and every input is read in a fixed order. The heat maps run the selected SafeDQN-X checkpoint on
+seeded scenarios, which is deterministic on the CPU.
 """
 
 from __future__ import annotations
 
 import glob
-import json
 import os
-import sys
+from collections.abc import Callable
 from typing import Any
 
 import matplotlib
@@ -17,20 +19,25 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments.records import ResultsLayout, read_json  # noqa: E402
+
 METRICS = (
     ("collision_rate", "collision rate", 100),
     ("conflict_rate", "conflict rate", 100),
     ("mean_steps", "average steps", 1),
     ("max_step_rate", "max-step reached", 100),
 )
+DPI = 110
+HEATMAP_SCENARIOS = (30, 10, 600_000)  # n, routes, base seed of the search for a safe and a dangerous state
 
 
-def _save(fig: Any, results: str, name: str) -> None:
-    path = os.path.join(results, "figures", name)
+def _save(fig: Any, results: str, name: str) -> str:
+    path = os.path.join(ResultsLayout(results).figures, name)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=DPI, format="png")
     plt.close(fig)
     print(f"wrote {path}")
+    return path
 
 
 def _panels(title: str) -> tuple[Any, np.ndarray]:
@@ -50,12 +57,16 @@ def _plot_metric(
         ax.fill_between(xs, low, high, alpha=0.15, color=ax.lines[-1].get_color())
 
 
-def figure_routes(results: str) -> None:
-    path = os.path.join(results, "routes.json")
-    if not os.path.exists(path):
-        return
-    with open(path) as f:
-        data = json.load(f)
+def _read(results: str, name: str) -> list[dict[str, Any]]:
+    path = ResultsLayout(results).output(name)
+    return read_json(path) if os.path.exists(path) else []
+
+
+def figure_routes(results: str) -> str | None:
+    """Figure 4: DQN-X and SafeDQN-X over 3-25 routes (``routes.json``)."""
+    data = _read(results, "routes.json")
+    if not data:
+        return None
     fig, axes = _panels("Figure 4: DQN-X against SafeDQN-X over the number of routes")
     for model in ("DQN-X", "SafeDQN-X"):
         entries = sorted((d for d in data if d["model"] == model), key=lambda d: d["routes"])
@@ -64,18 +75,16 @@ def figure_routes(results: str) -> None:
             ax.set_xlabel("routes")
             ax.set_ylabel(name + (" (%)" if scale == 100 else ""))
     axes[0].legend()
-    _save(fig, results, "fig4_routes.png")
+    return _save(fig, results, "fig4_routes.png")
 
 
-def figure_k_curves(results: str) -> None:
-    runs = []
-    for path in glob.glob(os.path.join(results, "runs", "SafeDQN-X*-seed*.json")):
-        with open(path) as f:
-            runs.append(json.load(f))
+def figure_k_curves(results: str) -> str | None:
+    """SafeDQN-X's training curves for k = 1..5 nearest intruders (the first seed's runs)."""
+    runs = [r for r in ResultsLayout(results).run_records() if r.get("model") == "SafeDQN-X"]
     first_seed = min((r["seed"] for r in runs), default=0)
     runs = [r for r in runs if r["seed"] == first_seed]
     if not runs:
-        return
+        return None
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     fig.suptitle("SafeDQN-X training curves for k nearest intruders (evaluated on 100 scenarios with 10 routes)")
     for run in sorted(runs, key=lambda r: r.get("k") or 3):
@@ -88,21 +97,13 @@ def figure_k_curves(results: str) -> None:
             ax.set_xlabel("training transitions")
             ax.set_ylabel(name)
     axes[0].legend()
-    _save(fig, results, "training_curves_k.png")
+    return _save(fig, results, "training_curves_k.png")
 
 
-def _attacks(results: str) -> list[dict[str, Any]]:
-    path = os.path.join(results, "attacks.json")
-    if not os.path.exists(path):
-        return []
-    with open(path) as f:
-        return json.load(f)
-
-
-def figure_uniform(results: str, figure: str, x_key: str, x_label: str, filename: str, title: str) -> None:
-    attacks = [a for a in _attacks(results) if a.get("figure") == figure]
+def _figure_uniform(results: str, figure: str, x_key: str, x_label: str, filename: str, title: str) -> str | None:
+    attacks = [a for a in _read(results, "attacks.json") if a.get("figure") == figure]
     if not attacks:
-        return
+        return None
     fig, axes = _panels(title)
     for model, prefix in (("SafeDQN-10", ""), ("SafeDQN-X", "X-")):
         for target, style in (("goal", "-"), ("safety", "--")):
@@ -114,14 +115,27 @@ def figure_uniform(results: str, figure: str, x_key: str, x_label: str, filename
                 ax.set_xlabel(x_label)
                 ax.set_ylabel(name + (" (%)" if scale == 100 else ""))
     axes[0].legend()
-    _save(fig, results, filename)
+    return _save(fig, results, filename)
 
 
-def figure_strategic(results: str) -> None:
-    attacks = _attacks(results)
+def figure_attack_epsilon(results: str) -> str | None:
+    """Uniform attacks at every decision against epsilon."""
+    title = "Uniform attacks at every decision, goal- and safety-oriented (X-: SafeDQN-X), against epsilon"
+    return _figure_uniform(results, "epsilon", "epsilon", "epsilon", "attack_epsilon.png", title)
+
+
+def figure_attack_frequency(results: str) -> str | None:
+    """Uniform attacks at epsilon 0.03 against the attack frequency."""
+    title = "Uniform attacks at epsilon = 0.03, goal- and safety-oriented (X-: SafeDQN-X), against frequency"
+    return _figure_uniform(results, "frequency", "value", "attack frequency", "attack_frequency.png", title)
+
+
+def figure_strategic(results: str) -> list[str]:
+    """Strategically-timed against uniform attacks on SafeDQN-X, and ST attacks on the four models."""
+    attacks = _read(results, "attacks.json")
     strategic = [a for a in attacks if a.get("figure") == "st" and a.get("nominal_frequency") is not None]
     if not strategic:
-        return
+        return []
     uniform = [a for a in attacks if a.get("figure") == "frequency"]
     fig, axes = _panels("Strategically-timed (ST) against uniform attacks on SafeDQN-X, FGSM epsilon = 0.03")
     for target in ("safety", "goal"):
@@ -138,7 +152,7 @@ def figure_strategic(results: str) -> None:
             ax.set_xlabel("attack frequency")
             ax.set_ylabel(name + (" (%)" if scale == 100 else ""))
     axes[0].legend(fontsize=8)
-    _save(fig, results, "st_vs_uniform.png")
+    paths = [_save(fig, results, "st_vs_uniform.png")]
 
     fig, axes = _panels("ST attacks on the four models (safety head for SafeDQN, total Q for DQN), epsilon = 0.03")
     for model, target in (("DQN-10", "total"), ("DQN-X", "total"), ("SafeDQN-10", "safety"), ("SafeDQN-X", "safety")):
@@ -151,24 +165,30 @@ def figure_strategic(results: str) -> None:
             ax.set_xlabel("attack frequency")
             ax.set_ylabel(name + (" (%)" if scale == 100 else ""))
     axes[0].legend(fontsize=8)
-    _save(fig, results, "st_all_models.png")
+    paths.append(_save(fig, results, "st_all_models.png"))
+    return paths
 
 
-def figure_heatmaps(results: str) -> None:
+def figure_heatmaps(results: str) -> str | None:
     """A safe and a dangerous state of SafeDQN-X, chosen by its safety value, with the 3 x 3 action maps."""
-    import reproduce_paper as rp
-    from freeflight import FreeFlightEnv
+    from freeflight import FreeFlightEnv, paired_scenarios
     from freeflight.rendering import draw_airspace
 
-    runs = sorted(glob.glob(os.path.join(results, "checkpoints", "SafeDQN-X-seed*.selected.zip")))
-    if not runs:
-        return
-    name = os.path.basename(runs[0]).replace(".selected.zip", "")
-    model = rp.load_model(name, "SafeDQN", results)
-    kwargs = rp.env_kwargs({**rp.MODELS["SafeDQN-X"], "n_routes": 10}, train=False)
+    from experiments.evaluation import load_checkpoint
+    from experiments.records import record_algorithm
+    from experiments.settings import evaluation_env_kwargs
+
+    layout = ResultsLayout(results)
+    selected = sorted(glob.glob(os.path.join(glob.escape(layout.root), "checkpoints", "SafeDQN-X-seed*.selected.zip")))
+    if not selected:
+        return None
+    name = os.path.basename(selected[0]).removesuffix(".selected.zip")
+    record = read_json(layout.run_record(name))
+    model = load_checkpoint(results, name, record_algorithm(record))
+    n, routes, base_seed = HEATMAP_SCENARIOS
+    env = FreeFlightEnv(**{**evaluation_env_kwargs(record["env"]), "n_routes": routes})
     visited = []  # (safety value, scenario seed, decision index)
-    env = FreeFlightEnv(**kwargs)
-    for seed, options in rp.freeflight.paired_scenarios(30, 10, 600_000):
+    for seed, options in paired_scenarios(n, routes, base_seed):
         obs, _ = env.reset(seed=seed, options=options)
         for decision in range(200):
             explanation = model.explain(obs)
@@ -182,7 +202,7 @@ def figure_heatmaps(results: str) -> None:
     chosen = [("safe state", visited[-1]), ("dangerous state", visited[0])]
     fig, axes = plt.subplots(2, 4, figsize=(17, 8.4))
     for row, (label, (_, seed, decision)) in enumerate(chosen):
-        obs, _ = env.reset(seed=seed, options={"n_routes": 10})
+        obs, _ = env.reset(seed=seed, options={"n_routes": routes})
         for _ in range(decision):
             obs, *_ = env.step(model.explain(obs).action)
         e = model.explain(obs)
@@ -192,19 +212,18 @@ def figure_heatmaps(results: str) -> None:
             (("overall", e.total_probabilities), ("goal", e.goal_probabilities), ("safety", e.safety_probabilities)), start=1
         ):
             ax = axes[row, col]
-            grid = probabilities.reshape(3, 3)
-            image = ax.imshow(grid, cmap="viridis")
+            image = ax.imshow(probabilities.reshape(3, 3), cmap="viridis")
             fig.colorbar(image, ax=ax, fraction=0.046)
             ax.set_xticks(range(3), ["left", "keep", "right"])
             ax.set_yticks(range(3), ["decelerate", "keep", "accelerate"])
-            for action, mark, color in (
-                (e.action, "a", "#b000ff"),
-                (e.goal_action, "aG", "red"),
-                (e.safety_action, "aS", "#00c000"),
+            for action, mark, color, offset in (
+                (e.action, "a", "#b000ff", 0.0),
+                (e.goal_action, "aG", "red", 0.25),
+                (e.safety_action, "aS", "#00c000", -0.25),
             ):
                 ax.text(
                     action % 3,
-                    action // 3 + (0.0 if mark == "a" else 0.25 if mark == "aG" else -0.25),
+                    action // 3 + offset,
                     mark,
                     ha="center",
                     va="center",
@@ -213,33 +232,32 @@ def figure_heatmaps(results: str) -> None:
                     fontweight="bold",
                 )
             ax.set_title(f"{title} action probabilities")
-    _save(fig, results, "heatmaps.png")
+    return _save(fig, results, "heatmaps.png")
 
 
-def draw_all(results: str = "results") -> None:
-    os.makedirs(os.path.join(results, "figures"), exist_ok=True)
-    figure_routes(results)
-    figure_k_curves(results)
-    figure_uniform(
-        results,
-        "epsilon",
-        "epsilon",
-        "epsilon",
-        "attack_epsilon.png",
-        "Uniform attacks at every decision, goal- and safety-oriented (X-: SafeDQN-X), against epsilon",
-    )
-    figure_uniform(
-        results,
-        "frequency",
-        "value",
-        "attack frequency",
-        "attack_frequency.png",
-        "Uniform attacks at epsilon = 0.03, goal- and safety-oriented (X-: SafeDQN-X), against frequency",
-    )
-    figure_strategic(results)
-    figure_heatmaps(results)
+#: Every figure, in drawing order.
+FIGURES: tuple[Callable[[str], Any], ...] = (
+    figure_routes,
+    figure_k_curves,
+    figure_attack_epsilon,
+    figure_attack_frequency,
+    figure_strategic,
+    figure_heatmaps,
+)
 
 
-if __name__ == "__main__":
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    draw_all(sys.argv[1] if len(sys.argv) > 1 else "results")
+def draw_all(results: str = "results", heatmaps: bool = True) -> list[str]:
+    """Draw every figure whose data the results folder holds; return the files written.
+
+    :param results: the results folder.
+    :param heatmaps: also draw the heat maps (they run the SafeDQN-X checkpoint: about 15 seconds).
+    """
+    os.makedirs(ResultsLayout(results).figures, exist_ok=True)
+    written: list[str] = []
+    with matplotlib.style.context("default"):  # the user's matplotlibrc does not change the figures
+        for figure in FIGURES:
+            if figure is figure_heatmaps and not heatmaps:
+                continue
+            output = figure(results)
+            written += output if isinstance(output, list) else [output] if output else []
+    return written

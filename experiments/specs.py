@@ -1,0 +1,299 @@
+"""Job specs: what one training or evaluation job does, as plain data.
+
+A spec is a frozen dataclass of JSON data, so it pickles to a worker process (or a Ray task),
+round-trips through JSON (``spec_to_dict`` / ``spec_from_dict``) and is stored with the record it
+produces. A job is a pure function of its spec and a results folder (:func:`experiments.runner.execute`).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import re
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, ClassVar
+
+from experiments.schedules import validate_learning_rate
+from experiments.settings import as_json_data, evaluation_env_kwargs, load_settings
+
+#: Algorithms by name; any other class is named ``"package.module:Class"``.
+ALGORITHMS = {"DQN": "stable_baselines3:DQN", "SafeDQN": "sb3_safedqn:SafeDQN"}
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+TIMINGS = ("always", "uniform", "st")
+TARGETS = ("goal", "safety", "total")
+PERTURBATIONS = ("fgsm", "pgd")
+
+
+def resolve_algorithm(name: str) -> type:
+    """The SB3 algorithm class for ``"DQN"``, ``"SafeDQN"`` or ``"package.module:Class"``."""
+    path = ALGORITHMS.get(name, name)
+    module_name, _, class_name = path.partition(":")
+    if not class_name:
+        raise ValueError(f"algorithm must be one of {sorted(ALGORITHMS)} or 'package.module:Class', got {name!r}")
+    return getattr(importlib.import_module(module_name), class_name)
+
+
+def _check_int(name: str, value: Any, minimum: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+
+
+def _check_name(name: str, value: Any) -> None:
+    if not isinstance(value, str) or not _NAME.match(value):
+        raise ValueError(f"{name} must be a file-name-safe string (letters, digits, '.', '_', '-'), got {value!r}")
+
+
+def _normalise(spec: Any, *names: str) -> None:
+    """Store dict fields as JSON reads them back (tuples as lists), so that a spec equals its round trip."""
+    for name in names:
+        object.__setattr__(spec, name, as_json_data(getattr(spec, name), f"{type(spec).__name__}.{name}"))
+
+
+@dataclass(frozen=True)
+class ScenarioSet:
+    """Paired scenarios: ``freeflight.paired_scenarios(n, n_routes, base_seed)``, the same cases for every model.
+
+    :param n: number of scenarios.
+    :param n_routes: route count of every scenario; None lets the env draw it from its own range
+        (the seed still fixes the scenario).
+    :param base_seed: seed of the first one.
+    """
+
+    n: int
+    n_routes: int | None
+    base_seed: int
+
+    def __post_init__(self) -> None:
+        _check_int("ScenarioSet.n", self.n, 1)
+        if self.n_routes is not None:
+            _check_int("ScenarioSet.n_routes", self.n_routes, 1)
+        _check_int("ScenarioSet.base_seed", self.base_seed, 0)
+
+    def pairs(self) -> list[tuple[int, dict[str, Any] | None]]:
+        if self.n_routes is None:
+            return [(self.base_seed + i, None) for i in range(self.n)]
+        import freeflight
+
+        return freeflight.paired_scenarios(self.n, self.n_routes, self.base_seed)
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """Train one model on FreeFlight, checkpointing and evaluating on the validation scenarios every ``eval_every``.
+
+    :param name: the run's name (file names in the results folder).
+    :param algorithm: ``"DQN"``, ``"SafeDQN"`` or ``"package.module:Class"``.
+    :param timesteps: training transitions, all envs together.
+    :param seed: the model's seed.
+    :param env_kwargs: the training ``FreeFlightVecEnv``'s settings.
+    :param hyperparameters: the algorithm's constructor arguments (``learning_rate`` may be a
+        schedule, see :mod:`experiments.schedules`).
+    :param validation: the scenarios of the training curve and of checkpoint selection.
+    :param eval_every: transitions between evaluations (and checkpoints); a multiple of ``n_envs``
+        that divides ``timesteps``.
+    :param n_envs: training envs stepped together.
+    :param policy: the policy name.
+    :param validation_n_envs: envs of the validation evaluation.
+    :param tags: labels copied into the run record (``model``, ``k``, ...); they do not change training.
+    """
+
+    kind: ClassVar[str] = "train"
+    name: str
+    algorithm: str
+    timesteps: int
+    seed: int
+    env_kwargs: dict[str, Any]
+    hyperparameters: dict[str, Any]
+    validation: ScenarioSet
+    eval_every: int
+    n_envs: int = 16
+    policy: str = "MlpPolicy"
+    validation_n_envs: int = 50
+    tags: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _check_name("TrainSpec.name", self.name)
+        if not isinstance(self.algorithm, str):
+            raise TypeError(f"TrainSpec.algorithm must be a name, got {self.algorithm!r}")
+        for name, minimum in (("timesteps", 1), ("seed", 0), ("eval_every", 1), ("n_envs", 1), ("validation_n_envs", 1)):
+            _check_int(f"TrainSpec.{name}", getattr(self, name), minimum)
+        if self.eval_every % self.n_envs or self.timesteps % self.eval_every:
+            raise ValueError(
+                f"TrainSpec {self.name}: eval_every ({self.eval_every}) must be a multiple of n_envs ({self.n_envs}) "
+                f"and divide timesteps ({self.timesteps}), so that every evaluation and checkpoint falls on a step "
+                "and the last one on the end of training"
+            )
+        if not isinstance(self.validation, ScenarioSet):
+            raise TypeError(f"TrainSpec.validation must be a ScenarioSet, got {self.validation!r}")
+        if "seed" in self.hyperparameters:
+            raise ValueError("TrainSpec: pass the seed as TrainSpec.seed, not in hyperparameters")
+        if "learning_rate" in self.hyperparameters:
+            validate_learning_rate(self.hyperparameters["learning_rate"])
+        _normalise(self, "env_kwargs", "hyperparameters", "tags")
+
+    @property
+    def validation_env_kwargs(self) -> dict[str, Any]:
+        """The validation env: the evaluation settings of ``env_kwargs`` with the validation route count."""
+        env = evaluation_env_kwargs(self.env_kwargs)
+        return env if self.validation.n_routes is None else {**env, "n_routes": self.validation.n_routes}
+
+
+@dataclass(frozen=True)
+class AttackSpec:
+    """An observation attack around the evaluation env (:class:`sb3_safedqn.attacks.VecAttack`).
+
+    :param epsilon: the l-infinity budget.
+    :param timing: ``"always"``, ``"uniform"`` (``value`` is the frequency) or ``"st"`` (strategically
+        timed, ``value`` is beta).
+    :param target: the scores the attack aims at: ``"goal"``, ``"safety"`` or ``"total"``.
+    :param value: the timing's parameter.
+    :param perturbation: ``"fgsm"`` or ``"pgd"``.
+    :param seed: the attack's seed (uniform timing).
+    """
+
+    epsilon: float
+    timing: str
+    target: str
+    value: float | None = None
+    perturbation: str = "fgsm"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.timing not in TIMINGS:
+            raise ValueError(f"AttackSpec.timing must be one of {TIMINGS}, got {self.timing!r}")
+        if self.target not in TARGETS:
+            raise ValueError(f"AttackSpec.target must be one of {TARGETS}, got {self.target!r}")
+        if self.perturbation not in PERTURBATIONS:
+            raise ValueError(f"AttackSpec.perturbation must be one of {PERTURBATIONS}, got {self.perturbation!r}")
+        if (self.value is None) != (self.timing == "always"):
+            raise ValueError(
+                f"AttackSpec: timing {self.timing!r} {'takes no' if self.timing == 'always' else 'needs a'} value"
+            )
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """Evaluate one checkpoint of a finished run on paired scenarios, clean or under attack.
+
+    :param run: the run's name.
+    :param algorithm: its algorithm (to load the checkpoint).
+    :param env_kwargs: the evaluation ``FreeFlightVecEnv``'s settings.
+    :param scenarios: the paired scenarios.
+    :param checkpoint: ``"selected"`` (best validation score) or ``"last"``.
+    :param n_envs: envs of the evaluation.
+    :param attack: an attack, or None for a clean evaluation.
+    :param keep_episodes: keep the per-episode records (Table 1 pools them over seeds).
+    :param probe_steps: also record the attack's clean preference values over this many steps of
+        seeded episodes (the strategically-timed attacks set beta from them).
+    :param tags: labels copied into the record (``model``, ``routes``, ``figure``, ...).
+    """
+
+    kind: ClassVar[str] = "evaluate"
+    run: str
+    algorithm: str
+    env_kwargs: dict[str, Any]
+    scenarios: ScenarioSet
+    checkpoint: str = "selected"
+    n_envs: int = 100
+    attack: AttackSpec | None = None
+    keep_episodes: bool = False
+    probe_steps: int = 0
+    tags: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _check_name("EvalSpec.run", self.run)
+        if self.checkpoint not in ("selected", "last"):
+            raise ValueError(f"EvalSpec.checkpoint must be 'selected' or 'last', got {self.checkpoint!r}")
+        _check_int("EvalSpec.n_envs", self.n_envs, 1)
+        _check_int("EvalSpec.probe_steps", self.probe_steps, 0)
+        if self.probe_steps and self.attack is None:
+            raise ValueError("EvalSpec: probe_steps needs an attack (its preference values are what is probed)")
+        _normalise(self, "env_kwargs", "tags")
+
+
+Spec = TrainSpec | EvalSpec
+_KINDS: dict[str, type] = {TrainSpec.kind: TrainSpec, EvalSpec.kind: EvalSpec}
+
+
+def spec_to_dict(spec: Spec) -> dict[str, Any]:
+    """The spec as JSON data, with its ``kind``."""
+    return {"kind": spec.kind, **asdict(spec)}
+
+
+def spec_from_dict(data: dict[str, Any]) -> Spec:
+    """The spec that :func:`spec_to_dict` wrote."""
+    data = dict(data)
+    kind = data.pop("kind", None)
+    if kind not in _KINDS:
+        raise ValueError(f"spec kind must be one of {sorted(_KINDS)}, got {kind!r}")
+    cls = _KINDS[kind]
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no fields {unknown}")
+    if isinstance(data.get("validation"), dict):
+        data["validation"] = ScenarioSet(**data["validation"])
+    if isinstance(data.get("scenarios"), dict):
+        data["scenarios"] = ScenarioSet(**data["scenarios"])
+    if isinstance(data.get("attack"), dict):
+        data["attack"] = AttackSpec(**data["attack"])
+    return cls(**data)
+
+
+def spec_key(spec: Spec) -> str:
+    """A stable digest of what the job computes (tags excluded), for caches and equality across processes."""
+    import hashlib
+
+    data = spec_to_dict(spec)
+    data.pop("tags", None)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def training_spec(
+    name: str,
+    algorithm: str,
+    timesteps: int,
+    seed: int,
+    validation: ScenarioSet,
+    eval_every: int,
+    env_kwargs: dict[str, Any] | None = None,
+    hyperparameters: dict[str, Any] | None = None,
+    settings_algorithm: str | None = None,
+    tags: dict[str, Any] | None = None,
+) -> TrainSpec:
+    """A :class:`TrainSpec` from the YAML settings (``hyperparams/<algorithm>.yml``) with overrides.
+
+    :param env_kwargs: env settings over the YAML's ``env_kwargs`` (route count, observation, reward).
+    :param hyperparameters: hyperparameters over the YAML's (``policy_kwargs`` merge key by key).
+    :param settings_algorithm: the YAML file to read, when it is not ``algorithm.lower()`` (for a
+        ``"package.module:Class"`` algorithm).
+    """
+    settings = load_settings(settings_algorithm or algorithm).with_overrides(env_kwargs, hyperparameters)
+    return TrainSpec(
+        name=name,
+        algorithm=algorithm,
+        timesteps=timesteps,
+        seed=seed,
+        env_kwargs=settings.env_kwargs,
+        hyperparameters=settings.model_kwargs(),
+        validation=validation,
+        eval_every=eval_every,
+        n_envs=settings.n_envs,
+        policy=settings.policy,
+        tags=tags or {},
+    )
+
+
+def evaluation_of(record: dict[str, Any], n_routes: int, scenarios: ScenarioSet, **options: Any) -> EvalSpec:
+    """An :class:`EvalSpec` for a finished run, with the settings it was trained with (its record's
+    ``env``: what the model saw, also for records of the old script) and the env's default reward.
+
+    :param record: the run record (``runs/<run>.json``).
+    :param n_routes: the evaluation env's route count.
+    :param scenarios: the paired scenarios.
+    :param options: the other :class:`EvalSpec` fields.
+    """
+    from experiments.records import record_algorithm
+
+    env = {**evaluation_env_kwargs(record["env"]), "n_routes": n_routes}
+    return EvalSpec(run=record["name"], algorithm=record_algorithm(record), env_kwargs=env, scenarios=scenarios, **options)
