@@ -1,0 +1,373 @@
+"""The experiments package: specs, the YAML settings, training with resume, the runner, aggregation, figures."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib.util
+import inspect
+import json
+import os
+import pickle
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stable_baselines3.common.callbacks import BaseCallback
+
+from experiments import aggregate, paper
+from experiments.records import ResultsLayout, read_json, record_algorithm, write_json
+from experiments.runner import JobsFailed, LocalBackend
+from experiments.schedules import ExponentialSchedule, build_learning_rate
+from experiments.settings import REWARD_PARAMETERS, evaluation_env_kwargs, load_settings, parse_kwargs_string
+from experiments.specs import (
+    AttackSpec,
+    EvalSpec,
+    ScenarioSet,
+    TrainSpec,
+    evaluation_of,
+    spec_from_dict,
+    spec_key,
+    spec_to_dict,
+    training_spec,
+)
+from experiments.training import train
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMITTED = ROOT / "results"
+TINY = {"learning_starts": 64, "buffer_size": 2000, "batch_size": 16}
+TINY_BUDGET = paper.Budget(
+    "tiny", 256, (0,), 128, 256, 128, 4, table_scenarios=4, validation_scenarios=4, hyperparameters=TINY
+)
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """As every job runs (experiments.runner.execute): one torch thread, so that the 2 cores are not oversubscribed."""
+    import torch as th
+
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def tiny_spec(name: str = "SafeDQN-X-seed0", timesteps: int = 512, **overrides) -> TrainSpec:
+    spec = training_spec(
+        name, "SafeDQN", timesteps, 0, ScenarioSet(4, 10, 300_000), 128,
+        env_kwargs=paper.X_ENV, hyperparameters={**paper.PAPER_RULE, **TINY}, tags={"model": "SafeDQN-X", "k": None},
+    )  # fmt: skip
+    return dataclasses.replace(spec, **overrides)
+
+
+# ----------------------------------------------------------------------------- specs
+def test_specs_round_trip_through_json_and_pickle():
+    train_spec = paper.training_specs(paper.budgets()["default"], ["SafeDQN-X"])[0]
+    attack = AttackSpec(0.03, "st", "safety", 0.005)
+    eval_spec = EvalSpec("SafeDQN-X-seed0", "SafeDQN", {"n_routes": 10, "observation": "knn"}, ScenarioSet(20, 10, 1),
+                         attack=attack, probe_steps=3, tags={"model": "SafeDQN-X", "routes": (5, 10)})  # fmt: skip
+    for spec in (train_spec, eval_spec):
+        data = json.loads(json.dumps(spec_to_dict(spec)))
+        assert spec_from_dict(data) == spec
+        assert pickle.loads(pickle.dumps(spec)) == spec
+    assert eval_spec.tags["routes"] == [5, 10]  # stored as JSON reads it back, so that the round trip is equal
+    # The key names what is computed: tags do not change it, a setting does.
+    assert spec_key(train_spec) == spec_key(dataclasses.replace(train_spec, tags={"other": 1}))
+    assert spec_key(train_spec) != spec_key(dataclasses.replace(train_spec, seed=5))
+
+
+def test_specs_refuse_bad_input_with_clear_errors():
+    spec = tiny_spec()
+    with pytest.raises(ValueError, match="multiple of n_envs"):
+        dataclasses.replace(spec, eval_every=100)
+    with pytest.raises(ValueError, match="divide timesteps"):
+        dataclasses.replace(spec, timesteps=128 * 3 + 16)
+    with pytest.raises(ValueError, match="file-name-safe"):
+        dataclasses.replace(spec, name="../x")
+    with pytest.raises(ValueError, match="learning_rate"):
+        dataclasses.replace(spec, hyperparameters={"learning_rate": "cosine"})
+    with pytest.raises(TypeError, match="JSON data"):
+        dataclasses.replace(spec, tags={"f": len})
+    with pytest.raises(ValueError, match="timing"):
+        AttackSpec(0.03, "sometimes", "safety")
+    with pytest.raises(ValueError, match="needs a value"):
+        AttackSpec(0.03, "uniform", "safety")
+    with pytest.raises(ValueError, match="spec kind"):
+        spec_from_dict({"kind": "dance"})
+    with pytest.raises(ValueError, match="no fields"):
+        spec_from_dict({**spec_to_dict(spec), "colour": "red"})
+
+
+# ----------------------------------------------------------------------------- settings
+def test_the_yaml_is_the_single_source_of_the_training_settings():
+    settings = load_settings("safedqn")
+    assert dataclasses.replace(load_settings("DQN"), algorithm="safedqn") == settings  # DQN and SafeDQN: one entry
+    assert settings.n_envs == 16 and settings.policy == "MlpPolicy"
+    assert settings.hyperparameters["policy_kwargs"] == {"net_arch": [128, 64, 32]}
+    # The demo reads the same settings...
+    path = ROOT / "examples" / "train_safedqn_freeflight.py"
+    module_spec = importlib.util.spec_from_file_location("demo_under_test", path)
+    demo = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(demo)  # defines main() and SETTINGS; trains nothing
+    assert settings == demo.SETTINGS
+    # ... as the experiments do: every Table 1 model trains with the YAML's values, plus only its own.
+    for spec in paper.training_specs(paper.budgets()["default"]):
+        model = paper.MODELS[spec.tags["model"]]
+        assert spec.hyperparameters == {**settings.hyperparameters, **model.hyperparameters}
+        k = {} if spec.tags["k"] is None else {"k_neighbors": spec.tags["k"]}
+        assert spec.env_kwargs == {**settings.env_kwargs, **model.env_kwargs, **k}
+        assert spec.n_envs == settings.n_envs and spec.policy == settings.policy
+    assert paper.budgets()["default"].timesteps == settings.n_timesteps
+
+
+def test_evaluation_settings_are_derived_from_the_training_ones():
+    from freeflight import FreeFlightEnv
+
+    assert set(REWARD_PARAMETERS) <= set(inspect.signature(FreeFlightEnv).parameters)
+    settings = load_settings("safedqn")
+    assert settings.eval_env_kwargs == {"relative_positions": True}
+    assert evaluation_env_kwargs({"n_routes": 5, "progress_reward": 1.0, "step_penalty": -1.0}) == {"n_routes": 5}
+
+
+def test_settings_loader_refuses_what_it_cannot_apply(tmp_path):
+    file = tmp_path / "algo.yml"
+    file.write_text("env-a:\n  n_timesteps: 10\n  policy: MlpPolicy\n  env_wrapper: gymnasium.wrappers.TimeLimit\n")
+    with pytest.raises(ValueError, match="env_wrapper"):
+        load_settings(path=file, env_id="env-a")
+    with pytest.raises(ValueError, match="no entry for env"):
+        load_settings(path=file, env_id="env-b")
+    with pytest.raises(ValueError, match="no hyperparameter file"):
+        load_settings("nosuchalgo")
+    assert parse_kwargs_string("dict(net_arch=[64], residual=True)") == {"net_arch": [64], "residual": True}
+    with pytest.raises(ValueError, match="literal"):
+        parse_kwargs_string("dict(activation_fn=nn.Tanh)")
+
+
+def test_learning_rate_schedules():
+    schedule = build_learning_rate({"schedule": "exponential", "initial": 1e-4, "decay": 0.9, "every": 100}, 1000)
+    assert isinstance(schedule, ExponentialSchedule)
+    assert schedule(1.0) == pytest.approx(1e-4)
+    assert schedule(1 - 250 / 1000) == pytest.approx(1e-4 * 0.9**2)
+    assert build_learning_rate("lin_0.001", 1000)(0.5) == pytest.approx(0.0005)
+    assert build_learning_rate(3e-4, 1000) == 3e-4
+    with pytest.raises(ValueError, match="decay"):
+        build_learning_rate({"schedule": "exponential", "initial": 1e-4, "decay": 1.5, "every": 1}, 10)
+
+
+# ----------------------------------------------------------------------------- aggregation
+def test_paper_scale_rescoring_matches_the_env_with_that_penalty():
+    from freeflight import FreeFlightEnv
+
+    measured, paper_scale = FreeFlightEnv(), FreeFlightEnv(conflict_penalty=-0.1)
+    rng = np.random.default_rng(0)
+    scores, conflicts, collisions, truth = [], [], [], []
+    for seed in range(40):
+        actions = rng.integers(0, 9, size=200)
+        episode = []
+        for env in (measured, paper_scale):
+            env.reset(seed=seed, options={"n_routes": 25})
+            score = conflict_steps = 0.0
+            for action in actions:
+                _, reward, terminated, truncated, info = env.step(int(action))
+                score += reward
+                conflict_steps += info["conflict_steps"]
+                if terminated or truncated:
+                    break
+            episode.append((score, conflict_steps, info["is_collision"]))
+        (score, conflict_steps, collided), (true_score, _, _) = episode
+        scores.append(score), conflicts.append(conflict_steps), collisions.append(collided), truth.append(true_score)
+    assert any(collisions) and sum(conflicts) > sum(collisions)  # both kinds of safety event occurred
+    rescored = aggregate.rescored(np.array(scores), np.array(conflicts), np.array(collisions), -0.1, measured.conflict_penalty)
+    np.testing.assert_allclose(rescored, truth, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- training, resume, the runner
+class Interrupt(Exception):
+    pass
+
+
+class InterruptAfter(BaseCallback):
+    def __init__(self, timesteps: int) -> None:
+        super().__init__()
+        self.timesteps = timesteps
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps > self.timesteps:
+            raise Interrupt
+        return True
+
+
+class RecordStart(BaseCallback):
+    def _on_training_start(self) -> None:
+        self.start = (self.model.num_timesteps, self.model.replay_buffer.size(), self.model.exploration_rate)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_an_interrupted_run_continues_from_its_checkpoint_on_the_same_schedule(tmp_path):
+    spec = tiny_spec()
+    whole = train(spec, str(tmp_path / "whole"))
+    with pytest.raises(Interrupt):
+        train(spec, str(tmp_path / "cut"), callback=InterruptAfter(256))
+    work = ResultsLayout(str(tmp_path / "cut")).work_dir(spec.name)
+    assert read_json(os.path.join(work, "state.json"))["timesteps"] == 256
+    assert not os.path.exists(ResultsLayout(str(tmp_path / "cut")).run_record(spec.name))
+    start = RecordStart()
+    resumed = train(spec, str(tmp_path / "cut"), callback=start)
+    # It continued from the checkpoint at 256 transitions, with its replay buffer (16 rows of 16 envs).
+    assert start.start[:2] == (256, 256 // spec.n_envs)
+    assert [p["timesteps"] for p in resumed["curve"]] == [p["timesteps"] for p in whole["curve"]] == [128, 256, 384, 512]
+    # The same seed gave the same run up to the interruption (compared as JSON: NaN is a value there).
+    assert json.dumps(resumed["curve"][:2]) == json.dumps(whole["curve"][:2])
+    assert resumed["timesteps"] == whole["timesteps"] == 512
+    assert resumed["selected"] == aggregate_selected(resumed["curve"])
+    from sb3_safedqn import SafeDQN
+
+    last = [SafeDQN.load(ResultsLayout(str(tmp_path / d)).checkpoint(spec.name, "last")) for d in ("whole", "cut")]
+    assert last[0].exploration_rate == last[1].exploration_rate  # the exploration schedule ran on, not restarted
+    # and so did the count of steps (target updates) and of gradient steps: the checkpoint held the whole step.
+    assert (last[0]._n_calls, last[0]._n_updates) == (last[1]._n_calls, last[1]._n_updates) == (32, 2 * (32 - 4))
+    assert not os.path.exists(work)  # finished: the working folder (replay buffers) is gone
+    # A finished run is skipped: train returns its record and trains nothing.
+    assert json.dumps(train(spec, str(tmp_path / "cut"), callback=InterruptAfter(0))) == json.dumps(resumed)
+    # A record of this name from other settings is not silently reused.
+    with pytest.raises(ValueError, match="other settings"):
+        train(dataclasses.replace(spec, seed=1), str(tmp_path / "cut"))
+
+
+def aggregate_selected(curve):
+    best = max(curve, key=lambda p: p["mean_score"])
+    first = next(p for p in curve if p["mean_score"] == best["mean_score"])
+    return {"timesteps": first["timesteps"], "mean_score": first["mean_score"]}
+
+
+def test_pipeline_end_to_end_on_the_local_backend(tmp_path):
+    results = str(tmp_path)
+    with LocalBackend(processes=2, progress=False) as backend:
+        paper.reproduce(TINY_BUDGET, backend, results, ("train", "table"), models=("DQN-X", "SafeDQN-X"), k_curves=False)
+    layout = ResultsLayout(results)
+    runs = {r["name"]: r for r in layout.run_records()}
+    assert sorted(runs) == ["DQN-X-seed0", "SafeDQN-X-seed0"]
+    for name, run in runs.items():
+        assert [p["timesteps"] for p in run["curve"]] == [128, 256]
+        assert os.path.exists(layout.checkpoint(name, "selected")) and os.path.exists(layout.checkpoint(name, "last"))
+        assert record_algorithm(run) == spec_from_dict(run["spec"]).algorithm
+    assert runs["SafeDQN-X-seed0"]["hyperparameters"]["safety_threshold"] == "mean"
+    rows = read_json(layout.output("table1.json"))
+    assert [(r["model"], r["routes"]) for r in rows] == [("DQN-X", 5), ("SafeDQN-X", 5), ("DQN-X", 10), ("SafeDQN-X", 10)]
+    assert all(r["episodes"] == 4 and r["seeds"] == [0] for r in rows)
+    assert "| SafeDQN-X10 |" in Path(layout.output("table1.md")).read_text()
+    # Run again: everything is skipped (training records and evaluation caches), with the same outputs.
+    mtimes = {name: os.path.getmtime(layout.run_record(name)) for name in runs}
+    with LocalBackend(processes=1, progress=False) as backend:
+        paper.reproduce(TINY_BUDGET, backend, results, ("train", "table"), models=("DQN-X", "SafeDQN-X"), k_curves=False)
+    assert {name: os.path.getmtime(layout.run_record(name)) for name in runs} == mtimes
+    assert json.dumps(read_json(layout.output("table1.json"))) == json.dumps(rows)
+
+
+def test_a_failed_job_is_reported_with_its_spec_and_traceback_and_the_others_finish(tmp_path):
+    spec = tiny_spec(timesteps=128)
+    missing = EvalSpec("Nobody-seed0", "DQN", {"n_routes": 10}, ScenarioSet(2, 10, 0))
+    with LocalBackend(processes=1, progress=False) as backend, pytest.raises(JobsFailed) as failed:
+        backend.run([missing, spec], str(tmp_path))
+    assert len(failed.value.failures) == 1 and "Nobody-seed0" in str(failed.value) and "FileNotFoundError" in str(failed.value)
+    assert os.path.exists(ResultsLayout(str(tmp_path)).run_record(spec.name))
+
+
+def test_a_study_varies_the_algorithm_settings_env_and_evaluated_checkpoint(tmp_path):
+    from stable_baselines3 import DQN
+
+    from sb3_safedqn import SafeDQN
+
+    paper_env = {**paper.X_ENV, "relative_positions": False, "progress_reward": 0.0, "conflict_penalty": -0.5}
+    decay = {"schedule": "exponential", "initial": 1e-4, "decay": 0.5, "every": 128}
+    overrides = {**TINY, "safety_threshold": "median", "learning_rate": decay, "policy_kwargs": {"residual": True}}
+    validation = ScenarioSet(2, 10, 300_000)
+    specs = [
+        training_spec(
+            "SafeDQN-X-paper-seed3", "SafeDQN", 256, 3, validation, 128, env_kwargs=paper_env, hyperparameters=overrides
+        ),
+        training_spec(
+            "DQN-X-seed3",
+            "stable_baselines3:DQN",
+            256,
+            3,
+            validation,
+            128,
+            env_kwargs=paper.X_ENV,
+            hyperparameters=TINY,
+            settings_algorithm="dqn",
+        ),  # fmt: skip
+    ]
+    with LocalBackend(processes=1, progress=False) as backend:
+        runs = backend.run(specs, str(tmp_path))
+        tests = [evaluation_of(run, 10, ScenarioSet(2, 10, 0), checkpoint=c) for run in runs for c in ("selected", "last")]
+        evaluations = backend.run(tests, str(tmp_path))
+    layout = ResultsLayout(str(tmp_path))
+    safe = SafeDQN.load(layout.checkpoint("SafeDQN-X-paper-seed3", "last"))
+    assert safe.safety_threshold == "median" and safe.policy.residual and safe.policy.net_arch == [128, 64, 32]
+    assert safe.policy.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4 * 0.5**2)  # decayed at 128 and 256
+    assert not safe.observation_space.low.min() < 0  # absolute positions: no negative features
+    assert isinstance(DQN.load(layout.checkpoint("DQN-X-seed3", "selected")), DQN)
+    assert [(e["name"], e["checkpoint"]) for e in evaluations] == [(t.run, t.checkpoint) for t in tests]
+    assert tests[0].env_kwargs == {"n_routes": 10, "observation": "knn", "k_neighbors": 3, "relative_positions": False}
+
+
+# ----------------------------------------------------------------------------- the old script's results
+def test_records_of_the_old_script_are_read_and_skipped_not_retrained(tmp_path):
+    os.makedirs(tmp_path / "runs")
+    shutil.copy(COMMITTED / "runs" / "DQN-X-seed0.json", tmp_path / "runs")
+    old = read_json(str(tmp_path / "runs" / "DQN-X-seed0.json"))
+    assert "spec" not in old and record_algorithm(old) == "DQN"
+    spec = next(s for s in paper.training_specs(paper.budgets()["default"], ["DQN-X"]) if s.name == "DQN-X-seed0")
+    assert json.dumps(train(spec, str(tmp_path), callback=InterruptAfter(0))) == json.dumps(old)
+    evaluation = evaluation_of(old, 10, ScenarioSet(2, 10, 0))
+    assert evaluation.env_kwargs == {"n_routes": 10, "observation": "knn", "relative_positions": True, "k_neighbors": 3}
+
+
+def test_an_interrupted_run_of_the_old_script_is_adopted_and_resumed(tmp_path):
+    spec = tiny_spec(timesteps=384)
+    # What the old script left behind at 256 transitions: <run>.zip, .buffer.pkl, .partial.json, .selected.zip.
+    with pytest.raises(Interrupt):
+        train(spec, str(tmp_path / "new"), callback=InterruptAfter(256))
+    work = ResultsLayout(str(tmp_path / "new")).work_dir(spec.name)
+    state = read_json(os.path.join(work, "state.json"))
+    old = tmp_path / "old" / "checkpoints"
+    os.makedirs(old)
+    shutil.copy(os.path.join(work, f"{spec.name}_256_steps.zip"), old / f"{spec.name}.zip")
+    shutil.copy(os.path.join(work, f"{spec.name}_replay_buffer_256_steps.pkl"), old / f"{spec.name}.buffer.pkl")
+    shutil.copy(os.path.join(work, "best_model.zip"), old / f"{spec.name}.selected.zip")
+    selected = aggregate_selected(state["curve"])
+    write_json(str(old / f"{spec.name}.partial.json"), {"curve": state["curve"], "seconds": 1.0, "selected": selected})
+    start = RecordStart()
+    record = train(spec, str(tmp_path / "old"), callback=start)
+    assert start.start[:2] == (256, 16)
+    assert json.dumps(record["curve"][:2]) == json.dumps(state["curve"]) and [p["timesteps"] for p in record["curve"]] == [
+        128,
+        256,
+        384,
+    ]
+    assert not any(name.startswith(f"{spec.name}.partial") for name in os.listdir(old))
+
+
+# ----------------------------------------------------------------------------- figures
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_figures_only_redraws_the_committed_figures_byte_for_byte(tmp_path, monkeypatch):
+    import matplotlib
+
+    for name in ("routes.json", "attacks.json", "table1.json"):
+        shutil.copy(COMMITTED / name, tmp_path / name)
+    shutil.copytree(COMMITTED / "runs", tmp_path / "runs")
+    os.makedirs(tmp_path / "checkpoints")
+    shutil.copy(COMMITTED / "checkpoints" / "SafeDQN-X-seed0.selected.zip", tmp_path / "checkpoints")
+    monkeypatch.setitem(matplotlib.rcParams, "lines.linewidth", 7.0)  # a user's matplotlibrc must not matter
+    paper.main(["--figures-only", "--results", str(tmp_path)])
+    committed = sorted((COMMITTED / "figures").glob("*.png"))
+    assert [p.name for p in committed] == sorted(p.name for p in (tmp_path / "figures").glob("*.png"))
+    for path in committed:
+        assert _sha256(tmp_path / "figures" / path.name) == _sha256(path), path.name
