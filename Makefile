@@ -33,4 +33,4 @@ bench: $(STAMP)
 	$(PY) benchmarks/run_all.py
 
 reproduce: $(STAMP)
-	$(PY) examples/reproduce_paper.py
+	$(PY) -m experiments.paper
