@@ -3,7 +3,8 @@
 The record is the spec's tags, the run's name, the attack's settings, and the metrics
 (``sb3_safedqn.evaluation.SafetyMetrics.as_dict``), in the layout the old script wrote into
 ``routes.json`` and ``attacks.json``. A finished evaluation is cached under
-``cache/evaluations/`` with the digest of the checkpoint it read, and not run again.
+``cache/evaluations/`` with the digest of the checkpoint it read, and not run again; the cache does
+not know the evaluation code, so remove ``cache/`` after changing it.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import os
 from typing import Any
 
 from experiments.records import ResultsLayout, read_json, write_json
-from experiments.specs import AttackSpec, EvalSpec, resolve_algorithm, spec_key, spec_to_dict
+from experiments.specs import AttackSpec, EvalSpec, resolve_algorithm, resolve_vec_env, spec_key, spec_to_dict
 
 
 def load_checkpoint(results: str, run: str, algorithm: str, checkpoint: str = "selected") -> Any:
@@ -45,14 +46,11 @@ def _attacked(venv: Any, model: Any, attack: AttackSpec) -> Any:
 
 def _probe_preferences(spec: EvalSpec, model: Any) -> list[float]:
     """The attack's preference value p(x) at every clean decision of ``probe_steps`` steps of seeded episodes."""
-    from freeflight import FreeFlightVecEnv
-
     from sb3_safedqn.attacks import FGSM, Always, VecAttack
 
     assert spec.attack is not None
-    probe = VecAttack(
-        FreeFlightVecEnv(spec.n_envs, **spec.env_kwargs), model, FGSM(0.0), timing=Always(), target=spec.attack.target
-    )
+    venv = resolve_vec_env(spec.vec_env)(spec.n_envs, **spec.env_kwargs)
+    probe = VecAttack(venv, model, FGSM(0.0), timing=Always(), target=spec.attack.target)
     probe.seed(spec.scenarios.base_seed)  # the old script left these episodes unseeded, so its betas were not reproducible
     obs = probe.reset()
     values: list[float] = []
@@ -65,8 +63,6 @@ def _probe_preferences(spec: EvalSpec, model: Any) -> list[float]:
 
 def evaluate(spec: EvalSpec, results: str) -> dict[str, Any]:
     """Run the evaluation ``spec`` describes and return its record (cached in the results folder)."""
-    from freeflight import FreeFlightVecEnv
-
     from sb3_safedqn.evaluation import evaluate_safety
 
     layout = ResultsLayout(results)
@@ -78,7 +74,7 @@ def evaluate(spec: EvalSpec, results: str) -> dict[str, Any]:
         if cached["checkpoint_sha256"] == digest:
             return {**spec.tags, **cached["record"], "spec": spec_to_dict(spec)}
     model = load_checkpoint(results, spec.run, spec.algorithm, spec.checkpoint)
-    venv = FreeFlightVecEnv(min(spec.n_envs, spec.scenarios.n), **spec.env_kwargs)
+    venv = resolve_vec_env(spec.vec_env)(min(spec.n_envs, spec.scenarios.n), **spec.env_kwargs)
     env = venv if spec.attack is None else _attacked(venv, model, spec.attack)
     metrics = evaluate_safety(model, env, scenarios=spec.scenarios.pairs())
     record: dict[str, Any] = {"name": spec.run, "checkpoint": spec.checkpoint, "scenarios": spec.scenarios.n}

@@ -225,7 +225,8 @@ def reproduce(
     if "train" in stages:
         backend.run(specs, results, "training")
     runs = {record["name"]: record for record in layout.run_records()}
-    missing = [spec.name for spec in specs if spec.name not in runs]
+    # The evaluations need the main runs; the k-curve runs only feed a figure.
+    missing = [spec.name for spec in specs if spec.tags["k"] is None and spec.name not in runs]
     if missing and set(stages) & {"table", "routes", "attacks"}:
         raise FileNotFoundError(f"runs not finished in {results}/runs: {missing}; run the 'train' stage first")
     suffix = "" if checkpoint == "selected" else f".{checkpoint}"

@@ -18,19 +18,36 @@ from experiments.settings import as_json_data, evaluation_env_kwargs, load_setti
 
 #: Algorithms by name; any other class is named ``"package.module:Class"``.
 ALGORITHMS = {"DQN": "stable_baselines3:DQN", "SafeDQN": "sb3_safedqn:SafeDQN"}
+#: VecEnv classes by name, called as ``cls(n_envs, **env_kwargs)``; any other is ``"package.module:Class"``.
+VEC_ENVS = {"FreeFlightVecEnv": "freeflight:FreeFlightVecEnv"}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 TIMINGS = ("always", "uniform", "st")
 TARGETS = ("goal", "safety", "total")
 PERTURBATIONS = ("fgsm", "pgd")
 
 
-def resolve_algorithm(name: str) -> type:
-    """The SB3 algorithm class for ``"DQN"``, ``"SafeDQN"`` or ``"package.module:Class"``."""
-    path = ALGORITHMS.get(name, name)
+def _resolve(name: str, aliases: dict[str, str], what: str) -> type:
+    path = aliases.get(name, name) if isinstance(name, str) else ""
     module_name, _, class_name = path.partition(":")
     if not class_name:
-        raise ValueError(f"algorithm must be one of {sorted(ALGORITHMS)} or 'package.module:Class', got {name!r}")
+        raise ValueError(f"{what} must be one of {sorted(aliases)} or 'package.module:Class', got {name!r}")
     return getattr(importlib.import_module(module_name), class_name)
+
+
+def resolve_algorithm(name: str) -> type:
+    """The SB3 algorithm class for ``"DQN"``, ``"SafeDQN"`` or ``"package.module:Class"``."""
+    return _resolve(name, ALGORITHMS, "algorithm")
+
+
+def resolve_vec_env(name: str) -> type:
+    """The VecEnv class for ``"FreeFlightVecEnv"`` or ``"package.module:Class"``."""
+    return _resolve(name, VEC_ENVS, "vec_env")
+
+
+def _check_class_name(what: str, value: Any, aliases: dict[str, str]) -> None:
+    """The form of a class name, checked when a spec is made (the import happens in the job)."""
+    if not (isinstance(value, str) and (value in aliases or re.match(r"^[\w.]+:\w+$", value))):
+        raise ValueError(f"{what} must be one of {sorted(aliases)} or 'package.module:Class', got {value!r}")
 
 
 def _check_int(name: str, value: Any, minimum: int) -> None:
@@ -85,7 +102,7 @@ class TrainSpec:
     :param algorithm: ``"DQN"``, ``"SafeDQN"`` or ``"package.module:Class"``.
     :param timesteps: training transitions, all envs together.
     :param seed: the model's seed.
-    :param env_kwargs: the training ``FreeFlightVecEnv``'s settings.
+    :param env_kwargs: the training env's settings.
     :param hyperparameters: the algorithm's constructor arguments (``learning_rate`` may be a
         schedule, see :mod:`experiments.schedules`).
     :param validation: the scenarios of the training curve and of checkpoint selection.
@@ -94,6 +111,7 @@ class TrainSpec:
     :param n_envs: training envs stepped together.
     :param policy: the policy name.
     :param validation_n_envs: envs of the validation evaluation.
+    :param vec_env: the VecEnv class of training and validation, ``cls(n_envs, **env_kwargs)``.
     :param tags: labels copied into the run record (``model``, ``k``, ...); they do not change training.
     """
 
@@ -109,12 +127,13 @@ class TrainSpec:
     n_envs: int = 16
     policy: str = "MlpPolicy"
     validation_n_envs: int = 50
+    vec_env: str = "FreeFlightVecEnv"
     tags: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _check_name("TrainSpec.name", self.name)
-        if not isinstance(self.algorithm, str):
-            raise TypeError(f"TrainSpec.algorithm must be a name, got {self.algorithm!r}")
+        _check_class_name("TrainSpec.algorithm", self.algorithm, ALGORITHMS)
+        _check_class_name("TrainSpec.vec_env", self.vec_env, VEC_ENVS)
         for name, minimum in (("timesteps", 1), ("seed", 0), ("eval_every", 1), ("n_envs", 1), ("validation_n_envs", 1)):
             _check_int(f"TrainSpec.{name}", getattr(self, name), minimum)
         if self.eval_every % self.n_envs or self.timesteps % self.eval_every:
@@ -177,7 +196,7 @@ class EvalSpec:
 
     :param run: the run's name.
     :param algorithm: its algorithm (to load the checkpoint).
-    :param env_kwargs: the evaluation ``FreeFlightVecEnv``'s settings.
+    :param env_kwargs: the evaluation env's settings.
     :param scenarios: the paired scenarios.
     :param checkpoint: ``"selected"`` (best validation score) or ``"last"``.
     :param n_envs: envs of the evaluation.
@@ -185,6 +204,7 @@ class EvalSpec:
     :param keep_episodes: keep the per-episode records (Table 1 pools them over seeds).
     :param probe_steps: also record the attack's clean preference values over this many steps of
         seeded episodes (the strategically-timed attacks set beta from them).
+    :param vec_env: the VecEnv class, ``cls(n_envs, **env_kwargs)``.
     :param tags: labels copied into the record (``model``, ``routes``, ``figure``, ...).
     """
 
@@ -198,10 +218,13 @@ class EvalSpec:
     attack: AttackSpec | None = None
     keep_episodes: bool = False
     probe_steps: int = 0
+    vec_env: str = "FreeFlightVecEnv"
     tags: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _check_name("EvalSpec.run", self.run)
+        _check_class_name("EvalSpec.algorithm", self.algorithm, ALGORITHMS)
+        _check_class_name("EvalSpec.vec_env", self.vec_env, VEC_ENVS)
         if self.checkpoint not in ("selected", "last"):
             raise ValueError(f"EvalSpec.checkpoint must be 'selected' or 'last', got {self.checkpoint!r}")
         _check_int("EvalSpec.n_envs", self.n_envs, 1)
@@ -296,4 +319,6 @@ def evaluation_of(record: dict[str, Any], n_routes: int, scenarios: ScenarioSet,
     from experiments.records import record_algorithm
 
     env = {**evaluation_env_kwargs(record["env"]), "n_routes": n_routes}
+    if "spec" in record and "vec_env" not in options:
+        options["vec_env"] = record["spec"]["vec_env"]
     return EvalSpec(run=record["name"], algorithm=record_algorithm(record), env_kwargs=env, scenarios=scenarios, **options)

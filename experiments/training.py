@@ -29,7 +29,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 
 from experiments.records import ResultsLayout, read_json, write_json
 from experiments.schedules import build_learning_rate
-from experiments.specs import TrainSpec, resolve_algorithm, spec_to_dict
+from experiments.specs import TrainSpec, resolve_algorithm, resolve_vec_env, spec_to_dict
 
 STATE = "state.json"
 
@@ -181,7 +181,6 @@ def train(spec: TrainSpec, results: str, callback: BaseCallback | None = None) -
     :raises ValueError: when a finished record of this name was trained by another spec.
     :raises RuntimeError: when a callback stopped training before the spec's timesteps.
     """
-    from freeflight import FreeFlightVecEnv
     from stable_baselines3.common.vec_env import VecMonitor
 
     from sb3_safedqn.evaluation import SafetyEvalCallback
@@ -203,9 +202,10 @@ def train(spec: TrainSpec, results: str, callback: BaseCallback | None = None) -
     ):
         _adopt_old_script_checkpoint(spec, layout, work)
 
-    train_env = VecMonitor(FreeFlightVecEnv(spec.n_envs, **spec.env_kwargs))
+    vec_env = resolve_vec_env(spec.vec_env)
+    train_env = VecMonitor(vec_env(spec.n_envs, **spec.env_kwargs))
     # No more envs than scenarios: each scenario's outcome depends on its seed alone, not on the batch.
-    validation_env = FreeFlightVecEnv(min(spec.validation_n_envs, spec.validation.n), **spec.validation_env_kwargs)
+    validation_env = vec_env(min(spec.validation_n_envs, spec.validation.n), **spec.validation_env_kwargs)
     if os.path.exists(state_path):
         state = read_json(state_path)
         cls = resolve_algorithm(spec.algorithm)

@@ -89,6 +89,10 @@ def test_specs_refuse_bad_input_with_clear_errors():
         dataclasses.replace(spec, hyperparameters={"learning_rate": "cosine"})
     with pytest.raises(TypeError, match="JSON data"):
         dataclasses.replace(spec, tags={"f": len})
+    with pytest.raises(ValueError, match="algorithm must be one of"):
+        dataclasses.replace(spec, algorithm="sb3_safedqn.SafeDQN")
+    with pytest.raises(ValueError, match="vec_env must be one of"):
+        dataclasses.replace(spec, vec_env="gym")
     with pytest.raises(ValueError, match="timing"):
         AttackSpec(0.03, "sometimes", "safety")
     with pytest.raises(ValueError, match="needs a value"):
