@@ -61,13 +61,18 @@ def _probe_preferences(spec: EvalSpec, model: Any) -> list[float]:
     return values
 
 
+def cache_file(spec: EvalSpec, results: str) -> str:
+    """Where the finished evaluation ``spec`` is cached in the results folder."""
+    return ResultsLayout(results).evaluation_cache(f"{spec.run}.{spec.checkpoint}.{spec_key(spec)}")
+
+
 def evaluate(spec: EvalSpec, results: str) -> dict[str, Any]:
     """Run the evaluation ``spec`` describes and return its record (cached in the results folder)."""
     from sb3_safedqn.evaluation import evaluate_safety
 
     layout = ResultsLayout(results)
     checkpoint = layout.checkpoint(spec.run, spec.checkpoint)
-    cache = layout.evaluation_cache(f"{spec.run}.{spec.checkpoint}.{spec_key(spec)}")
+    cache = cache_file(spec, results)
     digest = _digest(checkpoint) if os.path.exists(checkpoint) else None
     if digest is not None and os.path.exists(cache):
         cached = read_json(cache)

@@ -8,7 +8,8 @@ scenarios, attack them, and write Table 1 and the figures (``make reproduce``).
     python -m experiments.paper --results results/paper --stages table   # evaluate finished runs only
 
 Resumable: a finished run or evaluation is skipped, an interrupted run continues from its last
-checkpoint. Jobs run on a backend (``--backend local``: a process pool, one job per core).
+checkpoint. Jobs run on a backend: ``--backend local`` (the default), a process pool with one job per
+core; ``--backend ray [--address auto|ray://host:port]``, one Ray task per job (docs/scaling.md).
 Outputs in ``--results``: table1.json, table1.md, runs/*.json (training curves), routes.json,
 attacks.json and figures/*.png (see docs/reproduction.md).
 """
@@ -26,7 +27,7 @@ import numpy as np
 
 from experiments import aggregate, attack_plan, figures
 from experiments.records import ResultsLayout, read_json, write_json
-from experiments.runner import BACKENDS, Backend, make_backend
+from experiments.runner import BACKENDS, STORAGES, Backend, make_backend, working_dir_runtime_env
 from experiments.settings import load_settings
 from experiments.specs import EvalSpec, ScenarioSet, TrainSpec, evaluation_of, training_spec
 
@@ -268,12 +269,41 @@ def reproduce(
 STAGES = ("train", "table", "routes", "attacks", "figures")
 
 
+def backend_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, Any]:
+    """The chosen backend's options from the command line; an option of the other backend is an error."""
+    if args.backend == "local":
+        given = [flag for flag, value in (("--address", args.address), ("--working-dir", args.working_dir)) if value]
+        if given or args.storage != "shared":
+            parser.error(f"{', '.join(given) or '--storage'} is for --backend ray")
+        return {"processes": (os.cpu_count() or 1) if args.processes is None else args.processes}
+    if args.address is not None and args.processes is not None:
+        parser.error("--processes sets the CPUs of a local Ray; a cluster (--address) has its own")
+    runtime_env = None if args.working_dir is None else working_dir_runtime_env(args.working_dir)
+    return {"address": args.address, "num_cpus": args.processes, "storage": args.storage, "runtime_env": runtime_env}
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m experiments.paper", description=__doc__.splitlines()[0])
     parser.add_argument("--budget", choices=sorted(budgets()), default="default")
     parser.add_argument("--results", default="results", help="results folder (default: results)")
-    parser.add_argument("--backend", choices=sorted(BACKENDS), default="local")
-    parser.add_argument("--processes", type=int, default=os.cpu_count() or 1, help="local backend: worker processes")
+    parser.add_argument("--backend", choices=sorted(BACKENDS), default="local", help="how jobs run (default: local)")
+    parser.add_argument(
+        "--processes", type=int, default=None,
+        help="worker processes of the local backend, or CPUs of a local Ray that --backend ray starts (default: all cores)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--address", default=None,
+        help="ray backend: the cluster to join, 'auto' or 'ray://host:port' (default: start a local Ray)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--storage", choices=STORAGES, default="shared",
+        help="ray backend: workers write to --results, the same path on every node (shared), or send their files "
+        "back to this driver through Ray's object store (driver)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--working-dir", default=None,
+        help="ray backend: send this checkout (the repository's root) to the workers, for nodes that lack it",
+    )  # fmt: skip
     parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated, from {','.join(STAGES)}")
     parser.add_argument(
         "--checkpoint", choices=("selected", "last"), default="selected",
@@ -295,7 +325,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         write_table_markdown(layout, rows, budgets()[rows[0]["budget"]], layout.run_records())
         return
     started = time.time()
-    with make_backend(args.backend, processes=args.processes) as backend:
+    with make_backend(args.backend, **backend_options(parser, args)) as backend:
         reproduce(budgets()[args.budget], backend, args.results, stages, checkpoint=args.checkpoint)
     print(f"done in {(time.time() - started) / 60:.1f} min; see {args.results}/table1.md and {args.results}/figures/")
 
