@@ -1,7 +1,8 @@
-# The FreeFlight training settings of this repository, in rl-zoo3's format (keyed by env id).
+# The training settings of this repository, in rl-zoo3's format (keyed by env id).
 # Read by the experiments (python -m experiments.paper, through experiments.settings), the demo
-# (examples/train_safedqn_freeflight.py) and rl-zoo3 (--conf-file hyperparams/safedqn.yml).
-# DQN and SafeDQN train with the same settings, so dqn.yml is a link to this file.
+# (examples/train_safedqn_freeflight.py) and rl-zoo3 (python -m sb3_safedqn.zoo train, which reads
+# this folder by default; see docs/zoo.md). DQN and SafeDQN train with the same settings, so
+# dqn.yml is a link to this file.
 #
 # env_kwargs are the training env's settings. They differ from the paper's setup in three
 # documented and measured ways (docs/reproduction.md, python -m experiments.ablation):
@@ -40,3 +41,27 @@ freeflight/FreeFlight-v0:
   exploration_final_eps: 0.02
   gamma: 0.99
   policy_kwargs: "dict(net_arch=[128, 64, 32])"
+
+# highway-env's highway-fast-v0 (python -m sb3_safedqn.zoo train --algo safedqn --env highway-fast-v0
+# --gym-packages highway_env). Its reward is a normalised mix of terms, reported one by one in
+# info["rewards"]; sb3_safedqn.wrappers.RewardTermsToSplit makes the reward split: the total is
+# highway-env's own weighting (its default config: collision -1, right lane 0.1, high speed 0.4),
+# unnormalised, and the collision term is the safety part. The hyperparameters are highway-env's
+# DQN example's (scripts/sb3_highway_dqn.py), for DQN and SafeDQN alike.
+highway-fast-v0:
+  n_timesteps: !!float 2e4
+  policy: 'MlpPolicy'
+  env_wrapper:
+    - sb3_safedqn.wrappers.RewardTermsToSplit:
+        weights: {collision_reward: -1.0, right_lane_reward: 0.1, high_speed_reward: 0.4}
+        safety_terms: [collision_reward]
+  learning_rate: !!float 5e-4
+  buffer_size: 15000
+  learning_starts: 200
+  batch_size: 32
+  gamma: 0.8
+  train_freq: 1
+  gradient_steps: 1
+  target_update_interval: 50
+  exploration_fraction: 0.7
+  policy_kwargs: "dict(net_arch=[256, 256])"
