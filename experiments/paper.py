@@ -327,7 +327,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     started = time.time()
     with make_backend(args.backend, **backend_options(parser, args)) as backend:
         reproduce(budgets()[args.budget], backend, args.results, stages, checkpoint=args.checkpoint)
-    print(f"done in {(time.time() - started) / 60:.1f} min; see {args.results}/table1.md and {args.results}/figures/")
+    print(
+        f"done in {(time.time() - started) / 60:.1f} min (the jobs: {backend.job_cpu_seconds / 3600:.2f} CPU-hours); "
+        f"see {args.results}/table1.md and {args.results}/figures/"
+    )
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ import os
 import shutil
 import socket
 import tempfile
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
@@ -62,6 +63,9 @@ class JobsFailed(RuntimeError):
 class Backend(Protocol):
     """Runs jobs (see the module docstring); a context manager that stops its workers on exit, at once on an error."""
 
+    #: CPU seconds the jobs took in their worker processes, summed over every run.
+    job_cpu_seconds: float
+
     def run(self, specs: Sequence[Spec], results: str, label: str = "jobs") -> list[dict[str, Any]]: ...
 
     def close(self) -> None: ...
@@ -71,12 +75,14 @@ class Backend(Protocol):
     def __exit__(self, *exc_info: Any) -> None: ...
 
 
-def _guarded(item: tuple[int, Spec, str]) -> tuple[int, dict[str, Any] | None, str | None]:
+def _guarded(item: tuple[int, Spec, str]) -> tuple[int, dict[str, Any] | None, str | None, float]:
+    """(index, record or None, traceback or None, the job's CPU seconds in this process)."""
     index, spec, results = item
+    started = time.process_time()
     try:
-        return index, execute(spec, results), None
+        return index, execute(spec, results), None, time.process_time() - started
     except Exception:
-        return index, None, traceback.format_exc()
+        return index, None, traceback.format_exc(), time.process_time() - started
 
 
 class LocalBackend:
@@ -92,6 +98,8 @@ class LocalBackend:
         if not isinstance(processes, int) or isinstance(processes, bool) or processes < 1:
             raise ValueError(f"processes must be an int >= 1, got {processes!r}")
         self.processes, self.progress = processes, progress
+        #: CPU seconds the jobs took in their worker processes, summed over every run (failed ones included).
+        self.job_cpu_seconds = 0.0
         self._pool: Any = None
 
     def run(self, specs: Sequence[Spec], results: str, label: str = "jobs") -> list[dict[str, Any]]:
@@ -104,7 +112,8 @@ class LocalBackend:
         records: list[dict[str, Any] | None] = [None] * len(specs)
         failures: list[tuple[Spec, str]] = []
         with tqdm(total=len(specs), desc=label, unit=" jobs", disable=not self.progress) as bar:
-            for index, record, error in self._map(items):
+            for index, record, error, cpu_seconds in self._map(items):
+                self.job_cpu_seconds += cpu_seconds
                 if error is not None:
                     failures.append((specs[index], error))
                     bar.write(f"{label}: job {index} ({type(specs[index]).__name__}) failed; the others go on")
@@ -211,10 +220,15 @@ class RayBackend:
         except ImportError as error:
             raise ImportError('the ray backend needs Ray: pip install "sb3-safedqn[ray]"') from error
         self.storage, self.retries, self.progress, self.job, self.worker_dir = storage, retries, progress, job, worker_dir
+        #: CPU seconds the jobs took in their worker processes, summed over every run and attempt.
+        self.job_cpu_seconds = 0.0
         self._ray = ray
         self._owns_ray = not ray.is_initialized()
         if self._owns_ray:
-            ray.init(address=address, num_cpus=num_cpus, runtime_env=runtime_env, **init_kwargs)
+            # A local Ray's workers import the code this driver runs, wherever it was imported from
+            # (not only what the driver's folder or an installed copy holds).
+            job_env = runtime_env if runtime_env is not None or address is not None else _local_code_env()
+            ray.init(address=address, num_cpus=num_cpus, runtime_env=job_env, **init_kwargs)
         elif address is not None or num_cpus is not None or init_kwargs:
             raise ValueError("Ray is already initialised in this process: pass no address, num_cpus or ray.init arguments")
         # Retries are the driver's (``retries``), so that every failure is reported and counted alike.
@@ -241,6 +255,7 @@ class RayBackend:
                 index, attempt = self._pending.pop(ref)
                 spec = specs[index]
                 outcome = self._outcome(ref)
+                self.job_cpu_seconds += outcome["cpu_seconds"]
                 if outcome["error"] is None:
                     _write_outputs(results, outcome["outputs"])
                     records[index] = outcome["record"]
@@ -281,7 +296,8 @@ class RayBackend:
         try:
             return self._ray.get(ref)
         except self._ray.exceptions.RayError as error:  # the worker died, or the task could not run
-            return {"record": None, "outputs": {}, "error": f"{type(error).__name__}: {error}", "node": None}
+            error_text = f"{type(error).__name__}: {error}"
+            return {"record": None, "outputs": {}, "error": error_text, "node": None, "cpu_seconds": 0.0}
 
     def close(self) -> None:
         """Stop Ray if this backend started it."""
@@ -316,6 +332,22 @@ def working_dir_runtime_env(root: str = ".", excludes: Sequence[str] = ()) -> di
     return {"working_dir": root, "py_modules": [freeflight], "excludes": left_behind}
 
 
+def _local_code_env() -> dict[str, Any]:
+    """A runtime environment whose PYTHONPATH starts with the folders this process imports
+    ``experiments``, ``sb3_safedqn`` and ``freeflight`` from."""
+    import importlib.util
+
+    folders: list[str] = []
+    for package in ("experiments", "sb3_safedqn", "freeflight"):
+        found = importlib.util.find_spec(package)
+        if found is not None and found.submodule_search_locations:
+            folder = os.path.dirname(os.path.abspath(list(found.submodule_search_locations)[0]))
+            if folder not in folders:
+                folders.append(folder)
+    existing = [entry for entry in os.environ.get("PYTHONPATH", "").split(os.pathsep) if entry and entry not in folders]
+    return {"env_vars": {"PYTHONPATH": os.pathsep.join(folders + existing)}}
+
+
 def _job_name(spec: Spec) -> str:
     return spec.name if isinstance(spec, TrainSpec) else f"{spec.run}.{spec.checkpoint}"
 
@@ -338,14 +370,16 @@ def _ray_task(
     """One Ray task: the job's record (or the traceback) and, with driver storage, the files it wrote."""
     import ray
 
-    node = ray.get_runtime_context().get_node_id()
+    started = time.process_time()
+    outcome: dict[str, Any] = {"record": None, "outputs": {}, "error": None, "node": ray.get_runtime_context().get_node_id()}
     try:
         if storage == "shared":
-            return {"record": job(spec, results), "outputs": {}, "error": None, "node": node}
-        record, outputs = _run_in_own_folder(job, spec, results, files, worker_dir)
-        return {"record": record, "outputs": outputs, "error": None, "node": node}
+            outcome["record"] = job(spec, results)
+        else:
+            outcome["record"], outcome["outputs"] = _run_in_own_folder(job, spec, results, files, worker_dir)
     except Exception:
-        return {"record": None, "outputs": {}, "error": traceback.format_exc(), "node": node}
+        outcome["error"] = traceback.format_exc()
+    return {**outcome, "cpu_seconds": time.process_time() - started}
 
 
 def _run_in_own_folder(

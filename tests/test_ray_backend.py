@@ -72,6 +72,7 @@ def local_outputs(tmp_path_factory):
     results = tmp_path_factory.mktemp("local")
     with LocalBackend(processes=1, progress=False) as backend:
         paper.reproduce(TINY_BUDGET, backend, str(results), ("train", "table"), models=MODELS, k_curves=False)
+    assert backend.job_cpu_seconds > 0
     return outputs(results)
 
 
@@ -80,7 +81,7 @@ def test_the_ray_backend_gives_the_local_backends_records(storage, local_outputs
     results, workers = tmp_path / "results", tmp_path / "workers"
     with RayBackend(storage=storage, progress=False, worker_dir=str(workers)) as backend:
         paper.reproduce(TINY_BUDGET, backend, str(results), ("train", "table"), models=MODELS, k_curves=False)
-    assert outputs(results) == local_outputs
+    assert outputs(results) == local_outputs and backend.job_cpu_seconds > 0
     layout = ResultsLayout(str(results))
     for which in ("selected", "last"):
         assert os.path.getsize(layout.checkpoint("SafeDQN-X-seed0", which)) > 0
