@@ -131,3 +131,51 @@ def test_vec_normalize_scales_both_parts_alike():
     # The unscaled safety parts are exactly the env's (0 or -0.5).
     assert set(np.unique(raw)) <= {0.0, -0.5}
     assert th.all(samples.safety_rewards <= 0)
+
+
+# ------------------------------------------------------------------- values float32 cannot hold; positive safety parts
+@pytest.mark.parametrize(
+    "safety, reward, error, match",
+    [
+        (-1e39, -1e39, SafetyRewardError, "beyond float32's finite range"),
+        (0.0, 1e39, ValueError, "reward of env 1 is 1e\\+39.*float32"),
+        (0.0, -np.inf, ValueError, "reward of env 1 is -inf"),
+        (0.0, np.nan, ValueError, "reward of env 1 is nan"),
+        (-3e38, 3e38, ValueError, "goal part of the reward of env 1"),  # goal = 6e38
+        (0.5, 0.5, SafetyRewardError, "must be <= 0"),
+        (1e39, 1e39, SafetyRewardError, "must be <= 0"),
+    ],
+)
+def test_values_the_buffer_cannot_store_faithfully_are_refused(safety, reward, error, match):
+    buffer = SafetyReplayBuffer(10, OBS_SPACE, ACTION_SPACE, "cpu", n_envs=2)
+    obs = np.zeros((2, 3), np.float32)
+    with pytest.raises(error, match=match):
+        infos = [{"safety_reward": 0.0}, {"safety_reward": safety}]
+        buffer.add(obs, obs, np.zeros(2), np.array([0.0, reward]), np.zeros(2), infos)
+    assert buffer.pos == 0 and not buffer.full
+    assert np.isfinite(buffer.rewards).all() and np.isfinite(buffer.safety_rewards).all()
+
+
+def test_a_positive_safety_reward_is_refused_during_learn():
+    class BonusEnv(SplitRewardEnv):
+        def step(self, action):
+            obs, reward, terminated, truncated, info = super().step(action)
+            return obs, reward + 0.5, terminated, truncated, {**info, "safety_reward": 0.5}
+
+    model = SafeDQN("MlpPolicy", BonusEnv(), learning_starts=5, buffer_size=50, seed=0)
+    with pytest.raises(SafetyRewardError, match=r"info\['safety_reward'\] of env 0 is 0.5.*<= 0.*CostToSafetyReward"):
+        model.learn(10)
+
+
+def test_a_refused_replay_buffer_leaves_the_model_working(tmp_path):
+    from stable_baselines3 import DQN
+
+    dqn = DQN("MlpPolicy", SplitRewardEnv(), learning_starts=10, buffer_size=100, seed=0).learn(20)
+    dqn.save_replay_buffer(tmp_path / "plain.pkl")
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), learning_starts=10, buffer_size=100, batch_size=8, seed=0).learn(20)
+    buffer = model.replay_buffer
+    with pytest.raises(ValueError, match="holds no safety rewards"):
+        model.load_replay_buffer(tmp_path / "plain.pkl")
+    assert model.replay_buffer is buffer
+    model.learn(20, reset_num_timesteps=False)  # trains on its own buffer, as before
+    assert model.replay_buffer.pos == 40

@@ -1,5 +1,7 @@
 """SafeDQN: run, save/load, determinism and multi-env (the sb3-contrib pattern), plus its own internals."""
 
+import pathlib
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -11,7 +13,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_safedqn import SafeDQN, SafetyRewardError, ThresholdRule, safe_greedy
-from sb3_safedqn.safedqn import safe_td_losses
+from sb3_safedqn.safedqn import SafeDQNPolicy, safe_td_losses
 from tests.envs import DictSplitRewardEnv, HazardShortcutEnv, ImageSplitRewardEnv, SplitRewardEnv
 
 SMALL = dict(learning_starts=30, buffer_size=1000, batch_size=16, train_freq=1, target_update_interval=20, seed=0)
@@ -410,3 +412,86 @@ def test_target_network_stays_in_eval_mode_while_training():
     model.policy.set_training_mode(True)
     assert model.q_net.training and not model.q_net_target.training
     assert not any(module.training for module in model.q_net_target.modules())
+
+
+# ----------------------------------------------------------------------------- the threshold's one owner; load; predict
+def test_the_policy_rule_is_the_one_owner_of_the_threshold():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold="median", **SMALL)
+    rule = model.policy.threshold_rule
+    assert model.q_net.threshold is rule and model.q_net_target.threshold is rule
+    assert model.safety_threshold == "median" == model.policy.safety_threshold
+    assert "_safety_threshold" not in vars(model)
+    model.safety_threshold = "margin:0.1"
+    assert model.q_net.threshold is rule and model.q_net_target.threshold is rule and rule.spec == "margin:0.1"
+
+
+def test_load_applies_a_given_safety_threshold(tmp_path):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold="mean", **SMALL)
+    model.save(tmp_path / "m.zip")
+    obs = np.random.default_rng(5).random((16, 4)).astype(np.float32)
+    loaded = SafeDQN.load(tmp_path / "m.zip", safety_threshold=-0.2)
+    assert loaded.safety_threshold == -0.2 and loaded.q_net_target.threshold.spec == -0.2
+    np.testing.assert_array_equal(loaded.explain(obs).threshold, np.full(16, -0.2, np.float32))
+    loaded.save(tmp_path / "again.zip")
+    assert SafeDQN.load(tmp_path / "again.zip").safety_threshold == -0.2
+    with pytest.raises(ValueError, match="safety_threshold"):
+        SafeDQN.load(tmp_path / "m.zip", safety_threshold="biggest")
+
+
+def test_predict_has_no_side_effects_and_rollouts_count_their_decisions():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), exploration_initial_eps=0.0, exploration_final_eps=0.0, **SMALL)
+    model.learn(80, log_interval=None)  # never dumps the logs, so the counts accumulate
+    assert model._greedy_decisions == 80 - SMALL["learning_starts"]  # every decision after the warm-up is greedy
+    counts = (model._greedy_decisions, model._safety_overrides, model._safety_value_sum)
+    obs = np.random.default_rng(6).random((32, 4)).astype(np.float32)
+    for deterministic in (False, True):
+        model.predict(obs, deterministic=deterministic)
+        model.predict(obs[0], deterministic=deterministic)
+    assert (model._greedy_decisions, model._safety_overrides, model._safety_value_sum) == counts
+
+
+#: The actions the code before the act-path rework took on 300 observations drawn from the space with
+#: ``np.random.default_rng(0).uniform(low, high)`` (results/checkpoints/SafeDQN-X-seed0.selected.zip, mean rule).
+COMMITTED_CHECKPOINT = pathlib.Path(__file__).parents[1] / "results" / "checkpoints" / "SafeDQN-X-seed0.selected.zip"
+COMMITTED_ACTIONS = (
+    "56766876766668166206577673167652666868865875726765566685165865863866666685257625668678358658535858676576767"
+    "68588065666556786685356685566578681636557252666768282053166666666665726756863677778555786656615626266666066"
+    "63868668507365656565666551656335566867575866565666666126687656666665686756665663668066"
+)
+
+
+def test_a_committed_checkpoint_loads_and_acts_as_before():
+    model = SafeDQN.load(COMMITTED_CHECKPOINT)
+    space = model.observation_space
+    obs = np.random.default_rng(0).uniform(space.low, space.high, size=(300, *space.shape)).astype(np.float32)
+    actions, _ = model.predict(obs, deterministic=True)
+    assert model.safety_threshold == "mean" and model.largest_safety_penalty == 0.0
+    assert "".join(map(str, actions.tolist())) == COMMITTED_ACTIONS
+    np.testing.assert_allclose(model.explain(obs[:2]).threshold, [0.15332, 0.08984], atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- refusals with a clear message
+def test_an_env_id_meets_the_same_checks_as_an_env():
+    with pytest.raises(ValueError, match="Discrete action space"):
+        SafeDQN("MlpPolicy", "Pendulum-v1")
+    assert isinstance(SafeDQN("MlpPolicy", "CartPole-v1", buffer_size=10).action_space, gym.spaces.Discrete)
+
+
+def test_loading_a_dqn_file_says_it_holds_a_dqn(tmp_path):
+    DQN("MlpPolicy", SplitRewardEnv(), buffer_size=10).save(tmp_path / "dqn.zip")
+    with pytest.raises(ValueError, match=r"does not hold a SafeDQN model.*DQNPolicy.*DQN\.load"):
+        SafeDQN.load(tmp_path / "dqn.zip")
+    with pytest.raises(ValueError, match="needs a SafeDQNPolicy"):
+        SafeDQN(DQN.policy_aliases["MlpPolicy"], SplitRewardEnv())
+
+
+def test_dqn_load_of_a_safedqn_file_acts_by_the_rule_but_refuses_to_train(tmp_path):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), **SMALL).learn(60)
+    model.save(tmp_path / "safe.zip")
+    as_dqn = DQN.load(tmp_path / "safe.zip", env=SplitRewardEnv())
+    obs = np.random.default_rng(7).random((64, 4)).astype(np.float32)
+    np.testing.assert_array_equal(as_dqn.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    with pytest.raises(TypeError, match=r"cannot be trained through forward\(\).*SafeDQN\.load"):
+        as_dqn.learn(20, reset_num_timesteps=False)
+    with pytest.raises(TypeError, match="cannot be trained"):
+        DQN(SafeDQNPolicy, SplitRewardEnv(), learning_starts=5, train_freq=1, buffer_size=50).learn(10)

@@ -11,7 +11,7 @@ from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import TensorDict
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_safedqn.common.safety import extract_safety_rewards
+from sb3_safedqn.common.safety import check_stored_rewards, extract_safety_rewards
 
 
 class SafetyReplayBufferSamples(NamedTuple):
@@ -41,13 +41,16 @@ class SafetyRewardStorage:
 
     ``add`` reads ``infos[i][safety_key]`` for every env and raises
     :class:`~sb3_safedqn.common.safety.SafetyRewardError` before storing anything when it is
-    missing or not finite. At sampling, ``goal = total - safety``. Under ``VecNormalize(norm_reward=True)``
+    missing, not a finite number, positive, or beyond float32's range; a total reward (or goal part)
+    that float32 would store as inf or NaN raises a ``ValueError``. ``latest_safety_rewards`` holds
+    the safety parts of the last ``add``. At sampling, ``goal = total - safety``. Under ``VecNormalize(norm_reward=True)``
     both parts are divided by the same return standard deviation, so they still add up to the
     scaled total; they are not clipped (clipping each part would break the sum).
     """
 
     safety_key: str
     safety_rewards: np.ndarray
+    latest_safety_rewards: np.ndarray
     rewards: np.ndarray
     n_envs: int
     buffer_size: int
@@ -72,12 +75,16 @@ class SafetyRewardStorage:
         )
         self.safety_key = safety_key
         self.safety_rewards = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
+        self.latest_safety_rewards = np.zeros(self.n_envs, dtype=np.float32)
 
     def add(
         self, obs: Any, next_obs: Any, action: np.ndarray, reward: np.ndarray, done: np.ndarray, infos: list[dict[str, Any]]
     ) -> None:
-        # First: a bad info raises before anything is stored.
-        self.safety_rewards[self.pos] = extract_safety_rewards(infos, self.safety_key, self.n_envs)
+        # First: a bad info or reward raises before anything is stored.
+        safety = extract_safety_rewards(infos, self.safety_key, self.n_envs)
+        check_stored_rewards(reward, safety)
+        self.safety_rewards[self.pos] = safety
+        self.latest_safety_rewards = safety
         super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]
 
     def _reward_parts(

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
@@ -11,7 +13,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Combine
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_safedqn.common.safety import SafeDecision, ThresholdRule, ThresholdSpec, safe_actions, safe_greedy
+from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, SafeDecision, ThresholdRule, ThresholdSpec, safe_actions, safe_greedy
 from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP
 
 DUELING_AGGREGATIONS = ("mean", "max")
@@ -46,7 +48,9 @@ class SafeQNetwork(BasePolicy):
     :param residual: residual hidden layers (the paper's).
     :param shared_trunk: one trunk for both heads.
     :param dueling_aggregation: ``"mean"`` or ``"max"``.
-    :param safety_threshold: the threshold of the safety rule that ``_predict`` applies.
+    :param safety_threshold: the rule ``_predict`` applies: a spec, or the policy's
+        :class:`~sb3_safedqn.common.safety.ThresholdRule` object, which the online and target
+        networks then share.
     :param normalize_images: divide image observations by 255.
     :param fused: compute both networks with batched matmuls (same results as one at a time).
     """
@@ -65,7 +69,7 @@ class SafeQNetwork(BasePolicy):
         residual: bool = False,
         shared_trunk: bool = False,
         dueling_aggregation: str = "mean",
-        safety_threshold: ThresholdSpec = "mean",
+        safety_threshold: ThresholdSpec | ThresholdRule = DEFAULT_THRESHOLD,
         normalize_images: bool = True,
         fused: bool = True,
     ) -> None:
@@ -80,7 +84,7 @@ class SafeQNetwork(BasePolicy):
         self.shared_trunk = shared_trunk
         self.dueling_aggregation = dueling_aggregation
         self.fused = fused
-        self.threshold = ThresholdRule(safety_threshold)
+        self.threshold = safety_threshold if isinstance(safety_threshold, ThresholdRule) else ThresholdRule(safety_threshold)
         self.n_trunks = 1 if shared_trunk else 2
         self.trunk = StackedMLP(self.n_trunks, features_dim, self.net_arch, activation_fn, residual)
         # One stacked layer gives both heads' value (column 0) and advantages (columns 1..n).
@@ -128,9 +132,21 @@ class SafeQNetwork(BasePolicy):
         return SafeQValues(q[GOAL], q[SAFETY], value[GOAL], value[SAFETY])
 
     def forward(self, obs: PyTorchObs) -> th.Tensor:
-        """Q_total = Q_goal + Q_safety."""
-        values = self.q_values(obs)
-        return values.q_goal + values.q_safety
+        """Q_total = Q_goal + Q_safety, for evaluation only.
+
+        :raises TypeError: when called to train (training mode with gradients): that is SB3's
+            ``DQN.train``, which would fit Q_goal + Q_safety to the total reward with a max
+            bootstrap, leaving the heads meaningless for the safety rule that acts. SafeDQN trains
+            each head on its own reward (``safe_td_losses``), never through ``forward``.
+        """
+        if self.training and th.is_grad_enabled():
+            raise TypeError(
+                "a SafeQNetwork cannot be trained through forward() (Q_goal + Q_safety): this is what DQN.train does "
+                "when a SafeDQN model was loaded with DQN.load or built as DQN(SafeDQNPolicy, ...). "
+                "Train it with sb3_safedqn.SafeDQN (SafeDQN.load); DQN.load is fine for predict and evaluation."
+            )
+        q, _ = self.stacked_q_values(obs)
+        return q[GOAL] + q[SAFETY]
 
     def decide(self, obs: PyTorchObs) -> tuple[SafeDecision, SafeQValues]:
         """The safety-threshold rule on a batch of observations, with the Q-values it used."""
@@ -166,7 +182,9 @@ class SafeDQNPolicy(BasePolicy):
 
     ``predict`` and ``_predict`` act by the safety-threshold rule, so ``model.predict``,
     ``evaluate_policy`` and ``EvalCallback`` all do. ``q_heads`` exposes the named heads to the
-    attacks.
+    attacks. The policy owns the rule: one :class:`~sb3_safedqn.common.safety.ThresholdRule`,
+    ``threshold_rule``, shared by both networks, and the largest safety penalty seen in training
+    (the buffer ``largest_safety_penalty``, saved with the weights), which the ``p%`` margins read.
 
     :param observation_space: observation space.
     :param action_space: a Discrete action space.
@@ -204,7 +222,7 @@ class SafeDQNPolicy(BasePolicy):
         residual: bool = False,
         shared_trunk: bool = False,
         dueling_aggregation: str = "mean",
-        safety_threshold: ThresholdSpec = "mean",
+        safety_threshold: ThresholdSpec = DEFAULT_THRESHOLD,
         fused: bool = True,
     ) -> None:
         if not isinstance(action_space, spaces.Discrete):
@@ -224,13 +242,14 @@ class SafeDQNPolicy(BasePolicy):
             raise ValueError(f"net_arch must be a list of positive layer sizes, got {net_arch!r}")
         if dueling_aggregation not in DUELING_AGGREGATIONS:
             raise ValueError(f"dueling_aggregation must be one of {DUELING_AGGREGATIONS}, got {dueling_aggregation!r}")
-        ThresholdRule(safety_threshold)  # validate early, with a clear message
+        self.threshold_rule = ThresholdRule(safety_threshold)
+        # The largest safety penalty seen in training, saved with the weights (the "p%" margins are relative to it).
+        self.register_buffer("largest_safety_penalty", th.zeros((), dtype=th.float32))
         self.net_arch = list(net_arch)
         self.activation_fn = activation_fn
         self.residual = bool(residual)
         self.shared_trunk = bool(shared_trunk)
         self.dueling_aggregation = dueling_aggregation
-        self.safety_threshold = safety_threshold
         self.fused = bool(fused)
         self._build(lr_schedule)
 
@@ -259,7 +278,7 @@ class SafeDQNPolicy(BasePolicy):
             residual=self.residual,
             shared_trunk=self.shared_trunk,
             dueling_aggregation=self.dueling_aggregation,
-            safety_threshold=self.safety_threshold,
+            safety_threshold=self.threshold_rule,
             normalize_images=self.normalize_images,
             fused=self.fused,
         ).to(self.device)
@@ -273,12 +292,29 @@ class SafeDQNPolicy(BasePolicy):
         self.q_net.set_training_mode(mode)
         self.training = mode
 
+    @property
+    def safety_threshold(self) -> ThresholdSpec:
+        """The spec of the safety rule (``threshold_rule.spec``)."""
+        return self.threshold_rule.spec
+
     def set_safety_threshold(self, spec: ThresholdSpec) -> None:
-        """Change the threshold of the safety rule, in the online and target networks."""
-        rule = ThresholdRule(spec)
-        self.safety_threshold = spec
-        self.q_net.threshold = rule
-        self.q_net_target.threshold = rule
+        """Change the safety rule in place: the online and target networks share it (validated first)."""
+        self.threshold_rule.set(spec)
+
+    def observe_safety_penalty(self, penalty: float) -> None:
+        """Record a safety penalty (-safety reward) seen in training; the scale of the ``p%`` margins is the largest."""
+        penalty = float(np.float32(penalty))  # as the saved buffer holds it, so a loaded policy decides alike
+        if penalty > self.threshold_rule.penalty_scale:
+            self.largest_safety_penalty.fill_(penalty)
+            self.threshold_rule.penalty_scale = penalty
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False) -> Any:
+        # Files saved before the penalty scale existed have no entry for it: no penalty recorded.
+        if "largest_safety_penalty" not in state_dict:
+            state_dict = {**state_dict, "largest_safety_penalty": th.zeros((), dtype=th.float32)}
+        result = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self.threshold_rule.penalty_scale = float(self.largest_safety_penalty)
+        return result
 
     def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
@@ -319,7 +355,7 @@ class SafeDQNPolicy(BasePolicy):
                 residual=self.residual,
                 shared_trunk=self.shared_trunk,
                 dueling_aggregation=self.dueling_aggregation,
-                safety_threshold=self.safety_threshold,
+                safety_threshold=self.threshold_rule.spec,
                 fused=self.fused,
             )
         )

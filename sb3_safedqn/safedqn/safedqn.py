@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import io
 import pathlib
+from collections.abc import Iterable
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import DQN
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from torch.nn import functional as F
@@ -21,7 +24,8 @@ from sb3_safedqn.common.buffers import (
     SafetyReplayBufferSamples,
     SafetyRewardStorage,
 )
-from sb3_safedqn.common.safety import ThresholdRule, ThresholdSpec, safe_actions
+from sb3_safedqn.common.resume import ResumableOffPolicy
+from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, ThresholdSpec, safe_actions
 from sb3_safedqn.explanation import SafetyExplanation, build_explanation
 from sb3_safedqn.safedqn.policies import (
     GOAL,
@@ -66,33 +70,25 @@ def safe_td_losses(
     actions = data.actions.long().view(1, batch, 1).expand(2, batch, 1)
     with th.no_grad():
         next_target, _ = q_net_target.stacked_q_values(data.next_observations, fused=fused)
-    if bootstrap == "joint":
-        # One online pass over [obs; next_obs] instead of two: the next-state half only picks a'
-        # (the loss reads the first half, so no gradient flows through the second).
-        both, values = q_net.stacked_q_values(_concat_observations(data.observations, data.next_observations), fused=fused)
-        current, safety_value = both[:, :batch], values[SAFETY, :batch]
-        with th.no_grad():
-            next_online = both[:, batch:].detach()
+        if bootstrap == "joint":
+            # The online pass over next_obs only picks a': outside the graph, so backward covers the batch alone.
+            next_online, _ = q_net.stacked_q_values(data.next_observations, fused=fused)
             next_actions = safe_actions(next_online[GOAL], next_online[SAFETY], q_net.threshold)
             next_value = next_target.gather(2, next_actions.view(1, batch, 1).expand(2, batch, 1))
-    else:
-        current, values = q_net.stacked_q_values(data.observations, fused=fused)
-        safety_value = values[SAFETY]
-        next_value = next_target.max(dim=2, keepdim=True).values
-    with th.no_grad():
+        else:
+            next_value = next_target.max(dim=2, keepdim=True).values
         rewards = th.stack([data.goal_rewards, data.safety_rewards])  # (2, batch, 1), in GOAL, SAFETY order
         target = rewards + (1 - data.dones) * gamma * next_value
+    current, values = q_net.stacked_q_values(data.observations, fused=fused)
     losses = F.smooth_l1_loss(current.gather(2, actions), target, reduction="none").mean(dim=(1, 2))
-    return SafeTDLosses(losses[GOAL], losses[SAFETY], safety_value.detach().mean())
+    return SafeTDLosses(losses[GOAL], losses[SAFETY], values[SAFETY].detach().mean())
 
 
-def _concat_observations(first: th.Tensor | dict[str, th.Tensor], second: th.Tensor | dict[str, th.Tensor]) -> Any:
-    if isinstance(first, dict):
-        return {key: th.cat([first[key], second[key]]) for key in first}  # type: ignore[index]
-    return th.cat([first, second])  # type: ignore[list-item]
+class _NotASafeDQNPolicy(ValueError):
+    """SafeDQN was given (or a file holds) a policy that is not a SafeDQNPolicy."""
 
 
-class SafeDQN(DQN):
+class SafeDQN(ResumableOffPolicy, DQN):
     """
     Safety-aware Deep Q-Network (SafeDQN), after Wang et al., "Explainable and Safe Reinforcement
     Learning for Autonomous Air Mobility" (IEEE T-ITS).
@@ -104,11 +100,15 @@ class SafeDQN(DQN):
     same meaning; the ones below are new.
 
     :param safety_key: the ``info`` key that holds the safety part of the reward. Every step must
-        report a finite number there; the first that does not raises
+        report a finite number <= 0 there; the first that does not raises
         :class:`~sb3_safedqn.common.safety.SafetyRewardError`.
-    :param safety_threshold: the threshold delta(x): ``"mean"`` (the paper's) or ``"median"`` of the
-        safety Q-values, ``"quantile:q"``, a fixed number, or a callable on the (batch, n_actions)
-        safety Q-values returning one threshold per observation.
+    :param safety_threshold: the threshold delta(x). The margin rules know indifference:
+        ``"margin:tau"`` keeps the actions whose safety Q-value is within tau of the best, and
+        ``"mean-margin:tau"`` takes delta = min(mean, max - tau); tau is absolute, or ``"p%"`` of the
+        largest safety penalty seen in training (every action is safe until one is seen). The
+        paper's ``"mean"``, ``"median"``, ``"quantile:q"``, a fixed number, or a callable on the
+        (batch, n_actions) safety Q-values returning one threshold per observation, are also accepted.
+        The default is :data:`~sb3_safedqn.common.safety.DEFAULT_THRESHOLD` (see docs/safedqn.md).
     :param bootstrap: ``"joint"`` (default: both heads evaluated at the next action the safety rule
         picks) or ``"independent"`` (each head bootstraps from its own max, like the reference code).
     :param safe_exploration: draw the epsilon-greedy random actions from the safe set only
@@ -156,12 +156,14 @@ class SafeDQN(DQN):
         seed: int | None = None,
         device: th.device | str = "auto",
         safety_key: str = "safety_reward",
-        safety_threshold: ThresholdSpec = "mean",
+        safety_threshold: ThresholdSpec = DEFAULT_THRESHOLD,
         bootstrap: str = "joint",
         safe_exploration: bool = False,
         _init_setup_model: bool = True,
     ) -> None:
-        if env is not None and not isinstance(env, str) and not isinstance(env.action_space, spaces.Discrete):
+        # An env id is made here, as SB3 would make it, so that it meets the same checks as an env object.
+        env = maybe_make_env(env, verbose) if isinstance(env, str) else env
+        if env is not None and not isinstance(env.action_space, spaces.Discrete):
             raise ValueError(
                 f"SafeDQN needs a Discrete action space (one goal and one safety Q-value per action), got {env.action_space}"
             )
@@ -179,9 +181,7 @@ class SafeDQN(DQN):
         for name, value in probabilities.items():
             if not (isinstance(value, (int, float)) and 0 <= value <= 1):
                 raise ValueError(f"{name} is a probability and must lie in [0, 1], got {value!r}")
-        ThresholdRule(safety_threshold)  # validate before building anything
         self.safety_key = safety_key
-        self._safety_threshold = safety_threshold
         self.bootstrap = bootstrap
         self.safe_exploration = bool(safe_exploration)
         self._reset_decision_stats()
@@ -207,7 +207,8 @@ class SafeDQN(DQN):
             max_grad_norm=max_grad_norm,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
-            policy_kwargs=policy_kwargs,
+            # The policy owns the rule (validated there); policy_kwargs is the recipe a saved file rebuilds it from.
+            policy_kwargs={**(policy_kwargs or {}), "safety_threshold": safety_threshold},
             verbose=verbose,
             seed=seed,
             device=device,
@@ -216,6 +217,11 @@ class SafeDQN(DQN):
 
     # ------------------------------------------------------------------ setup
     def _setup_model(self) -> None:
+        if not (isinstance(self.policy_class, type) and issubclass(self.policy_class, SafeDQNPolicy)):
+            raise _NotASafeDQNPolicy(
+                f"SafeDQN needs a SafeDQNPolicy ('MlpPolicy', 'CnnPolicy', 'MultiInputPolicy' or a subclass), "
+                f"got {getattr(self.policy_class, '__name__', self.policy_class)!r}"
+            )
         if self.replay_buffer_class is None:
             self.replay_buffer_class = (
                 SafetyDictReplayBuffer if isinstance(self.observation_space, spaces.Dict) else SafetyReplayBuffer
@@ -226,47 +232,87 @@ class SafeDQN(DQN):
                 f"or a subclass), got {self.replay_buffer_class.__name__}"
             )
         self.replay_buffer_kwargs = {**self.replay_buffer_kwargs, "safety_key": self.safety_key}
-        self.policy_kwargs = {**self.policy_kwargs, "safety_threshold": self._safety_threshold}
         super()._setup_model()
 
     @property
     def safety_threshold(self) -> ThresholdSpec:
-        """The threshold of the safety rule; assigning a new one takes effect at once (it is validated)."""
-        return self._safety_threshold
+        """The spec of the safety rule, which the policy owns; assigning a new one takes effect at once (validated)."""
+        return self.policy.threshold_rule.spec
 
     @safety_threshold.setter
     def safety_threshold(self, spec: ThresholdSpec) -> None:
-        ThresholdRule(spec)
-        self._safety_threshold = spec
-        if getattr(self, "policy", None) is not None:
-            self.policy.set_safety_threshold(spec)
-            self.policy_kwargs = {**self.policy_kwargs, "safety_threshold": spec}
+        self.policy.set_safety_threshold(spec)
+
+    @property
+    def largest_safety_penalty(self) -> float:
+        """The largest safety penalty (-safety reward) seen in training: the scale of the ``"p%"`` margins (0: none yet)."""
+        return self.policy.threshold_rule.penalty_scale
+
+    def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude: Iterable[str] | None = None,
+             include: Iterable[str] | None = None) -> None:  # fmt: skip
+        # The file rebuilds the policy from policy_kwargs: record the rule the policy holds now.
+        self.policy_kwargs = {**self.policy_kwargs, "safety_threshold": self.safety_threshold}
+        super().save(path, exclude=exclude, include=include)
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfSafeDQN],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfSafeDQN:
+        """SB3's ``load``; ``safety_threshold=...`` among ``kwargs`` replaces the saved rule.
+
+        :raises ValueError: when the file holds another algorithm's model (a DQN, say).
+        """
+        threshold = kwargs.pop("safety_threshold", _UNSET)
+        try:
+            model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        except _NotASafeDQNPolicy as error:
+            raise ValueError(
+                f"{path!r} does not hold a SafeDQN model: {error}. A file with a DQNPolicy was saved by "
+                "stable_baselines3.DQN; load it with DQN.load"
+            ) from None
+        model.__dict__.pop("_safety_threshold", None)  # files from before the policy owned the rule kept a copy
+        if threshold is not _UNSET:
+            model.safety_threshold = threshold
+        return model
 
     # ------------------------------------------------------------------ training
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         # Replaces DQN.train: two TD losses, one from each part of the reward, and one optimizer step for both heads.
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        goal_losses, safety_losses, safety_values = [], [], []
+        parameters = list(self.q_net.parameters())
+        logged = []
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             losses = safe_td_losses(self.q_net, self.q_net_target, data, self.gamma, self.bootstrap)  # type: ignore[arg-type]
             loss = losses.goal_loss + losses.safety_loss
             self.policy.optimizer.zero_grad()
             loss.backward()
-            th.nn.utils.clip_grad_norm_(self.q_net.parameters(), self.max_grad_norm)
+            th.nn.utils.clip_grad_norm_(parameters, self.max_grad_norm)
             self.policy.optimizer.step()
-            logged = th.stack([losses.goal_loss, losses.safety_loss, losses.safety_value]).tolist()  # one sync, not three
-            goal_loss, safety_loss, safety_value = logged
-            goal_losses.append(goal_loss)
-            safety_losses.append(safety_loss)
-            safety_values.append(safety_value)
+            logged.append(th.stack([losses.goal_loss, losses.safety_loss, losses.safety_value]))
         self._n_updates += gradient_steps
+        goal_loss, safety_loss, safety_value = np.mean(th.stack(logged).tolist(), axis=0)  # one sync for all steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/goal_loss", np.mean(goal_losses))
-        self.logger.record("train/safety_loss", np.mean(safety_losses))
-        self.logger.record("train/loss", np.mean(goal_losses) + np.mean(safety_losses))
-        self.logger.record("train/safety_value", np.mean(safety_values))
+        self.logger.record("train/goal_loss", goal_loss)
+        self.logger.record("train/safety_loss", safety_loss)
+        self.logger.record("train/loss", goal_loss + safety_loss)
+        self.logger.record("train/safety_value", safety_value)
+
+    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any,
+                          reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:  # fmt: skip
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        # The largest safety penalty seen so far: the scale of the "p%" margins.
+        penalty = -float(replay_buffer.latest_safety_rewards.min())  # type: ignore[attr-defined]
+        if penalty > self.policy.threshold_rule.penalty_scale:
+            self.policy.observe_safety_penalty(penalty)
 
     # ------------------------------------------------------------------ acting
     def predict(
@@ -276,35 +322,50 @@ class SafeDQN(DQN):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """Epsilon-greedy over the safety rule (deterministic: the safety rule alone).
+        """Epsilon-greedy over the safety rule (deterministic: the safety rule alone), without side effects.
 
-        Replaces DQN.predict for two things: with ``safe_exploration`` the random action is drawn
-        from the safe set, and greedy training decisions are counted for
-        ``rollout/safety_override_rate`` and ``rollout/safety_value_mean``. Like DQN, one draw
-        decides whether the whole batch explores.
+        Replaces DQN.predict so that with ``safe_exploration`` the random action is drawn from the
+        safe set. Like DQN, one draw decides whether the whole batch explores.
         """
         if deterministic:
             return self.policy.predict(observation, state, episode_start, deterministic=True)
+        actions, vectorized = self._epsilon_greedy(observation, count=False)
+        return (actions if vectorized else actions.squeeze(axis=0)), state
+
+    def _sample_action(
+        self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        # Replaces OffPolicyAlgorithm._sample_action after the warm-up: the same epsilon-greedy draw as
+        # predict, and the greedy decisions are counted for rollout/safety_override_rate and
+        # rollout/safety_value_mean (so that a user's predict has no side effects).
+        if self.num_timesteps < learning_starts:
+            return super()._sample_action(learning_starts, action_noise, n_envs)
+        actions, _ = self._epsilon_greedy(self._last_obs, count=True)  # type: ignore[arg-type]
+        return actions, actions
+
+    def _epsilon_greedy(self, observation: np.ndarray | dict[str, np.ndarray], count: bool) -> tuple[np.ndarray, bool]:
         explore = np.random.rand() < self.exploration_rate
         if explore and not self.safe_exploration:
-            return self._uniform_random_actions(observation), state
+            return self._uniform_random_actions(observation), self.policy.is_vectorized_observation(observation)
         if self.policy.training:
             self.policy.set_training_mode(False)
         obs_tensor, vectorized = self.policy.obs_to_tensor(observation)
         with th.no_grad():
-            decision, values = self.policy.decide(obs_tensor)
-        if explore:
-            safe = decision.safe_mask.cpu().numpy()
-            safe[~safe.any(axis=1)] = True  # an empty safe set (fixed threshold) explores everything
-            actions = np.array([np.random.choice(np.flatnonzero(row)) for row in safe])
-        else:
-            actions = decision.actions.cpu().numpy()
-            self._greedy_decisions += len(actions)
-            self._safety_overrides += int(decision.overridden.sum())
-            self._safety_value_sum += float(values.safety_value.sum())
-        if not vectorized:
-            actions = actions.squeeze(axis=0)
-        return actions, state
+            if explore:  # safe exploration: uniform over the safe set
+                decision, _ = self.policy.decide(obs_tensor)
+                safe = decision.safe_mask.cpu().numpy()
+                safe[~safe.any(axis=1)] = True  # an empty safe set (fixed threshold) explores everything
+                return np.array([np.random.choice(np.flatnonzero(row)) for row in safe]), vectorized
+            q, values = self.q_net.stacked_q_values(obs_tensor)
+            q_total = q[GOAL] + q[SAFETY]
+            actions = safe_actions(q[GOAL], q[SAFETY], self.q_net.threshold, q_total)
+            if count:
+                overridden = actions != q_total.argmax(dim=-1)
+                stats = th.stack([overridden.sum().to(values.dtype), values[SAFETY].sum()]).tolist()
+                self._greedy_decisions += len(actions)
+                self._safety_overrides += int(stats[0])
+                self._safety_value_sum += stats[1]
+        return actions.cpu().numpy(), vectorized
 
     def _uniform_random_actions(self, observation: np.ndarray | dict[str, np.ndarray]) -> np.ndarray:
         if self.policy.is_vectorized_observation(observation):
@@ -358,14 +419,26 @@ class SafeDQN(DQN):
         )
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        super().load_replay_buffer(path, truncate_last_traj)
-        if not isinstance(self.replay_buffer, SafetyRewardStorage):
-            raise ValueError(
-                f"the replay buffer in {path!r} is a {type(self.replay_buffer).__name__}, which holds no safety rewards; "
-                "SafeDQN needs one saved by SafeDQN (SafetyReplayBuffer or SafetyDictReplayBuffer)"
-            )
-        if self.replay_buffer.safety_key != self.safety_key:
-            raise ValueError(
-                f"the replay buffer in {path!r} stored info[{self.replay_buffer.safety_key!r}], "
-                f"but this model reads info[{self.safety_key!r}]"
-            )
+        """SB3's ``load_replay_buffer``, refusing a buffer without safety rewards, or with another safety key.
+
+        On refusal the model keeps the buffer it had.
+        """
+        previous = self.replay_buffer
+        try:
+            super().load_replay_buffer(path, truncate_last_traj)
+            if not isinstance(self.replay_buffer, SafetyRewardStorage):
+                raise ValueError(
+                    f"the replay buffer in {path!r} is a {type(self.replay_buffer).__name__}, which holds no safety "
+                    "rewards; SafeDQN needs one saved by SafeDQN (SafetyReplayBuffer or SafetyDictReplayBuffer)"
+                )
+            if self.replay_buffer.safety_key != self.safety_key:
+                raise ValueError(
+                    f"the replay buffer in {path!r} stored info[{self.replay_buffer.safety_key!r}], "
+                    f"but this model reads info[{self.safety_key!r}]"
+                )
+        except BaseException:
+            self.replay_buffer = previous
+            raise
+
+
+_UNSET = object()
