@@ -115,3 +115,35 @@ class ImageSplitRewardEnv(SplitRewardEnv):
 
     def _observe(self, state: np.ndarray) -> np.ndarray:
         return (np.full((36, 36, 1), state[0]) * 255).astype(np.uint8)
+
+
+class NoSafetyEventsIdentityEnv(gym.Env):
+    """The identity task with a safety part that is always 0: nothing is ever unsafe.
+
+    Observation: one-hot of a target drawn uniformly from ``n_actions`` at every step (Box, float32).
+    Action: Discrete(``n_actions``); reward 1 when the action equals the target, else 0, and
+    ``info["safety_reward"] = 0``. Episodes are truncated after ``episode_length`` steps, so the
+    largest return is ``episode_length``. A SafeDQN rule that excludes actions here only loses return.
+    """
+
+    def __init__(self, n_actions: int = 4, episode_length: int = 100) -> None:
+        self.n_actions, self.episode_length = n_actions, episode_length
+        self.observation_space = spaces.Box(0.0, 1.0, (n_actions,), np.float32)
+        self.action_space = spaces.Discrete(n_actions)
+
+    def _draw(self) -> np.ndarray:
+        self.target = int(self.np_random.integers(self.n_actions))
+        obs = np.zeros(self.n_actions, np.float32)
+        obs[self.target] = 1.0
+        return obs
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.t = 0
+        return self._draw(), {}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+        reward = float(int(action) == self.target)
+        self.t += 1
+        info = {"safety_reward": 0.0, "is_collision": False, "is_success": False, "is_conflict": False}
+        return self._draw(), reward, False, self.t >= self.episode_length, info

@@ -268,19 +268,15 @@ def check_stored_rewards(rewards: np.ndarray, safety_rewards: np.ndarray) -> Non
 
     :raises ValueError: naming the env and the value.
     """
-    total = np.asarray(rewards, dtype=np.float64).reshape(-1)
-    goal = total - safety_rewards
-    if np.all(np.abs(total) <= FLOAT32_MAX) and np.all(np.abs(goal) <= FLOAT32_MAX):
-        return
-    for i, (value, goal_part) in enumerate(zip(total, goal, strict=True)):
-        if not abs(value) <= FLOAT32_MAX:
+    # A loop over Python floats: for the few envs of a step it is several times cheaper than numpy's reductions.
+    for i, (value, safety) in enumerate(zip(np.asarray(rewards).tolist(), safety_rewards.tolist(), strict=True)):
+        if not abs(value) <= FLOAT32_MAX:  # also NaN
             raise ValueError(
-                f"the reward of env {i} is {float(value)!r}; the replay buffer stores rewards as float32 and needs finite "
+                f"the reward of env {i} is {value!r}; the replay buffer stores rewards as float32 and needs finite "
                 f"values within +-{FLOAT32_MAX:.4g}"
             )
-        if not abs(goal_part) <= FLOAT32_MAX:
+        if not abs(value - safety) <= FLOAT32_MAX:
             raise ValueError(
-                f"the goal part of the reward of env {i} (reward {float(value)!r} - safety part {float(safety_rewards[i])!r}) "
-                f"is beyond "
+                f"the goal part of the reward of env {i} (reward {value!r} - safety part {safety!r}) is beyond "
                 f"float32's finite range (+-{FLOAT32_MAX:.4g}); rescale the reward"
             )

@@ -40,9 +40,7 @@ class StackedLinear(nn.Module):
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         """:param x: (n_members, batch, in_features). :return: (n_members, batch, out_features)."""
-        if self.bias is None:
-            return th.bmm(x, self.weight)
-        return th.baddbmm(self.bias, x, self.weight)
+        return stacked_affine(x, self.weight, self.bias)
 
     def forward_member(self, x: th.Tensor, member: int) -> th.Tensor:
         """One member alone: :param x: (batch, in_features). :return: (batch, out_features)."""
@@ -52,6 +50,11 @@ class StackedLinear(nn.Module):
 
     def extra_repr(self) -> str:
         return f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}"
+
+
+def stacked_affine(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None) -> th.Tensor:
+    """``x @ weight + bias`` member by member: (n_members, batch, in) -> (n_members, batch, out)."""
+    return th.bmm(x, weight) if bias is None else th.baddbmm(bias, x, weight)
 
 
 class StackedMLP(nn.Module):
@@ -89,13 +92,18 @@ class StackedMLP(nn.Module):
         self._skips: list[StackedLinear | None] = []
         for i in range(len(self.layers)):
             self._skips.append(self.projections[str(i)] if str(i) in self.projections else None)  # noqa: SIM401
+        self._relu = activation_fn is nn.ReLU  # then th.relu: the module's function, without its call machinery
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         """:param x: (n_members, batch, in_features)."""
+        # The layers are applied through their tensors rather than their modules: the forward of
+        # acting and of every TD target runs this loop, and at these sizes a module call costs as much
+        # as the matmul. Same operations, so the same outputs and gradients.
         for layer, projection in zip(self.layers, self._skips, strict=True):
-            hidden = self.activation(layer(x))
+            affine = stacked_affine(x, layer.weight, layer.bias)
+            hidden = th.relu(affine) if self._relu else self.activation(affine)
             if self.residual:
-                hidden = hidden + (projection(x) if projection is not None else x)
+                hidden = hidden + (stacked_affine(x, projection.weight, None) if projection is not None else x)
             x = hidden
         return x
 

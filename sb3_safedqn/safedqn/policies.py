@@ -9,12 +9,13 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor, NatureCNN
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, SafeDecision, ThresholdRule, ThresholdSpec, safe_actions, safe_greedy
-from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP
+from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP, stacked_affine
 
 DUELING_AGGREGATIONS = ("mean", "max")
 #: Member index of each head in the stacked weights.
@@ -86,12 +87,19 @@ class SafeQNetwork(BasePolicy):
         self.fused = fused
         self.threshold = safety_threshold if isinstance(safety_threshold, ThresholdRule) else ThresholdRule(safety_threshold)
         self.n_trunks = 1 if shared_trunk else 2
+        box = isinstance(observation_space, spaces.Box) and not is_image_space(observation_space)
+        self._flattens = box and type(features_extractor) is FlattenExtractor and safety_features_extractor is None
         self.trunk = StackedMLP(self.n_trunks, features_dim, self.net_arch, activation_fn, residual)
         # One stacked layer gives both heads' value (column 0) and advantages (columns 1..n).
         self.heads = StackedLinear(2, self.trunk.out_features, 1 + int(action_space.n))
 
     def _stacked_features(self, obs: PyTorchObs) -> th.Tensor:
-        features = self.extract_features(obs, self.features_extractor)
+        if self._flattens and isinstance(obs, th.Tensor) and obs.dtype == th.float32 and obs.dim() == 2:
+            # What extract_features does here (a float32 batch needs no preprocessing, and flattening a
+            # (batch, n) batch returns it), without its three nested calls: this runs at every decision.
+            features = obs
+        else:
+            features = self.extract_features(obs, self.features_extractor)
         if self.safety_features_extractor is not None:
             return th.stack([features, self.extract_features(obs, self.safety_features_extractor)])
         return features.unsqueeze(0).expand(self.n_trunks, -1, -1)
@@ -108,7 +116,7 @@ class SafeQNetwork(BasePolicy):
             latent = self.trunk(features)
             if self.n_trunks == 1:
                 latent = latent.expand(2, -1, -1)
-            out = self.heads(latent)
+            out = stacked_affine(latent, self.heads.weight, self.heads.bias)  # as self.heads(latent), without the module call
         else:
             outs = []
             for head in (GOAL, SAFETY):

@@ -15,6 +15,7 @@ from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from torch.nn import functional as F
 
@@ -310,7 +311,7 @@ class SafeDQN(ResumableOffPolicy, DQN):
                           reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:  # fmt: skip
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         # The largest safety penalty seen so far: the scale of the "p%" margins.
-        penalty = -float(replay_buffer.latest_safety_rewards.min())  # type: ignore[attr-defined]
+        penalty = -min(replay_buffer.latest_safety_rewards.tolist())  # type: ignore[attr-defined]
         if penalty > self.policy.threshold_rule.penalty_scale:
             self.policy.observe_safety_penalty(penalty)
 
@@ -349,7 +350,7 @@ class SafeDQN(ResumableOffPolicy, DQN):
             return self._uniform_random_actions(observation), self.policy.is_vectorized_observation(observation)
         if self.policy.training:
             self.policy.set_training_mode(False)
-        obs_tensor, vectorized = self.policy.obs_to_tensor(observation)
+        obs_tensor, vectorized = self._obs_to_tensor(observation)
         with th.no_grad():
             if explore:  # safe exploration: uniform over the safe set
                 decision, _ = self.policy.decide(obs_tensor)
@@ -357,15 +358,31 @@ class SafeDQN(ResumableOffPolicy, DQN):
                 safe[~safe.any(axis=1)] = True  # an empty safe set (fixed threshold) explores everything
                 return np.array([np.random.choice(np.flatnonzero(row)) for row in safe]), vectorized
             q, values = self.q_net.stacked_q_values(obs_tensor)
-            q_total = q[GOAL] + q[SAFETY]
-            actions = safe_actions(q[GOAL], q[SAFETY], self.q_net.threshold, q_total)
-            if count:
-                overridden = actions != q_total.argmax(dim=-1)
-                stats = th.stack([overridden.sum().to(values.dtype), values[SAFETY].sum()]).tolist()
+            q_goal, q_safety = q.unbind(0)  # GOAL, SAFETY
+            q_total = q_goal + q_safety
+            actions = safe_actions(q_goal, q_safety, self.q_net.threshold, q_total).cpu().numpy()
+            if count:  # for rollout/safety_override_rate and rollout/safety_value_mean
+                greedy = q_total.argmax(dim=-1).cpu().numpy()
                 self._greedy_decisions += len(actions)
-                self._safety_overrides += int(stats[0])
-                self._safety_value_sum += stats[1]
-        return actions.cpu().numpy(), vectorized
+                self._safety_overrides += int(np.count_nonzero(actions != greedy))
+                self._safety_value_sum += float(values[SAFETY].cpu().numpy().sum())
+        return actions, vectorized
+
+    def _obs_to_tensor(self, observation: np.ndarray | dict[str, np.ndarray]) -> tuple[Any, bool]:
+        """``policy.obs_to_tensor``, with a shortcut for a batch of plain (non-image) Box observations.
+
+        That is every rollout step on such a space, and SB3's general path (a copy, the checks for
+        images and dicts, a reshape) costs about as much as the network's forward pass there.
+        """
+        space = self.observation_space
+        if (
+            isinstance(observation, np.ndarray)
+            and isinstance(space, spaces.Box)
+            and observation.shape[1:] == space.shape
+            and not is_image_space(space)
+        ):
+            return th.as_tensor(observation, device=self.device), True
+        return self.policy.obs_to_tensor(observation)
 
     def _uniform_random_actions(self, observation: np.ndarray | dict[str, np.ndarray]) -> np.ndarray:
         if self.policy.is_vectorized_observation(observation):
