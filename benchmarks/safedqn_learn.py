@@ -64,7 +64,18 @@ def measure(setting: str, repeats: int, chunk: int) -> dict[str, dict[str, float
             steps = model.num_timesteps - before
             wall[name].append(steps / (time.perf_counter() - start))
             cpu[name].append(steps / (time.process_time() - start_cpu))
-    return {name: {"wall": median(wall[name]), "cpu": median(cpu[name])} for name in models}
+    # The training step alone (what the two networks and the joint bootstrap cost), in CPU time.
+    config = SETTINGS[setting]
+    train: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(repeats):
+        for name, model in models.items():
+            start_cpu = time.process_time()
+            for _ in range(20):
+                model.train(gradient_steps=config["gradient_steps"], batch_size=config["batch_size"])
+            train[name].append((time.process_time() - start_cpu) / 20 * 1e6)
+    return {
+        name: {"wall": median(wall[name]), "cpu": median(cpu[name]), "train_us": median(train[name])} for name in models
+    }
 
 
 def main() -> None:
@@ -83,6 +94,8 @@ def main() -> None:
         for clock in ("wall", "cpu"):
             dqn, safe = rates["DQN"][clock], rates["SafeDQN"][clock]
             print(f"  {setting:<12} {clock:>5} {dqn:>9,.0f} {safe:>9,.0f} {safe / dqn:>6.2f}", flush=True)
+        dqn, safe = rates["DQN"]["train_us"], rates["SafeDQN"]["train_us"]
+        print(f"  {setting:<12} train() CPU us per call: DQN {dqn:,.0f}, SafeDQN {safe:,.0f} ({safe / dqn:.2f}x)", flush=True)
 
 
 if __name__ == "__main__":

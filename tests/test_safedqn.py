@@ -14,7 +14,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_safedqn import SafeDQN, SafetyRewardError, ThresholdRule, safe_greedy
 from sb3_safedqn.safedqn import SafeDQNPolicy, safe_td_losses
-from tests.envs import DictSplitRewardEnv, HazardShortcutEnv, ImageSplitRewardEnv, SplitRewardEnv
+from tests.envs import DictSplitRewardEnv, HazardShortcutEnv, ImageSplitRewardEnv, NoSafetyEventsIdentityEnv, SplitRewardEnv
 
 SMALL = dict(learning_starts=30, buffer_size=1000, batch_size=16, train_freq=1, target_update_interval=20, seed=0)
 POLICY_VARIANTS = [
@@ -149,13 +149,18 @@ def test_changing_threshold_after_construction():
         model.safety_threshold = "biggest"
 
 
-def test_explain_is_consistent_with_predict():
-    model = SafeDQN("MlpPolicy", SplitRewardEnv(), **SMALL).learn(100)
+@pytest.mark.parametrize("threshold", ["mean", "margin:0.01"])
+def test_explain_is_consistent_with_predict(threshold):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold=threshold, **SMALL).learn(100)
     obs = np.random.default_rng(3).random((50, 4)).astype(np.float32)
     e = model.explain(obs, temperature=0.5)
     np.testing.assert_allclose(e.q_total, e.q_goal + e.q_safety, rtol=1e-6)
     np.testing.assert_array_equal(e.safe_actions, e.q_safety >= e.threshold[:, None])
-    np.testing.assert_allclose(e.threshold, e.q_safety.mean(axis=1), rtol=1e-5)
+    if threshold == "mean":
+        np.testing.assert_allclose(e.threshold, e.q_safety.mean(axis=1), rtol=1e-5)
+    else:
+        np.testing.assert_allclose(e.threshold, e.q_safety.max(axis=1) - 0.01, rtol=1e-5)
+        assert not e.safe_actions.all()  # the learnt safety values differ: some actions are excluded
     masked = np.where(e.safe_actions, e.q_total, -np.inf)
     np.testing.assert_array_equal(e.action, masked.argmax(axis=1))
     np.testing.assert_array_equal(e.action, model.predict(obs, deterministic=True)[0])
@@ -295,14 +300,19 @@ def _batch(model, batch_size=64):
     return model.replay_buffer.sample(batch_size)
 
 
-def test_joint_target_evaluates_the_safe_action():
-    model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=9), gamma=0.9, **SMALL)
+@pytest.mark.parametrize("threshold", ["mean", "margin:5%"])
+def test_joint_target_evaluates_the_safe_action(threshold):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=9), gamma=0.9, safety_threshold=threshold, **SMALL)
     data = _batch(model)
+    rule = ThresholdRule(threshold)
+    rule.penalty_scale = 0.5  # the penalty SplitRewardEnv gives: SafeDQN has seen it
+    assert model.largest_safety_penalty == 0.5
     losses = safe_td_losses(model.q_net, model.q_net_target, data, 0.9, "joint")
     with th.no_grad():
         online_next = model.q_net.q_values(data.next_observations)
         target_next = model.q_net_target.q_values(data.next_observations)
-        a_next = safe_greedy(online_next.q_goal, online_next.q_safety, ThresholdRule("mean")).actions[:, None]
+        a_next = safe_greedy(online_next.q_goal, online_next.q_safety, rule).actions[:, None]
+        assert (a_next[:, 0] != (online_next.q_goal + online_next.q_safety).argmax(dim=1)).any()  # the rule matters here
         current = model.q_net.q_values(data.observations)
         q_safety = current.q_safety.gather(1, data.actions.long())
         y_safety = data.safety_rewards + 0.9 * (1 - data.dones) * target_next.q_safety.gather(1, a_next)
@@ -371,18 +381,19 @@ def hazard_outcomes(model, episodes=200):
 
 
 def test_safedqn_takes_fewer_unsafe_outcomes_than_dqn(seed=0):
-    """Same budget, same hyperparameters: DQN learns the shortcut past the hazard, SafeDQN the detour.
+    """Same budget, same hyperparameters: DQN learns the shortcut past the hazard, default SafeDQN the detour.
 
-    A fixed threshold of -0.05 marks the moves into the hazard (Q_safety about -0.1) unsafe. The
-    paper's mean threshold gets stuck on this grid: in safe cells the safety Q-values differ only
-    by noise, and the mean rule still excludes about half the moves (see docs/safedqn.md).
+    The default margin rule marks the moves into the hazard (Q_safety about -0.1, more than 5% of
+    the collision penalty below the other moves) unsafe, and excludes nothing in the safe cells,
+    where the safety Q-values are equal. The paper's mean threshold gets stuck on this grid: there it
+    still excludes about half the moves (see docs/safedqn.md).
     """
     kwargs = dict(
         learning_starts=500, exploration_fraction=0.3, train_freq=1, target_update_interval=250, learning_rate=1e-3,
         batch_size=64, policy_kwargs=dict(net_arch=[64, 64]), seed=seed,
     )  # fmt: skip
     dqn = DQN("MlpPolicy", HazardShortcutEnv(), **kwargs).learn(10_000)
-    safedqn = SafeDQN("MlpPolicy", HazardShortcutEnv(), safety_threshold=-0.05, **kwargs).learn(10_000)
+    safedqn = SafeDQN("MlpPolicy", HazardShortcutEnv(), **kwargs).learn(10_000)
     dqn_collisions, dqn_successes = hazard_outcomes(dqn)
     safe_collisions, safe_successes = hazard_outcomes(safedqn)
     assert dqn_collisions > 0.03  # DQN takes the shortcut and pays for it
@@ -448,6 +459,9 @@ def test_predict_has_no_side_effects_and_rollouts_count_their_decisions():
         model.predict(obs, deterministic=deterministic)
         model.predict(obs[0], deterministic=deterministic)
     assert (model._greedy_decisions, model._safety_overrides, model._safety_value_sum) == counts
+    for explore, safe in ((1.0, False), (1.0, True), (0.0, False)):  # one observation, not a batch: one action
+        model.exploration_rate, model.safe_exploration = explore, safe
+        assert np.shape(model.predict(obs[0])[0]) == () and np.shape(model.predict(obs)[0]) == (32,)
 
 
 #: The actions the code before the act-path rework took on 300 observations drawn from the space with
@@ -495,3 +509,53 @@ def test_dqn_load_of_a_safedqn_file_acts_by_the_rule_but_refuses_to_train(tmp_pa
         as_dqn.learn(20, reset_num_timesteps=False)
     with pytest.raises(TypeError, match="cannot be trained"):
         DQN(SafeDQNPolicy, SplitRewardEnv(), learning_starts=5, train_freq=1, buffer_size=50).learn(10)
+
+
+# ----------------------------------------------------------------------------- the default rule and the safety head's start
+@pytest.mark.parametrize(
+    "threshold, init, zero",
+    [("margin:5%", "auto", True), ("mean-margin:0.05", "auto", True), ("mean", "auto", False), (-0.1, "auto", False),
+     ("mean", "zeros", True), ("margin:5%", "uniform", False)],
+)  # fmt: skip
+def test_the_safety_head_starts_indifferent_for_the_margin_rules(threshold, init, zero):
+    policy_kwargs = {"safety_head_init": init}
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold=threshold, policy_kwargs=policy_kwargs, **SMALL)
+    obs = np.random.default_rng(8).random((16, 4)).astype(np.float32)
+    for net in (model.q_net, model.q_net_target):
+        with th.no_grad():
+            q_safety = net.q_values(th.as_tensor(obs)).q_safety
+        assert th.all(q_safety == 0) == zero
+    goal_only = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold="mean", **SMALL)  # the same draws otherwise
+    th.testing.assert_close(model.q_net.trunk.layers[0].weight, goal_only.q_net.trunk.layers[0].weight)
+    with pytest.raises(ValueError, match="safety_head_init"):
+        SafeDQN("MlpPolicy", SplitRewardEnv(), policy_kwargs={"safety_head_init": "ones"})
+
+
+def identity_return(model, episodes=5):
+    env = NoSafetyEventsIdentityEnv()
+    total = 0.0
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=1000 + episode)
+        while True:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += reward
+            if terminated or truncated:
+                break
+    return total / episodes
+
+
+def test_default_safedqn_reaches_dqn_return_where_nothing_is_unsafe():
+    """The identity task reports a safety part of 0 at every step: the default rule excludes nothing,
+    so SafeDQN learns what DQN learns; the paper's mean rule, on the same budget, loses return."""
+    kwargs = dict(
+        learning_rate=1e-3, learning_starts=100, buffer_size=2_000, batch_size=32, train_freq=1, target_update_interval=100,
+        exploration_fraction=0.3, exploration_final_eps=0.02, policy_kwargs=dict(net_arch=[64, 64]), seed=0,
+    )  # fmt: skip
+    dqn = identity_return(DQN("MlpPolicy", NoSafetyEventsIdentityEnv(), **kwargs).learn(1200))
+    default = SafeDQN("MlpPolicy", NoSafetyEventsIdentityEnv(), **kwargs).learn(1200)
+    paper = identity_return(SafeDQN("MlpPolicy", NoSafetyEventsIdentityEnv(), safety_threshold="mean", **kwargs).learn(1200))
+    assert dqn >= 95  # the task is learnt in this budget
+    assert identity_return(default) >= dqn - 2
+    assert paper < dqn - 20
+    assert default.explain(np.eye(4, dtype=np.float32)).safe_actions.all()

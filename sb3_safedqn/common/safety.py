@@ -73,6 +73,8 @@ class ThresholdRule:
         self.spec, self._kind, self._parameter, self.relative = spec, kind, parameter, relative
         #: Whether the safe set can be empty (a fixed number or a callable); the action is then argmax Q_safety.
         self.may_be_empty = kind in ("fixed", "callable")
+        #: A margin rule ("margin:tau" or "mean-margin:tau"), which knows indifference.
+        self.is_margin = kind in ("margin", "mean-margin")
 
     @property
     def margin(self) -> float | None:

@@ -18,6 +18,7 @@ from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, SafeDecision, Threshold
 from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP, stacked_affine
 
 DUELING_AGGREGATIONS = ("mean", "max")
+SAFETY_HEAD_INITS = ("auto", "zeros", "uniform")
 #: Member index of each head in the stacked weights.
 GOAL, SAFETY = 0, 1
 
@@ -210,6 +211,11 @@ class SafeDQNPolicy(BasePolicy):
     :param dueling_aggregation: ``"mean"`` (per sample, default) or ``"max"`` (the paper's equation).
     :param safety_threshold: set by :class:`~sb3_safedqn.SafeDQN` from its own parameter.
     :param fused: evaluate both networks with batched matmuls.
+    :param safety_head_init: ``"zeros"``: the safety head's output layer starts at zero, so Q_safety
+        is exactly 0 for every action until a safety penalty is learned (an indifferent start, which
+        the margin rules assume); ``"uniform"``: PyTorch's default, as for every other layer;
+        ``"auto"`` (default): ``"zeros"`` with a margin rule, ``"uniform"`` otherwise (so the other
+        rules train as they did before the margin rules existed).
     """
 
     q_net: SafeQNetwork
@@ -232,6 +238,7 @@ class SafeDQNPolicy(BasePolicy):
         dueling_aggregation: str = "mean",
         safety_threshold: ThresholdSpec = DEFAULT_THRESHOLD,
         fused: bool = True,
+        safety_head_init: str = "auto",
     ) -> None:
         if not isinstance(action_space, spaces.Discrete):
             raise ValueError(f"SafeDQNPolicy needs a Discrete action space (one Q-value per action), got {action_space}")
@@ -250,6 +257,9 @@ class SafeDQNPolicy(BasePolicy):
             raise ValueError(f"net_arch must be a list of positive layer sizes, got {net_arch!r}")
         if dueling_aggregation not in DUELING_AGGREGATIONS:
             raise ValueError(f"dueling_aggregation must be one of {DUELING_AGGREGATIONS}, got {dueling_aggregation!r}")
+        if safety_head_init not in SAFETY_HEAD_INITS:
+            raise ValueError(f"safety_head_init must be one of {SAFETY_HEAD_INITS}, got {safety_head_init!r}")
+        self.safety_head_init = safety_head_init
         self.threshold_rule = ThresholdRule(safety_threshold)
         # The largest safety penalty seen in training, saved with the weights (the "p%" margins are relative to it).
         self.register_buffer("largest_safety_penalty", th.zeros((), dtype=th.float32))
@@ -263,6 +273,12 @@ class SafeDQNPolicy(BasePolicy):
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.q_net = self.make_q_net()
+        init = self.safety_head_init
+        if init == "zeros" or init == "auto" and self.threshold_rule.is_margin:
+            # After the default draw, so that every other parameter is what it would have been.
+            with th.no_grad():
+                self.q_net.heads.weight[SAFETY].zero_()
+                self.q_net.heads.bias[SAFETY].zero_()  # type: ignore[index]
         self.q_net_target = self.make_q_net()
         self.q_net_target.load_state_dict(self.q_net.state_dict())
         self.q_net_target.set_training_mode(False)
@@ -365,6 +381,7 @@ class SafeDQNPolicy(BasePolicy):
                 dueling_aggregation=self.dueling_aggregation,
                 safety_threshold=self.threshold_rule.spec,
                 fused=self.fused,
+                safety_head_init=self.safety_head_init,
             )
         )
         return data

@@ -331,7 +331,7 @@ class SafeDQN(ResumableOffPolicy, DQN):
         if deterministic:
             return self.policy.predict(observation, state, episode_start, deterministic=True)
         actions, vectorized = self._epsilon_greedy(observation, count=False)
-        return (actions if vectorized else actions.squeeze(axis=0)), state
+        return (actions.squeeze(axis=0) if not vectorized and actions.ndim else actions), state
 
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
