@@ -74,15 +74,15 @@ def parameters(model):
     return th.cat([p.detach().flatten() for p in model.policy.parameters()])
 
 
-def uninterrupted(n_envs):
-    model = SafeDQN("MlpPolicy", make_env(n_envs), **SETTINGS)
+def uninterrupted(n_envs, settings=SETTINGS):
+    model = SafeDQN("MlpPolicy", make_env(n_envs), **settings)
     dumps, recorder = capture_logs(model), ScheduleRecorder()
     model.learn(TOTAL, callback=recorder, log_interval=1)
     return model, recorder.records, dumps.rows
 
 
-def interrupted(n_envs, at_call, path, keep_env_and_rngs=False):
-    model = SafeDQN("MlpPolicy", make_env(n_envs), **SETTINGS)
+def interrupted(n_envs, at_call, path, keep_env_and_rngs=False, settings=SETTINGS):
+    model = SafeDQN("MlpPolicy", make_env(n_envs), **settings)
     saver = SaveAndStop(at_call, path, keep_env_and_rngs)
     capture_logs(model)
     model.learn(TOTAL, callback=[ScheduleRecorder(), saver], log_interval=1)
@@ -122,11 +122,17 @@ def test_resume_continues_every_schedule(tmp_path, n_envs, at_call):
                 assert step == resumed_at or row.get(key) == expected_row.get(key), key
 
 
-@pytest.mark.parametrize("n_envs, at_call", [(1, 42), (2, 21)])
-def test_resume_with_the_env_and_the_generators_restored_is_bit_exact(tmp_path, n_envs, at_call):
-    """What a save keeps plus the env's state and the global RNGs is everything: the weights come out identical."""
-    reference, expected, expected_logs = uninterrupted(n_envs)
-    resumed, records, logs = interrupted(n_envs, at_call, tmp_path, keep_env_and_rngs=True)
+EPISODIC = {**SETTINGS, "train_freq": (2, "episode"), "gradient_steps": -1}  # trains after every 2 episodes
+
+
+@pytest.mark.parametrize("n_envs, at_call, settings", [(1, 42, SETTINGS), (2, 21, SETTINGS), (1, 55, EPISODIC)])
+def test_resume_with_the_env_and_the_generators_restored_is_bit_exact(tmp_path, n_envs, at_call, settings):
+    """What a save keeps plus the env's state and the global RNGs is everything: the weights come out identical.
+
+    (With train_freq in episodes the training phase follows the episodes, that is, the env's state: only
+    with the env kept does a resume inside an episode continue it exactly.)"""
+    reference, expected, expected_logs = uninterrupted(n_envs, settings)
+    resumed, records, logs = interrupted(n_envs, at_call, tmp_path, keep_env_and_rngs=True, settings=settings)
     assert th.equal(parameters(resumed), parameters(reference))
     assert records == {step: state for step, state in expected.items() if step > at_call * n_envs}
     assert logs == [(step, row) for step, row in expected_logs if step > at_call * n_envs]  # no row due at the save
