@@ -383,9 +383,10 @@ def hazard_outcomes(model, episodes=200):
 def test_safedqn_takes_fewer_unsafe_outcomes_than_dqn(seed=0):
     """Same budget, same hyperparameters: DQN learns the shortcut past the hazard, default SafeDQN the detour.
 
-    The default margin rule marks the moves into the hazard (Q_safety about -0.1, more than 5% of
-    the collision penalty below the other moves) unsafe, and excludes nothing in the safe cells,
-    where the safety Q-values are equal. The paper's mean threshold gets stuck on this grid: there it
+    The default rule, min(mean, max - 5% of the largest penalty), marks the moves into the hazard
+    (Q_safety about -0.1, more than 5% of the collision penalty below the other moves) unsafe, and
+    excludes nothing in the safe cells, where the safety Q-values are equal (the safety head starts
+    at 0 for the margin rules and learns no penalty there). The paper's mean threshold gets stuck on this grid: there it
     still excludes about half the moves (see docs/safedqn.md).
     """
     kwargs = dict(

@@ -29,7 +29,7 @@ import torch as th
 ThresholdSpec = str | float | Callable[[th.Tensor], th.Tensor]
 
 #: The default rule of :class:`~sb3_safedqn.SafeDQN` (chosen from the measurements in docs/safedqn.md).
-DEFAULT_THRESHOLD = "mean"
+DEFAULT_THRESHOLD = "mean-margin:5%"
 
 #: The largest magnitude float32 (the replay buffers' dtype) holds; rewards beyond it would be stored as inf.
 FLOAT32_MAX = float(np.finfo(np.float32).max)
