@@ -205,7 +205,8 @@ def test_preference_and_action_groups():
 
 def hand_built_safedqn():
     """SafeDQN with linear heads: Q_goal depends on x0 only, Q_safety on x1 only (net_arch=[])."""
-    model = SafeDQN("MlpPolicy", SplitRewardEnv(obs_dim=2, n_actions=3), policy_kwargs={"net_arch": []}, buffer_size=10)
+    env = SplitRewardEnv(obs_dim=2, n_actions=3)
+    model = SafeDQN("MlpPolicy", env, safety_threshold="mean", policy_kwargs={"net_arch": []}, buffer_size=10)
     with th.no_grad():
         heads = model.q_net.heads
         heads.weight.zero_()
