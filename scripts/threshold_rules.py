@@ -13,7 +13,7 @@ Every model of a task trains with the same hyperparameters, budget and seed, and
 Raw results (one row per model and seed) go to ``results/threshold_rules/<task>.json``; the
 table printed at the end is the one in docs/safedqn.md.
 
-    python scripts/threshold_rules.py [--tasks identity hazard cartpole] [--seeds 0 1 2] [--rules mean margin:5% ...]
+    python scripts/threshold_rules.py [--tasks identity hazard cartpole] [--seeds 0 1 2] [--rules mean ...] [--skip-dqn]
 """
 
 from __future__ import annotations
@@ -168,11 +168,12 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", choices=list(TASKS), default=list(TASKS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--rules", nargs="+", default=RULES, help="SafeDQN safety_threshold specs (DQN always runs)")
+    parser.add_argument("--skip-dqn", action="store_true", help="only the SafeDQN rules (DQN measured already)")
     parser.add_argument("--out", type=pathlib.Path, default=ROOT / "results" / "threshold_rules")
     args = parser.parse_args()
     th.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
-    models = ["DQN", *args.rules]
+    models = args.rules if args.skip_dqn else ["DQN", *args.rules]
     all_rows = []
     for task in args.tasks:
         path = args.out / f"{task}.json"

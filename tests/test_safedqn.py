@@ -560,3 +560,15 @@ def test_default_safedqn_reaches_dqn_return_where_nothing_is_unsafe():
     assert identity_return(default) >= dqn - 2
     assert paper < dqn - 20
     assert default.explain(np.eye(4, dtype=np.float32)).safe_actions.all()
+
+
+@pytest.mark.parametrize("policy_kwargs", POLICY_VARIANTS)
+def test_the_paired_pass_of_online_and_target_gives_two_passes_values(policy_kwargs):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=9), policy_kwargs=policy_kwargs, **SMALL).learn(60)
+    obs = th.as_tensor(np.random.default_rng(9).random((64, 4)).astype(np.float32))
+    with th.no_grad():
+        for p in model.q_net_target.parameters():  # make the two networks differ
+            p.mul_(0.5)
+        online, target = model.q_net.paired_q_values(model.q_net_target, obs)
+        assert th.equal(online, model.q_net.stacked_q_values(obs)[0])
+        assert th.equal(target, model.q_net_target.stacked_q_values(obs)[0])

@@ -107,6 +107,25 @@ class StackedMLP(nn.Module):
             x = hidden
         return x
 
+    def forward_with(self, other: StackedMLP, x: th.Tensor) -> th.Tensor:
+        """This network's members and ``other``'s (an MLP of the same shape) in one batched pass.
+
+        The members are independent, so this gives the values two separate calls give (the same
+        operations, member by member), at the cost of one call.
+
+        :param x: (both networks' members, batch, in_features), this network's members first.
+        :return: both networks' outputs, this network's members first.
+        """
+        for mine, theirs, skip, other_skip in zip(self.layers, other.layers, self._skips, other._skips, strict=True):
+            bias = None if mine.bias is None else th.cat([mine.bias, theirs.bias])
+            affine = stacked_affine(x, th.cat([mine.weight, theirs.weight]), bias)
+            hidden = th.relu(affine) if self._relu else self.activation(affine)
+            if self.residual:
+                projected = stacked_affine(x, th.cat([skip.weight, other_skip.weight]), None) if skip is not None else x
+                hidden = hidden + projected
+            x = hidden
+        return x
+
     def forward_member(self, x: th.Tensor, member: int) -> th.Tensor:
         """One member alone: :param x: (batch, in_features)."""
         for layer, projection in zip(self.layers, self._skips, strict=True):

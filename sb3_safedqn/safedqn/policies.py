@@ -124,12 +124,36 @@ class SafeQNetwork(BasePolicy):
                 trunk = head if self.n_trunks == 2 else 0
                 outs.append(self.heads.forward_member(self.trunk.forward_member(features[trunk], trunk), head))
             out = th.stack(outs)
+        return self._dueling(out)
+
+    def _dueling(self, out: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Q = V + (A - agg_a A) from the heads' output (..., 1 + n_actions), and V."""
         value, advantage = out[..., 0], out[..., 1:]
         if self.dueling_aggregation == "mean":
             baseline = advantage.mean(dim=-1, keepdim=True)
         else:
             baseline = advantage.max(dim=-1, keepdim=True).values
         return value.unsqueeze(-1) + advantage - baseline, value
+
+    def paired_q_values(self, other: SafeQNetwork, obs: PyTorchObs, fused: bool | None = None) -> tuple[th.Tensor, th.Tensor]:
+        """``self.stacked_q_values(obs)[0]`` and ``other.stacked_q_values(obs)[0]``, from one batched pass over both.
+
+        The joint bootstrap evaluates the online and the target network on the same next
+        observations; their four members (two heads each) run as one stacked network, which gives
+        the same values as two passes, at the cost of one. Networks that share a trunk, are not
+        fused, or extract features with parameters (so that their features differ) take two passes.
+
+        :param other: a network of the same shape (the target of this one).
+        """
+        pairable = self._flattens and other._flattens and self.n_trunks == 2 == other.n_trunks
+        same = self.dueling_aggregation == other.dueling_aggregation and self.trunk.residual == other.trunk.residual
+        if not (pairable and same and (self.fused and other.fused if fused is None else fused)):
+            return self.stacked_q_values(obs, fused)[0], other.stacked_q_values(obs, fused)[0]
+        features = self._stacked_features(obs)  # (2, batch, features): one batch, seen by both trunks
+        latent = self.trunk.forward_with(other.trunk, features[:1].expand(4, -1, -1))
+        weight, bias = th.cat([self.heads.weight, other.heads.weight]), th.cat([self.heads.bias, other.heads.bias])  # type: ignore[list-item]
+        q, _ = self._dueling(stacked_affine(latent, weight, bias))
+        return q[:2], q[2:]
 
     def q_values(self, obs: PyTorchObs, fused: bool | None = None) -> SafeQValues:
         """Both heads' Q-values and state values.

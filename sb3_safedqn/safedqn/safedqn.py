@@ -70,13 +70,14 @@ def safe_td_losses(
     batch = data.actions.shape[0]
     actions = data.actions.long().view(1, batch, 1).expand(2, batch, 1)
     with th.no_grad():
-        next_target, _ = q_net_target.stacked_q_values(data.next_observations, fused=fused)
         if bootstrap == "joint":
-            # The online pass over next_obs only picks a': outside the graph, so backward covers the batch alone.
-            next_online, _ = q_net.stacked_q_values(data.next_observations, fused=fused)
+            # The online pass over next_obs only picks a': outside the graph, so backward covers the batch
+            # alone, and in one pass with the target network's, which evaluates a'.
+            next_online, next_target = q_net.paired_q_values(q_net_target, data.next_observations, fused=fused)
             next_actions = safe_actions(next_online[GOAL], next_online[SAFETY], q_net.threshold)
             next_value = next_target.gather(2, next_actions.view(1, batch, 1).expand(2, batch, 1))
         else:
+            next_target, _ = q_net_target.stacked_q_values(data.next_observations, fused=fused)
             next_value = next_target.max(dim=2, keepdim=True).values
         rewards = th.stack([data.goal_rewards, data.safety_rewards])  # (2, batch, 1), in GOAL, SAFETY order
         target = rewards + (1 - data.dones) * gamma * next_value
