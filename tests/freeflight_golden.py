@@ -107,9 +107,9 @@ PLACED_OPTIONS = [
 ]
 
 
-#: Streams that are also digested rounded to float32. Before the core refactor FreeFlightEnv measured the
-#: goal distance with math.hypot and FreeFlightVecEnv with np.hypot, which differ in the last bit in
-#: about 0.5% of steps; one rule can keep only one of them (see tests/test_freeflight_golden.py).
+#: Streams that are also digested rounded to float32, to tell a last-bit difference from a real one:
+#: FreeFlightEnv measures the goal distance with math.hypot and FreeFlightVecEnv with np.hypot, which
+#: differ in the last bit in about 0.5% of steps (see freeflight.backend).
 ROUNDED_STREAMS = {"reward", "info.goal_reward", "info.goal_distance", "reset_info.goal_distance"}
 
 

@@ -69,7 +69,8 @@ def test_relative_positions_bounds():
     assert env.observation_space.low[0] == -1.0 and env.observation_space.low[2] == 0.0
     obs, _ = env.reset(seed=0)
     own = obs[12:14]
-    np.testing.assert_allclose(obs[:2] + own, env.intruder_positions[np.argmin(env._distances)] / 800, atol=1e-5)
+    nearest = np.argmin(np.hypot(*(env.intruder_positions - [env.ownship_state["x"], env.ownship_state["y"]]).T))
+    np.testing.assert_allclose(obs[:2] + own, env.intruder_positions[nearest] / 800, atol=1e-5)
 
 
 def run_episode(env, seed, options=None, policy_seed=0):
@@ -392,7 +393,7 @@ def test_scenario_is_a_function_of_the_seed(seed, n_routes):
     first, _ = FreeFlightEnv(n_routes=n_routes).reset(seed=seed)
     env = FreeFlightEnv(n_routes=n_routes)
     env.reset(seed=seed + 1)
-    second, _ = env.reset(seed=seed)
+    second, info = env.reset(seed=seed)
     np.testing.assert_array_equal(first, second)
     # No intruder starts in conflict with the ownship.
-    assert env._distances.min() >= sc.MIN_START_SEPARATION
+    assert info["intruder_distance"] >= sc.MIN_START_SEPARATION

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -10,13 +9,14 @@ import numpy as np
 from gymnasium import spaces
 
 from freeflight import scenario as sc
+from freeflight.core import SingleFlightCore, draw_scenario
+from freeflight.observation import observation_bounds
 from freeflight.scenario import NRoutes
+from freeflight.settings import OBSERVATION_MODES, FreeFlightSettings, Setting
 
-OBSERVATION_MODES = ("knn", "global")
-_POSITION_SCALE = 1.0 / sc.AIRSPACE_SIZE
-_VELOCITY_SCALE = 1.0 / (2 * sc.MAX_SPEED)
-_SPEED_SCALE = 1.0 / (sc.MAX_SPEED - sc.MIN_SPEED)
-_HEADING_SCALE = 1.0 / (2 * math.pi)
+__all__ = ["OBSERVATION_MODES", "FreeFlightEnv", "check_action"]
+
+_DEFAULTS = FreeFlightSettings()
 
 
 class FreeFlightEnv(gym.Env):
@@ -46,7 +46,7 @@ class FreeFlightEnv(gym.Env):
     ## Observation Space
 
     ``Box(low, high, (4 * m + 8,), float32)`` with per-feature bounds (see
-    :func:`freeflight.scenario.observation_bounds`):
+    :func:`freeflight.observation.observation_bounds`):
 
     * ``m`` intruders, 4 values each: x / 800, y / 800, (vx + v_max) / (2 v_max), (vy + v_max) / (2 v_max).
       ``"knn"`` (SafeDQN-X, default): the ``k_neighbors`` nearest, sorted by distance; with fewer
@@ -111,252 +111,114 @@ class FreeFlightEnv(gym.Env):
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
 
+    # The settings, read-only: each lives in ``self.settings`` (a :class:`~freeflight.settings.FreeFlightSettings`).
+    n_routes_range = Setting()
+    observation_mode = Setting()
+    k_neighbors = Setting()
+    action_repeat = Setting()
+    max_steps = Setting()
+    noise = Setting()
+    goal_reward = Setting()
+    collision_penalty = Setting()
+    conflict_penalty = Setting()
+    step_penalty = Setting()
+    progress_reward = Setting()
+    relative_positions = Setting()
+    route_seed = Setting()
+    random_routes = Setting()
+    n_observed = Setting()
+    catalogue = Setting()
+
     def __init__(
         self,
-        n_routes: NRoutes = (3, 25),
-        observation: str = "knn",
-        k_neighbors: int = 3,
-        action_repeat: int = 5,
-        max_steps: int = sc.MAX_STEPS,
-        noise: float = 1.0,
-        goal_reward: float = 1.0,
-        collision_penalty: float = -1.0,
-        conflict_penalty: float = -0.5,
-        step_penalty: float = -0.0001,
-        progress_reward: float = 0.0,
-        relative_positions: bool = False,
-        route_seed: int = 0,
-        random_routes: bool = False,
+        n_routes: NRoutes = _DEFAULTS.n_routes,
+        observation: str = _DEFAULTS.observation,
+        k_neighbors: int = _DEFAULTS.k_neighbors,
+        action_repeat: int = _DEFAULTS.action_repeat,
+        max_steps: int = _DEFAULTS.max_steps,
+        noise: float = _DEFAULTS.noise,
+        goal_reward: float = _DEFAULTS.goal_reward,
+        collision_penalty: float = _DEFAULTS.collision_penalty,
+        conflict_penalty: float = _DEFAULTS.conflict_penalty,
+        step_penalty: float = _DEFAULTS.step_penalty,
+        progress_reward: float = _DEFAULTS.progress_reward,
+        relative_positions: bool = _DEFAULTS.relative_positions,
+        route_seed: int = _DEFAULTS.route_seed,
+        random_routes: bool = _DEFAULTS.random_routes,
         render_mode: str | None = None,
     ) -> None:
-        self.n_routes_range = sc.validate_n_routes(n_routes)
-        if observation not in OBSERVATION_MODES:
-            raise ValueError(f"observation must be one of {OBSERVATION_MODES}, got {observation!r}")
-        if observation == "global" and self.n_routes_range[0] != self.n_routes_range[1]:
-            raise ValueError(
-                f"observation='global' lists every intruder, so it needs a fixed int n_routes; got the range {n_routes!r}"
-            )
-        if not isinstance(k_neighbors, (int, np.integer)) or isinstance(k_neighbors, bool) or k_neighbors < 1:
-            raise ValueError(f"k_neighbors must be an int >= 1, got {k_neighbors!r}")
-        for name, value in (("action_repeat", action_repeat), ("max_steps", max_steps)):
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-        if not (isinstance(noise, (int, float)) and math.isfinite(noise) and noise >= 0):
-            raise ValueError(f"noise must be a finite scale >= 0 (0 disables noise, 1 is the paper's), got {noise!r}")
-        rewards = {
-            "goal_reward": goal_reward,
-            "collision_penalty": collision_penalty,
-            "conflict_penalty": conflict_penalty,
-            "step_penalty": step_penalty,
-        }
-        for name, value in rewards.items():
-            if not (isinstance(value, (int, float)) and math.isfinite(value)):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
-        for name in ("collision_penalty", "conflict_penalty"):
-            if rewards[name] > 0:
-                raise ValueError(
-                    f"{name} is a safety reward and must be <= 0 (the reward-split protocol), got {rewards[name]}"
-                )
+        self.settings = FreeFlightSettings(
+            n_routes=n_routes, observation=observation, k_neighbors=k_neighbors, action_repeat=action_repeat,
+            max_steps=max_steps, noise=noise, goal_reward=goal_reward, collision_penalty=collision_penalty,
+            conflict_penalty=conflict_penalty, step_penalty=step_penalty, progress_reward=progress_reward,
+            relative_positions=relative_positions, route_seed=route_seed, random_routes=random_routes,
+        )  # fmt: skip
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-
-        self.observation_mode = observation
-        self.k_neighbors = int(k_neighbors)
-        self.action_repeat = int(action_repeat)
-        self.max_steps = int(max_steps)
-        self.noise = float(noise)
-        self.goal_reward = float(goal_reward)
-        self.collision_penalty = float(collision_penalty)
-        self.conflict_penalty = float(conflict_penalty)
-        self.step_penalty = float(step_penalty)
-        self.progress_reward = float(progress_reward)
-        self.relative_positions = bool(relative_positions)
-        self.route_seed = int(route_seed)
-        self.random_routes = bool(random_routes)
         self.render_mode = render_mode
-        self.catalogue = sc.route_catalogue(self.route_seed)
-
-        self.n_observed = self.n_routes_range[0] if observation == "global" else self.k_neighbors
-        low, high = sc.observation_bounds(self.n_observed, self.relative_positions)
+        low, high = observation_bounds(self.n_observed, self.relative_positions)
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.action_space = spaces.Discrete(sc.N_ACTIONS)
-
-        self.scenario: sc.Scenario | None = None
-        self.trail: list[tuple[float, float]] = []
+        self._core = SingleFlightCore(self.settings)
+        self._episode_over = False
         self._renderer: Any = None
 
-    # ------------------------------------------------------------------ reset
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        scenario = sc.draw_episode(
-            self.np_random, self.n_routes_range, options, self.catalogue, self.random_routes, self.max_steps, self.noise,
-            fixed_count=self.n_observed if self.observation_mode == "global" else None,
-        )  # fmt: skip
-        self._load(scenario)
-        return self._observation(), self._info(0.0, 0.0, False, False, False, 0, 0)
-
-    def _load(self, scenario: sc.Scenario) -> None:
-        self.scenario = scenario
-        n = scenario.n_routes
-        self._t = 0
-        self._x, self._y = float(scenario.ownship_position[0]), float(scenario.ownship_position[1])
-        self._speed = float(scenario.ownship_speed)
-        self._heading = float(scenario.ownship_heading)
-        self._goal_x, self._goal_y = float(scenario.goal[0]), float(scenario.goal[1])
-        # Intruders as complex numbers: one array op moves, differences or measures all of them.
-        self._start = scenario.routes[:, 0, 0] + 1j * scenario.routes[:, 0, 1]
-        self._velocity = scenario.intruder_velocity[:, 0] + 1j * scenario.intruder_velocity[:, 1]
-        self._position = scenario.intruder_position[:, 0] + 1j * scenario.intruder_position[:, 1]
-        self._path = sc.exit_distance(scenario.routes[:, 0], scenario.intruder_velocity)
-        self._exit_step = exit_steps(sc.exit_distance(scenario.intruder_position, scenario.intruder_velocity), 0)
-        self._next_exit = int(self._exit_step.min())
-        self._velocity_features = np.stack(
-            [(scenario.intruder_velocity[:, 0] + sc.MAX_SPEED), (scenario.intruder_velocity[:, 1] + sc.MAX_SPEED)], axis=1
-        ) / (2 * sc.MAX_SPEED)
-        self._noise = scenario.noise.tolist()
-        self._distances = np.abs(self._position - complex(self._x, self._y))
-        self._n = n
+        self._core.load(0, draw_scenario(self.settings, self.np_random, options))
         self._episode_over = False
-        self.trail = [(self._x, self._y)]
+        return self._core.observe()[0], self._core.reset_info(0)
 
-    # ------------------------------------------------------------------ step
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         if self.scenario is None:
             raise RuntimeError("call reset() before step()")
         if self._episode_over:
             raise RuntimeError("the episode has ended (terminated or truncated); call reset() before step()")
-        action = check_action(action)
-        speed_change = sc.SPEED_CHANGES[action // 3] * sc.SPEED_STEP
-        heading_change = sc.HEADING_CHANGES[action % 3] * sc.HEADING_STEP
-        goal_part = safety_part = 0.0
-        collided = reached = False
-        distance_before = math.hypot(self._x - self._goal_x, self._y - self._goal_y)
-        conflict_steps = steps = 0
-        two_pi = 2 * math.pi
-        for _ in range(self.action_repeat):
-            t = self._t
-            speed_noise, heading_noise = self._noise[t]
-            self._speed = min(max(self._speed + speed_change + speed_noise, sc.MIN_SPEED), sc.MAX_SPEED)
-            self._heading = (self._heading + heading_change + heading_noise) % two_pi
-            self._x = min(max(self._x + self._speed * math.cos(self._heading), 0.0), sc.AIRSPACE_SIZE)
-            self._y = min(max(self._y + self._speed * math.sin(self._heading), 0.0), sc.AIRSPACE_SIZE)
-            self._t = t = t + 1
-            self._position += self._velocity
-            if t >= self._next_exit:
-                self._reenter(t)
-            self._distances = distances = np.abs(self._position - complex(self._x, self._y))
-            nearest = float(_minimum(distances))
-            steps += 1
-            self.trail.append((self._x, self._y))
-            if nearest < sc.NMAC_DISTANCE:
-                safety_part += self.collision_penalty
-                conflict_steps += 1
-                collided = True
-                break
-            in_conflict = nearest < sc.CONFLICT_DISTANCE
-            if in_conflict:
-                safety_part += self.conflict_penalty
-                conflict_steps += 1
-            if math.hypot(self._x - self._goal_x, self._y - self._goal_y) < sc.GOAL_RADIUS:
-                goal_part += self.goal_reward
-                reached = True
-                break
-            if not in_conflict:
-                goal_part += self.step_penalty
-            if t >= self.max_steps:
-                break
-        if self.progress_reward:
-            distance_after = math.hypot(self._x - self._goal_x, self._y - self._goal_y)
-            goal_part += self.progress_reward * (distance_before - distance_after) / sc.AIRSPACE_SIZE
-        terminated = collided or reached
-        truncated = not terminated and self._t >= self.max_steps
+        core = self._core
+        result = core.step(check_action(action))
+        terminated, truncated = result.terminated, result.truncated
         self._episode_over = terminated or truncated
-        info = self._info(goal_part, safety_part, collided, conflict_steps > 0, reached, conflict_steps, steps)
+        reward = result.goal_part + result.safety_part
         if self.render_mode == "human":
             self.render()
-        return self._observation(), goal_part + safety_part, terminated, truncated, info
-
-    def _reenter(self, t: int) -> None:
-        """Send intruders that have left the airspace back to their route's start."""
-        due = self._exit_step <= t
-        self._position[due] = self._start[due]
-        self._exit_step[due] = exit_steps(self._path[due], t)
-        self._next_exit = int(self._exit_step.min())
-
-    # ------------------------------------------------------------------ observation and info
-    def _observation(self) -> np.ndarray:
-        obs = np.empty(self.observation_space.shape, dtype=np.float32)
-        m = self.n_observed
-        if self.observation_mode == "knn":
-            order = self._distances.argsort(kind="stable")[:m]
-            if len(order) < m:  # fewer routes than k: repeat the farthest intruder
-                order = np.concatenate([order, np.full(m - len(order), order[-1])])
-        else:
-            order = slice(None)
-        block = obs[: 4 * m].reshape(m, 4)
-        position = self._position[order]
-        if self.relative_positions:
-            position = position - complex(self._x, self._y)
-        # A complex array viewed as float64 pairs is (x, y) per intruder, with no copy.
-        block[:, :2] = position.view(np.float64).reshape(m, 2) * (1.0 / sc.AIRSPACE_SIZE)
-        block[:, 2:] = self._velocity_features[order]
-        x, y, speed, heading = self._x, self._y, self._speed, self._heading
-        goal_x, goal_y = (self._goal_x - x, self._goal_y - y) if self.relative_positions else (self._goal_x, self._goal_y)
-        obs[4 * m :] = (
-            x * _POSITION_SCALE,
-            y * _POSITION_SCALE,
-            (speed * math.cos(heading) + sc.MAX_SPEED) * _VELOCITY_SCALE,
-            (speed * math.sin(heading) + sc.MAX_SPEED) * _VELOCITY_SCALE,
-            (speed - sc.MIN_SPEED) * _SPEED_SCALE,
-            heading * _HEADING_SCALE,
-            goal_x * _POSITION_SCALE,
-            goal_y * _POSITION_SCALE,
-        )
-        return obs
-
-    def _info(
-        self,
-        goal_part: float,
-        safety_part: float,
-        collided: bool,
-        conflict: bool,
-        reached: bool,
-        conflict_steps: int,
-        steps: int,
-    ) -> dict[str, Any]:
-        return {
-            "safety_reward": safety_part,
-            "goal_reward": goal_part,
-            "is_collision": collided,
-            "is_conflict": conflict,
-            "is_success": reached,
-            "conflict_steps": conflict_steps,
-            "env_steps": steps,
-            "episode_env_steps": self._t,
-            "goal_distance": math.hypot(self._x - self._goal_x, self._y - self._goal_y),
-            "intruder_distance": float(self._distances.min()),
-            "n_routes": self._n,
-        }
+        return core.observe()[0], reward, terminated, truncated, core.info(result)
 
     # ------------------------------------------------------------------ state for rendering and explanation
     @property
+    def scenario(self) -> sc.Scenario | None:
+        """The scenario of the current episode (None before the first reset)."""
+        return self._core.scenarios[0]
+
+    @property
+    def trail(self) -> list[tuple[float, float]]:
+        """The ownship's position (px) after every env step of the episode, the start first."""
+        return self._core.trail
+
+    @property
     def ownship_state(self) -> dict[str, float]:
         """The ownship's x, y (px), speed (px/step) and heading (radians)."""
-        return {"x": self._x, "y": self._y, "speed": self._speed, "heading": self._heading}
+        self._require_reset("ownship_state")
+        return self._core.ownship_state()
 
     @property
     def intruder_positions(self) -> np.ndarray:
         """(n, 2) intruder positions in px."""
-        return np.stack([self._position.real, self._position.imag], axis=1)
+        self._require_reset("intruder_positions")
+        return self._core.intruder_positions(0)
 
     @property
     def ownship_steps(self) -> int:
         """Env steps taken in this episode."""
-        return self._t
+        return self._core.ownship_steps()
 
     @property
     def goal(self) -> np.ndarray:
-        return np.array([self._goal_x, self._goal_y])
+        self._require_reset("goal")
+        return self._core.goal()
+
+    def _require_reset(self, name: str) -> None:
+        if self.scenario is None:  # an AttributeError, so that hasattr stays an honest yes/no
+            raise AttributeError(f"{name} is the state of an episode; call reset() first")
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
@@ -374,18 +236,6 @@ class FreeFlightEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-
-_minimum = np.minimum.reduce
-
-
-def exit_steps(remaining: np.ndarray, now: int) -> np.ndarray:
-    """The env step at which an intruder with ``remaining`` px to fly inside the airspace at step ``now`` leaves it.
-
-    Exits are scheduled rather than detected, so the per-step work is one comparison with the
-    earliest exit. The 1e-9 px margin keeps a scheduled-in position strictly inside the airspace.
-    """
-    return now + np.floor((remaining - 1e-9) / sc.INTRUDER_SPEED).astype(np.int64) + 1
 
 
 def check_action(action: Any) -> int:

@@ -2,33 +2,40 @@
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Iterable, Sequence
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from freeflight import scenario as sc
-from freeflight.env import FreeFlightEnv, exit_steps
+from freeflight.core import FreeFlightCore, draw_scenario
+from freeflight.observation import observation_bounds
+from freeflight.settings import FreeFlightSettings, Setting
 
-_FAR = 1e9  # where unused route slots sit: never near, never nearest
-_NEVER = np.iinfo(np.int64).max // 2
-_SPEED_CHANGES = np.repeat(np.array(sc.SPEED_CHANGES, dtype=np.float64) * sc.SPEED_STEP, 3)
-_HEADING_CHANGES = np.tile(np.array(sc.HEADING_CHANGES, dtype=np.float64) * sc.HEADING_STEP, 3)
-_TWO_PI = 2 * math.pi
+#: Per-env state that ``get_attr`` reads from each sub-env, as :class:`~freeflight.FreeFlightEnv` exposes it.
+PER_ENV_ATTRIBUTES = ("ownship_state", "intruder_positions", "ownship_steps", "goal", "scenario", "np_random")
+#: Attributes every sub-env shares: the settings (with their derived values) and the spaces.
+SHARED_ATTRIBUTES = (
+    *(f.name for f in fields(FreeFlightSettings)),
+    "n_routes_range", "observation_mode", "n_observed", "catalogue",
+    "observation_space", "action_space", "render_mode",
+)  # fmt: skip
 
 
 class FreeFlightVecEnv(VecEnv):
     """``n_envs`` FreeFlight envs with the dynamics, rewards, info protocol and auto-reset of
     :class:`~freeflight.FreeFlightEnv`, stepped together with NumPy array operations.
 
-    Every sub-env keeps its own random generator, seeded as Gymnasium seeds an env, so sub-env
-    ``i`` seeded with ``s`` plays exactly the episodes that ``FreeFlightEnv().reset(seed=s)`` and
-    its later resets play. Finished sub-envs reset themselves; their ``info`` holds
-    ``terminal_observation`` and ``TimeLimit.truncated`` as SB3's VecEnvs do.
+    Both run the same :class:`~freeflight.core.FreeFlightCore`. Every sub-env keeps its own random
+    generator, seeded as Gymnasium seeds an env, so sub-env ``i`` seeded with ``s`` plays exactly the
+    episodes that ``FreeFlightEnv().reset(seed=s)`` and its later resets play. Finished sub-envs reset
+    themselves; their ``info`` holds ``terminal_observation`` and ``TimeLimit.truncated`` as SB3's
+    VecEnvs do.
 
     Wrap it in ``VecMonitor`` for SB3's episode statistics. ``queue_scenarios`` lines up
     ``(seed, options)`` pairs that the next resets take in order, which lets a paired evaluation
@@ -38,38 +45,27 @@ class FreeFlightVecEnv(VecEnv):
     :param env_kwargs: :class:`~freeflight.FreeFlightEnv`'s arguments (``render_mode`` aside).
     """
 
+    action_repeat = Setting()
+    max_steps = Setting()
+
     def __init__(self, n_envs: int, **env_kwargs: Any) -> None:
-        if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
+        if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, (bool, np.bool_)) or n_envs < 1:
             raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
         if env_kwargs.get("render_mode") is not None:
             raise ValueError("FreeFlightVecEnv does not render; render a FreeFlightEnv with the same seed instead")
-        self.spec_env = FreeFlightEnv(**env_kwargs)  # validates the arguments and builds the spaces
-        super().__init__(n_envs, self.spec_env.observation_space, self.spec_env.action_space)
-        env = self.spec_env
+        env_kwargs.pop("render_mode", None)
+        n = int(n_envs)
+        self.settings = FreeFlightSettings.from_kwargs(**env_kwargs)
         self.env_kwargs = dict(env_kwargs)
-        self.action_repeat, self.max_steps, self.k = env.action_repeat, env.max_steps, env.n_observed
-        self.global_observation = env.observation_mode == "global"
-        n, routes = n_envs, env.n_routes_range[1]
-        self._rows = np.arange(n)
-        self._row_offsets = (self._rows * routes)[:, None]
-        self._x, self._y = np.zeros(n), np.zeros(n)
-        self._speed, self._heading = np.zeros(n), np.zeros(n)
-        self._goal_x, self._goal_y = np.zeros(n), np.zeros(n)
-        self._t = np.zeros(n, dtype=np.int64)
-        self._n_routes = np.zeros(n, dtype=np.int64)
-        self._position = np.full((n, routes), _FAR, dtype=np.complex128)
-        self._start = np.full((n, routes), _FAR, dtype=np.complex128)
-        self._velocity = np.zeros((n, routes), dtype=np.complex128)
-        self._path = np.zeros((n, routes))
-        self._exit_step = np.full((n, routes), _NEVER, dtype=np.int64)
-        self._velocity_features = np.zeros((n, routes, 2))
-        self._noise = np.zeros((n, self.max_steps, 2))
-        self._distances = np.full((n, routes), _FAR)
+        low, high = observation_bounds(self.settings.n_observed, self.settings.relative_positions)
+        self._core = FreeFlightCore(self.settings, n)
+        super().__init__(n, spaces.Box(low, high, dtype=np.float32), spaces.Discrete(sc.N_ACTIONS))
         self._rngs: list[np.random.Generator | None] = [None] * n
         self.episode_seeds: list[int | None] = [None] * n
         self.episode_tags: list[Any] = [None] * n
         self._queue: deque[tuple[int | None, dict[str, Any] | None, Any]] = deque()
         self._actions = np.zeros(n, dtype=np.int64)
+        self._started = False
 
     # ------------------------------------------------------------------ episodes
     def queue_scenarios(
@@ -89,6 +85,7 @@ class FreeFlightVecEnv(VecEnv):
             self._queue.append((None if seed is None else int(seed), options, tag))
 
     def clear_queue(self) -> None:
+        """Drop the scenarios still waiting in the queue."""
         self._queue.clear()
 
     @property
@@ -99,30 +96,11 @@ class FreeFlightVecEnv(VecEnv):
     def _reset_row(self, i: int, seed: int | None, options: dict[str, Any] | None, tag: Any = None) -> None:
         if seed is not None or self._rngs[i] is None:
             self._rngs[i] = seeding.np_random(seed)[0]
-        env = self.spec_env
-        scenario = sc.draw_episode(
-            self._rngs[i], env.n_routes_range, options, env.catalogue, env.random_routes, self.max_steps, env.noise,
-            fixed_count=self.k if self.global_observation else None,
-        )  # fmt: skip
+        rng = self._rngs[i]
+        assert rng is not None
+        self._core.load(i, draw_scenario(self.settings, rng, options))
         self.episode_seeds[i] = seed
         self.episode_tags[i] = tag
-        n = scenario.n_routes
-        self._x[i], self._y[i] = scenario.ownship_position
-        self._speed[i], self._heading[i] = scenario.ownship_speed, scenario.ownship_heading
-        self._goal_x[i], self._goal_y[i] = scenario.goal
-        self._t[i] = 0
-        self._n_routes[i] = n
-        position = scenario.intruder_position[:, 0] + 1j * scenario.intruder_position[:, 1]
-        self._position[i, :n], self._position[i, n:] = position, _FAR
-        self._start[i, :n], self._start[i, n:] = scenario.routes[:, 0, 0] + 1j * scenario.routes[:, 0, 1], _FAR
-        self._velocity[i, :n] = scenario.intruder_velocity[:, 0] + 1j * scenario.intruder_velocity[:, 1]
-        self._velocity[i, n:] = 0
-        self._path[i, :n] = sc.exit_distance(scenario.routes[:, 0], scenario.intruder_velocity)
-        self._exit_step[i, :n] = exit_steps(sc.exit_distance(scenario.intruder_position, scenario.intruder_velocity), 0)
-        self._exit_step[i, n:] = _NEVER
-        self._velocity_features[i, :n] = (scenario.intruder_velocity + sc.MAX_SPEED) / (2 * sc.MAX_SPEED)
-        self._noise[i] = scenario.noise
-        self._distances[i] = np.abs(self._position[i] - complex(self._x[i], self._y[i]))
 
     def _next_reset(self, i: int) -> None:
         seed, options, tag = self._queue.popleft() if self._queue else (None, None, None)
@@ -136,10 +114,13 @@ class FreeFlightVecEnv(VecEnv):
                 self._next_reset(i)
         self._reset_seeds()
         self._reset_options()
-        return self._observe()
+        self._started = True
+        return self._core.observe()
 
-    # ------------------------------------------------------------------ dynamics
+    # ------------------------------------------------------------------ stepping
     def step_async(self, actions: np.ndarray) -> None:
+        if not self._started:
+            raise RuntimeError("call reset() before step(): the sub-envs have no scenario yet")
         actions = np.asarray(actions)
         if actions.shape not in ((self.num_envs,), (self.num_envs, 1)) or not np.issubdtype(actions.dtype, np.integer):
             raise ValueError(
@@ -155,153 +136,60 @@ class FreeFlightVecEnv(VecEnv):
         self._actions = actions
 
     def step_wait(self) -> VecEnvStepReturn:
-        env = self.spec_env
-        n = self.num_envs
-        speed_change, heading_change = _SPEED_CHANGES[self._actions], _HEADING_CHANGES[self._actions]
-        goal_part, safety_part = np.zeros(n), np.zeros(n)
-        conflict_steps, steps = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
-        collided, reached = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-        active = np.ones(n, dtype=bool)
-        nearest = self._distances.min(axis=1)
-        distance_before = np.hypot(self._x - self._goal_x, self._y - self._goal_y) if env.progress_reward else None
-        for _ in range(self.action_repeat):
-            noise = self._noise[self._rows, np.minimum(self._t, self.max_steps - 1)]
-            speed = np.clip(self._speed + speed_change + noise[:, 0], sc.MIN_SPEED, sc.MAX_SPEED)
-            heading = np.mod(self._heading + heading_change + noise[:, 1], _TWO_PI)
-            x = np.clip(self._x + speed * np.cos(heading), 0.0, sc.AIRSPACE_SIZE)
-            y = np.clip(self._y + speed * np.sin(heading), 0.0, sc.AIRSPACE_SIZE)
-            if active.all():
-                self._speed, self._heading, self._x, self._y = speed, heading, x, y
-                self._t += 1
-                self._position += self._velocity
-            else:
-                self._speed = np.where(active, speed, self._speed)
-                self._heading = np.where(active, heading, self._heading)
-                self._x, self._y = np.where(active, x, self._x), np.where(active, y, self._y)
-                self._t += active
-                self._position += self._velocity * active[:, None]
-            due = self._exit_step <= self._t[:, None]
-            if due.any():
-                rows, cols = np.nonzero(due)
-                self._position[rows, cols] = self._start[rows, cols]
-                self._exit_step[rows, cols] = exit_steps(self._path[rows, cols], self._t[rows])
-            self._distances = np.abs(self._position - (self._x + 1j * self._y)[:, None])
-            step_nearest = self._distances.min(axis=1)
-            nearest = np.where(active, step_nearest, nearest)
-            collision_now = active & (step_nearest < sc.NMAC_DISTANCE)
-            conflict_now = active & ~collision_now & (step_nearest < sc.CONFLICT_DISTANCE)
-            reach_now = active & ~collision_now & (np.hypot(self._x - self._goal_x, self._y - self._goal_y) < sc.GOAL_RADIUS)
-            plain_now = active & ~(collision_now | conflict_now | reach_now)
-            safety_part += env.collision_penalty * collision_now + env.conflict_penalty * conflict_now
-            goal_part += env.goal_reward * reach_now + env.step_penalty * plain_now
-            conflict_steps += collision_now | conflict_now
-            steps += active
-            collided |= collision_now
-            reached |= reach_now
-            active &= ~(collision_now | reach_now | (self._t >= self.max_steps))
-            if not active.any():
-                break
-        if distance_before is not None:
-            distance_after = np.hypot(self._x - self._goal_x, self._y - self._goal_y)
-            goal_part += env.progress_reward * (distance_before - distance_after) / sc.AIRSPACE_SIZE
-        terminated = collided | reached
-        truncated = ~terminated & (self._t >= self.max_steps)
-        dones = terminated | truncated
-        obs = self._observe()
-        infos = self._infos(goal_part, safety_part, collided, reached, conflict_steps, steps, nearest)
+        core = self._core
+        result = core.step(self._actions)
+        obs = core.observe()
+        infos = core.infos(result)
+        dones = result.terminated | result.truncated
         finished = np.flatnonzero(dones)
         if len(finished):
-            for i in finished:
+            truncated = result.truncated
+            for i in finished.tolist():
                 infos[i]["terminal_observation"] = obs[i].copy()
                 infos[i]["TimeLimit.truncated"] = bool(truncated[i])
                 self._next_reset(i)
-            obs[finished] = self._observe(finished)
-        rewards = (goal_part + safety_part).astype(np.float32)
+            obs[finished] = core.observe(finished)
+        rewards = (result.goal_part + result.safety_part).astype(np.float32)
         return obs, rewards, dones, infos
-
-    def _infos(
-        self,
-        goal_part: np.ndarray,
-        safety_part: np.ndarray,
-        collided: np.ndarray,
-        reached: np.ndarray,
-        conflict_steps: np.ndarray,
-        steps: np.ndarray,
-        nearest: np.ndarray,
-    ) -> list[dict[str, Any]]:
-        goal_distance = np.hypot(self._x - self._goal_x, self._y - self._goal_y)
-        columns = zip(
-            safety_part.tolist(), goal_part.tolist(), collided.tolist(), reached.tolist(), conflict_steps.tolist(),
-            steps.tolist(), self._t.tolist(), goal_distance.tolist(), nearest.tolist(), self._n_routes.tolist(), strict=False,
-        )  # fmt: skip
-        return [
-            {
-                "safety_reward": s,
-                "goal_reward": g,
-                "is_collision": c,
-                "is_conflict": k > 0,
-                "is_success": r,
-                "conflict_steps": k,
-                "env_steps": e,
-                "episode_env_steps": t,
-                "goal_distance": d,
-                "intruder_distance": m,
-                "n_routes": nr,
-            }  # fmt: skip
-            for s, g, c, r, k, e, t, d, m, nr in columns
-        ]
-
-    # ------------------------------------------------------------------ observations
-    def _observe(self, rows: np.ndarray | None = None) -> np.ndarray:
-        """Observations of all sub-envs, or of ``rows`` only, laid out as FreeFlightEnv's."""
-        index = self._rows if rows is None else rows
-        m = self.k
-        obs = np.empty((len(index), 4 * m + 8), dtype=np.float32)
-        position = self._position if rows is None else self._position[index]
-        x, y = self._x[index], self._y[index]
-        if self.global_observation:
-            nearest_position = position[:, :m]
-            velocity_features = self._velocity_features[index, :m]
-        else:
-            order = np.argsort(self._distances[index], axis=1, kind="stable")
-            counts = self._n_routes[index]
-            top = order[:, :m]
-            if m > order.shape[1] or (counts < m).any():  # fewer routes than k: repeat the farthest
-                top = np.pad(top, ((0, 0), (0, max(0, m - top.shape[1]))))
-                farthest = order[np.arange(len(index)), counts - 1]
-                top = np.where(np.arange(m)[None, :] >= counts[:, None], farthest[:, None], top)
-            # Flat indices into the (rows, routes) arrays: cheaper than take_along_axis.
-            flat = top + (index * position.shape[1])[:, None] if rows is not None else top + self._row_offsets
-            nearest_position = self._position.ravel()[flat]
-            velocity_features = self._velocity_features.reshape(-1, 2)[flat]
-        if self.spec_env.relative_positions:
-            nearest_position = nearest_position - (x + 1j * y)[:, None]
-        block = obs[:, : 4 * m].reshape(len(index), m, 4)
-        block[..., 0] = nearest_position.real * (1.0 / sc.AIRSPACE_SIZE)
-        block[..., 1] = nearest_position.imag * (1.0 / sc.AIRSPACE_SIZE)
-        block[..., 2:] = velocity_features
-        speed, heading = self._speed[index], self._heading[index]
-        goal_x, goal_y = self._goal_x[index], self._goal_y[index]
-        if self.spec_env.relative_positions:
-            goal_x, goal_y = goal_x - x, goal_y - y
-        own = obs[:, 4 * m :]
-        own[:, 0] = x * (1.0 / sc.AIRSPACE_SIZE)
-        own[:, 1] = y * (1.0 / sc.AIRSPACE_SIZE)
-        own[:, 2] = (speed * np.cos(heading) + sc.MAX_SPEED) * (1.0 / (2 * sc.MAX_SPEED))
-        own[:, 3] = (speed * np.sin(heading) + sc.MAX_SPEED) * (1.0 / (2 * sc.MAX_SPEED))
-        own[:, 4] = (speed - sc.MIN_SPEED) * (1.0 / (sc.MAX_SPEED - sc.MIN_SPEED))
-        own[:, 5] = heading * (1.0 / _TWO_PI)
-        own[:, 6] = goal_x * (1.0 / sc.AIRSPACE_SIZE)
-        own[:, 7] = goal_y * (1.0 / sc.AIRSPACE_SIZE)
-        return obs
 
     # ------------------------------------------------------------------ the rest of the VecEnv API
     def close(self) -> None:
         return None
 
+    def _rows(self, indices: VecEnvIndices) -> list[int]:
+        """The sub-env indices that ``indices`` names, checked (negative ones count from the end, as in a list)."""
+        rows = []
+        for index in self._get_indices(indices):
+            if not isinstance(index, (int, np.integer)) or isinstance(index, (bool, np.bool_)):
+                raise TypeError(f"env indices must be ints, got {index!r}")
+            if not -self.num_envs <= index < self.num_envs:
+                raise IndexError(f"env index {index} is out of range for {self.num_envs} envs (0..{self.num_envs - 1})")
+            rows.append(int(index) % self.num_envs)
+        return rows
+
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        """Attributes shared by every sub-env (they all have ``spec_env``'s settings)."""
-        return [getattr(self.spec_env, attr_name) for _ in self._get_indices(indices)]
+        """An attribute of each sub-env: a setting or space they all share (see :data:`SHARED_ATTRIBUTES`), or
+        the per-env state that :class:`~freeflight.FreeFlightEnv` exposes (see :data:`PER_ENV_ATTRIBUTES`)."""
+        rows = self._rows(indices)
+        if attr_name in PER_ENV_ATTRIBUTES:
+            if not self._started:  # an AttributeError, so that has_attr stays an honest yes/no
+                raise AttributeError(f"{attr_name!r} is the state of an episode; call reset() first")
+            core = self._core
+            if attr_name == "scenario":
+                return [core.scenarios[i] for i in rows]
+            if attr_name == "np_random":
+                return [self._rngs[i] for i in rows]
+            return [getattr(core, attr_name)(i) for i in rows]
+        if attr_name in SHARED_ATTRIBUTES:
+            if attr_name == "render_mode":
+                return [None for _ in rows]
+            source = self if attr_name in ("observation_space", "action_space") else self.settings
+            return [getattr(source, attr_name) for _ in rows]
+        hint = " (FreeFlightVecEnv does not record trails: replay the seed in a FreeFlightEnv)" if attr_name == "trail" else ""
+        raise AttributeError(
+            f"FreeFlightVecEnv.get_attr has no {attr_name!r}{hint}; it reads the shared settings and spaces "
+            f"{list(SHARED_ATTRIBUTES)} and the per-env state {list(PER_ENV_ATTRIBUTES)}"
+        )
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         raise AttributeError("FreeFlightVecEnv's settings are fixed at construction; build a new one to change them")
@@ -312,7 +200,7 @@ class FreeFlightVecEnv(VecEnv):
         raise AttributeError(f"FreeFlightVecEnv has no per-env Env objects to call {method_name!r} on")
 
     def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
-        return [False for _ in self._get_indices(indices)]
+        return [False for _ in self._rows(indices)]
 
     def get_images(self) -> Sequence[np.ndarray | None]:
         return [None for _ in range(self.num_envs)]

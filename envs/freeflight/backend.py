@@ -1,0 +1,82 @@
+"""Where FreeFlight's per-aircraft rules run: NumPy arrays for a batch, or Python floats for one aircraft.
+
+The rules (:mod:`freeflight.dynamics`, :mod:`freeflight.rules`) are written once against a small
+namespace ``xp``. :class:`ArrayMath` runs them on arrays of any shape; :class:`ScalarMath` runs the
+same operations on Python floats, which for a single env is several times faster than arrays of one
+element. Both are IEEE double arithmetic: ``min``/``max``, ``%``, ``cos`` and ``sin`` give NumPy's
+results bit for bit. ``hypot`` does not: ``math.hypot`` rounds correctly in cases where ``np.hypot``
+is one unit in the last place off, so a goal distance (and the progress shaping built on it) may
+differ in its last bit between a single env and a VecEnv, as it always has.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from typing import Any
+
+import numpy as np
+
+
+class ArrayMath:
+    """The rules' operations on NumPy arrays (``xp`` for a batch)."""
+
+    minimum = np.minimum
+    maximum = np.maximum
+    mod = np.mod
+    cos = np.cos
+    sin = np.sin
+    hypot = np.hypot
+    logical_not = np.logical_not
+    where = staticmethod(np.where)
+    zeros = staticmethod(np.zeros)
+
+    @staticmethod
+    def any(a: np.ndarray) -> bool:
+        return bool(a.any())
+
+    @staticmethod
+    def column(a: np.ndarray) -> np.ndarray:
+        """``a`` with a trailing axis, to broadcast against (..., m) arrays."""
+        return a[..., None]
+
+    @staticmethod
+    def row_min(a: np.ndarray) -> np.ndarray:
+        """The minimum over the last axis."""
+        return a.min(axis=-1)
+
+
+def _where(condition: bool, a: Any, b: Any) -> Any:
+    return a if condition else b
+
+
+def _zeros(shape: Any, dtype: type = float) -> Any:
+    return dtype(0)
+
+
+def _identity(a: Any) -> Any:
+    return a
+
+
+def _row_min(a: np.ndarray) -> float:
+    return min(a.ravel().tolist())  # for a row of a few dozen, much cheaper than NumPy's reduction
+
+
+class ScalarMath:
+    """The rules' operations on Python floats and bools (``xp`` for one aircraft)."""
+
+    minimum = staticmethod(min)
+    maximum = staticmethod(max)
+    mod = staticmethod(operator.mod)
+    cos = staticmethod(math.cos)
+    sin = staticmethod(math.sin)
+    hypot = staticmethod(math.hypot)
+    logical_not = staticmethod(operator.not_)
+    where = staticmethod(_where)
+    zeros = staticmethod(_zeros)
+    any = staticmethod(bool)
+    column = staticmethod(_identity)
+    row_min = staticmethod(_row_min)
+
+
+Math = type[ArrayMath] | type[ScalarMath]

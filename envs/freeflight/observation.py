@@ -1,0 +1,107 @@
+"""FreeFlight's observation: its layout, its scaling and bounds, and the choice of the aircraft it shows.
+
+Layout, per controlled aircraft: ``m`` other aircraft (x, y, vx, vy each), then the aircraft's own x,
+y, vx, vy, speed and heading, then its goal's x, y; ``4 * m + 8`` float32 values. Positions are
+divided by the airspace size, velocities map [-v_max, v_max] to [0, 1], speed maps [v_min, v_max]
+to [0, 1] and heading [0, 2 pi) to [0, 1). With relative positions the other aircraft's and the
+goal's x, y are relative to the aircraft and lie in [-1, 1].
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from freeflight import scenario as sc
+from freeflight.backend import ArrayMath, Math
+
+POSITION_SCALE = 1.0 / sc.AIRSPACE_SIZE
+VELOCITY_SCALE = 1.0 / (2 * sc.MAX_SPEED)
+SPEED_SCALE = 1.0 / (sc.MAX_SPEED - sc.MIN_SPEED)
+HEADING_SCALE = 1.0 / (2 * math.pi)
+OWN_FEATURES = 8
+
+
+def observation_size(n_observed: int) -> int:
+    return 4 * n_observed + OWN_FEATURES
+
+
+def observation_bounds(n_observed: int, relative_positions: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature ``(low, high)`` bounds of an observation that shows ``n_observed`` other aircraft."""
+    low = np.zeros(observation_size(n_observed), dtype=np.float32)
+    high = np.ones(observation_size(n_observed), dtype=np.float32)
+    if relative_positions:
+        low[: 4 * n_observed].reshape(n_observed, 4)[:, :2] = -1.0
+        low[-2:] = -1.0
+    return low, high
+
+
+def nearest_slots(distances: np.ndarray, counts: np.ndarray, k: int, may_pad: bool = True) -> np.ndarray:
+    """The slots of the ``k`` nearest of each row's ``counts`` candidates, nearest first (ties by slot).
+
+    ``distances`` is (rows, slots) with each row's unused slots farther than every used one. A row
+    with fewer than ``k`` candidates repeats its farthest one.
+
+    :param may_pad: False when the caller knows that every row has at least ``k`` candidates.
+    """
+    rows, slots = distances.shape
+    if 4 * k <= slots:
+        # A few of many: pick the nearest k times over. argmin takes the first of equals, so the order is
+        # exactly the stable sort's, at a fraction of its cost.
+        order = np.empty((rows, k), dtype=np.int64)
+        remaining = distances.copy()
+        flat, offsets = remaining.reshape(-1), np.arange(rows) * slots
+        for j in range(k):
+            order[:, j] = nearest = remaining.argmin(axis=1)
+            flat[offsets + nearest] = np.inf
+    else:
+        order = distances.argsort(axis=1, kind="stable")
+    if may_pad and (k > slots or (counts < k).any()):
+        # Column j holds the j-th nearest, or the row's farthest candidate past its count.
+        ranks = np.minimum(np.arange(k)[None, :], counts[:, None] - 1)
+        return order.reshape(-1)[ranks + (np.arange(rows) * order.shape[1])[:, None]]
+    return order[:, :k]
+
+
+def write_others(
+    out: np.ndarray,
+    positions: np.ndarray,
+    velocity_features: np.ndarray,
+    origin: np.ndarray | complex | None = None,
+    xp: Math = ArrayMath,
+) -> None:
+    """Write the other-aircraft block ``out`` (rows, m, 4) from complex ``positions`` (rows, m) and their
+    complex scaled velocities (rows, m); ``origin`` (rows,) makes the positions relative to it."""
+    if origin is not None:
+        positions = positions - xp.column(origin)
+    out[..., 0] = positions.real * POSITION_SCALE
+    out[..., 1] = positions.imag * POSITION_SCALE
+    out[..., 2] = velocity_features.real
+    out[..., 3] = velocity_features.imag
+
+
+def own_features(
+    x: np.ndarray,
+    y: np.ndarray,
+    speed: np.ndarray,
+    heading: np.ndarray,
+    cos: np.ndarray,
+    sin: np.ndarray,
+    goal_x: np.ndarray,
+    goal_y: np.ndarray,
+    relative_positions: bool,
+) -> tuple[np.ndarray, ...]:
+    """The aircraft's own 8 features (arrays, or floats for one aircraft); ``cos`` and ``sin`` are those of ``heading``."""
+    if relative_positions:
+        goal_x, goal_y = goal_x - x, goal_y - y
+    return (
+        x * POSITION_SCALE,
+        y * POSITION_SCALE,
+        (speed * cos + sc.MAX_SPEED) * VELOCITY_SCALE,
+        (speed * sin + sc.MAX_SPEED) * VELOCITY_SCALE,
+        (speed - sc.MIN_SPEED) * SPEED_SCALE,
+        heading * HEADING_SCALE,
+        goal_x * POSITION_SCALE,
+        goal_y * POSITION_SCALE,
+    )
