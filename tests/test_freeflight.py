@@ -277,12 +277,54 @@ def test_ownship_stays_inside_airspace():
         ({"noise": -1.0}, "noise"),
         ({"conflict_penalty": 0.5}, "conflict_penalty"),
         ({"goal_reward": float("nan")}, "goal_reward"),
+        ({"progress_reward": float("nan")}, "progress_reward"),
+        ({"progress_reward": float("inf")}, "progress_reward"),
+        ({"step_penalty": True}, "step_penalty"),
+        ({"noise": True}, "noise"),
+        ({"noise": float("nan")}, "noise"),
+        ({"route_seed": 1.5}, "route_seed"),
+        ({"relative_positions": "no"}, "relative_positions"),
+        ({"random_routes": 1}, "random_routes"),
         ({"render_mode": "ascii"}, "render_mode"),
     ],
 )
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         FreeFlightEnv(**kwargs)
+
+
+def test_numpy_settings_are_accepted():
+    env = FreeFlightEnv(n_routes=np.int64(4), k_neighbors=np.int32(2), noise=np.float32(0.5), progress_reward=np.float64(1))
+    assert env.n_routes_range == (4, 4) and env.k_neighbors == 2 and env.noise == 0.5
+    assert type(env.noise) is float and type(env.progress_reward) is float
+
+
+def test_settings_are_read_only():
+    env = FreeFlightEnv(noise=0.0)
+    with pytest.raises(AttributeError, match="fixed at construction"):
+        env.noise = 1.0
+    assert env.noise == env.settings.noise == 0.0
+
+
+def test_state_before_reset_is_a_clear_error():
+    env = FreeFlightEnv()
+    assert env.scenario is None and env.trail == [] and env.ownship_steps == 0
+    for name in ("ownship_state", "intruder_positions", "goal"):
+        with pytest.raises(AttributeError, match="call reset"):
+            getattr(env, name)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(KEEP)
+
+
+def test_env_survives_pickle_and_deepcopy():
+    import copy
+    import pickle
+
+    env = FreeFlightEnv(n_routes=5)
+    env.reset(seed=3)
+    env.step(KEEP)
+    for clone in (copy.deepcopy(env), pickle.loads(pickle.dumps(env))):
+        np.testing.assert_array_equal(clone.step(KEEP)[0], copy.deepcopy(env).step(KEEP)[0])
 
 
 @pytest.mark.parametrize("action", [9, -1, 1.5, "4", None, np.array([1, 2])])

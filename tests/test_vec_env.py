@@ -1,4 +1,7 @@
-"""FreeFlightVecEnv: the same episodes as FreeFlightEnv, seed for seed, with SB3's VecEnv semantics."""
+"""FreeFlightVecEnv: SB3's VecEnv semantics, the scenario queue, get_attr and bad input.
+
+That it plays the same episodes as FreeFlightEnv, seed for seed, is tests/test_freeflight_equality.py.
+"""
 
 import numpy as np
 import pytest
@@ -7,44 +10,6 @@ from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.vec_env import VecMonitor
 
 from sb3_safedqn import SafeDQN
-
-CONFIGS = [
-    {"noise": 0.0},
-    {},  # with noise: the noise is drawn per episode from the sub-env's own generator
-    {"n_routes": 2, "k_neighbors": 4},
-    {"n_routes": 5, "observation": "global"},
-    {"relative_positions": True, "action_repeat": 3, "max_steps": 120},
-    {"progress_reward": 1.0, "conflict_penalty": -0.1},
-]
-INFO_KEYS = ("safety_reward", "goal_reward", "is_collision", "is_conflict", "is_success", "conflict_steps", "env_steps",
-             "episode_env_steps", "n_routes")  # fmt: skip
-
-
-@pytest.mark.parametrize("kwargs", CONFIGS)
-def test_trajectories_equal_single_envs(kwargs):
-    n = 5
-    venv = FreeFlightVecEnv(n, **kwargs)
-    venv.seed(100)
-    envs = [FreeFlightEnv(**kwargs) for _ in range(n)]
-    np.testing.assert_array_equal(venv.reset(), np.stack([env.reset(seed=100 + i)[0] for i, env in enumerate(envs)]))
-    rng = np.random.default_rng(0)
-    finished = 0
-    for _ in range(700):
-        actions = rng.integers(9, size=n)
-        obs, rewards, dones, infos = venv.step(actions)
-        for i, env in enumerate(envs):
-            single_obs, reward, terminated, truncated, info = env.step(int(actions[i]))
-            assert dones[i] == (terminated or truncated)
-            assert rewards[i] == pytest.approx(reward, abs=1e-6)
-            # Exact, but for the shaping term's last bits (np.hypot and math.hypot may round differently).
-            assert {key: infos[i][key] for key in INFO_KEYS} == pytest.approx({key: info[key] for key in INFO_KEYS}, abs=1e-12)
-            if dones[i]:
-                finished += 1
-                np.testing.assert_array_equal(infos[i]["terminal_observation"], single_obs)
-                assert infos[i]["TimeLimit.truncated"] == (truncated and not terminated)
-                single_obs, _ = env.reset()  # auto-reset continues the sub-env's generator, unseeded
-            np.testing.assert_array_equal(obs[i], single_obs)
-    assert finished >= 10
 
 
 def test_queued_scenarios_are_taken_in_order():
@@ -80,6 +45,12 @@ def test_bad_actions(actions):
 def test_bad_arguments():
     with pytest.raises(ValueError, match="n_envs"):
         FreeFlightVecEnv(0)
+    with pytest.raises(ValueError, match="n_envs"):
+        FreeFlightVecEnv(True)
+    with pytest.raises(ValueError, match="n_envs"):
+        FreeFlightVecEnv(2.0)
+    with pytest.raises(TypeError, match="unknown FreeFlight setting"):
+        FreeFlightVecEnv(2, n_route=3)
     with pytest.raises(ValueError, match="n_routes"):
         FreeFlightVecEnv(2, n_routes=30)
     with pytest.raises(ValueError, match="render"):
@@ -101,3 +72,113 @@ def test_paired_evaluation_is_the_same_on_the_vec_env():
     for field in ("collision", "success", "truncated", "env_steps", "conflict_steps", "decisions"):
         assert getattr(batched.records, field) == getattr(single.records, field), field
     np.testing.assert_allclose(batched.records.score, single.records.score, atol=1e-5)
+
+
+def test_n_envs_accepts_numpy_integers():
+    venv = FreeFlightVecEnv(np.int64(3))
+    assert venv.num_envs == 3 and type(venv.num_envs) is int
+    assert venv.reset().shape == (3, 20)
+
+
+@pytest.mark.parametrize("name", ["goal_reward", "collision_penalty", "conflict_penalty", "step_penalty", "progress_reward"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf"), True, "1"])
+def test_non_finite_or_non_numeric_reward_settings_are_refused(name, value):
+    with pytest.raises(ValueError, match=name):
+        FreeFlightVecEnv(2, **{name: value})
+    with pytest.raises(ValueError, match=name):
+        FreeFlightEnv(**{name: value})
+
+
+def test_step_before_reset_raises():
+    venv = FreeFlightVecEnv(2)
+    with pytest.raises(RuntimeError, match="reset"):
+        venv.step(np.zeros(2, dtype=np.int64))
+
+
+def _play(venv, envs, steps, rng):
+    """Step the vec env and its single-env twins with the same actions; their observations must agree."""
+    for _ in range(steps):
+        actions = rng.integers(9, size=len(envs))
+        obs, _, dones, infos = venv.step(actions)
+        for i, env in enumerate(envs):
+            single_obs, _, terminated, truncated, info = env.step(int(actions[i]))
+            assert dones[i] == (terminated or truncated) and infos[i]["n_routes"] == info["n_routes"]
+            if dones[i]:
+                np.testing.assert_array_equal(infos[i]["terminal_observation"], single_obs)
+                single_obs, _ = env.reset()
+            np.testing.assert_array_equal(obs[i], single_obs)
+
+
+def test_route_count_option_above_the_constructor_bound():
+    venv = FreeFlightVecEnv(2, n_routes=3)
+    venv.seed(40)
+    venv.set_options({"n_routes": 12})
+    obs = venv.reset()
+    envs = [FreeFlightEnv(n_routes=3) for _ in range(2)]
+    for i, env in enumerate(envs):
+        single_obs, info = env.reset(seed=40 + i, options={"n_routes": 12})
+        assert info["n_routes"] == 12
+        np.testing.assert_array_equal(obs[i], single_obs)
+    _play(venv, envs, 150, np.random.default_rng(0))
+    assert [len(p) for p in venv.get_attr("intruder_positions")] == [len(env.intruder_positions) for env in envs]
+
+
+def test_hand_placed_routes_above_the_constructor_bound():
+    routes = [[[10.0, 40.0 + 80 * i], [790.0, 60.0 + 80 * i]] for i in range(9)]
+    options = {"routes": routes, "ownship_position": [400, 400], "goal": [700, 700]}
+    venv = FreeFlightVecEnv(2, n_routes=2, k_neighbors=4)
+    venv.queue_scenarios([(5, options), (6, None)])
+    obs = venv.reset()
+    envs = [FreeFlightEnv(n_routes=2, k_neighbors=4) for _ in range(2)]
+    np.testing.assert_array_equal(obs[0], envs[0].reset(seed=5, options=options)[0])
+    np.testing.assert_array_equal(obs[1], envs[1].reset(seed=6)[0])
+    assert len(venv.get_attr("intruder_positions", 0)[0]) == 9
+    _play(venv, envs, 100, np.random.default_rng(1))
+
+
+def test_get_attr_gives_each_envs_state():
+    """The per-env state that FreeFlightEnv exposes, read from each sub-env (issue 12, case 12)."""
+    venv = FreeFlightVecEnv(3, n_routes=(3, 25))
+    venv.seed(70)
+    venv.reset()
+    envs = [FreeFlightEnv(n_routes=(3, 25)) for _ in range(3)]
+    for i, env in enumerate(envs):
+        env.reset(seed=70 + i)
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        actions = rng.integers(9, size=3)
+        _, _, dones, _ = venv.step(actions)
+        for i, env in enumerate(envs):
+            _, _, terminated, truncated, _ = env.step(int(actions[i]))
+            assert dones[i] == (terminated or truncated)
+            if dones[i]:
+                env.reset()
+    assert venv.get_attr("ownship_state") == [env.ownship_state for env in envs]
+    assert venv.get_attr("ownship_steps") == [env.ownship_steps for env in envs]
+    for name in ("intruder_positions", "goal"):
+        for value, env in zip(venv.get_attr(name), envs, strict=True):
+            np.testing.assert_array_equal(value, getattr(env, name))
+    scenario = venv.get_attr("scenario", indices=[2])[0]
+    np.testing.assert_array_equal(scenario.routes, envs[2].scenario.routes)
+    assert venv.get_attr("ownship_state", indices=1) == [envs[1].ownship_state]
+    assert venv.get_attr("k_neighbors") == [3, 3, 3] and venv.get_attr("n_routes_range", [0]) == [(3, 25)]
+    assert venv.has_attr("ownship_state") and not venv.has_attr("trail")
+
+
+def test_get_attr_errors_say_what_is_supported():
+    venv = FreeFlightVecEnv(2)
+    with pytest.raises(AttributeError, match="call reset"):
+        venv.get_attr("ownship_state")
+    venv.reset()
+    with pytest.raises(AttributeError, match="per-env state .*ownship_state"):
+        venv.get_attr("wind")
+    with pytest.raises(AttributeError, match="does not record trails"):
+        venv.get_attr("trail")
+    for indices in ([2], 5, [0, -3]):
+        with pytest.raises(IndexError, match="out of range for 2 envs"):
+            venv.get_attr("max_steps", indices=indices)
+    with pytest.raises(TypeError, match="ints"):
+        venv.get_attr("max_steps", indices=[0.5])
+    with pytest.raises(IndexError, match="out of range"):
+        venv.env_is_wrapped(VecMonitor, indices=[3])
+    assert venv.get_attr("max_steps", indices=[-1]) == [1000]
