@@ -36,6 +36,12 @@ class ArrayMath:
         return bool(a.any())
 
     @staticmethod
+    def decision_totals(n: int) -> tuple[np.ndarray, ...]:
+        """Fresh totals of a decision: goal part, safety part, conflict steps, env steps, collided, reached, irregular."""
+        zeros = np.zeros
+        return zeros(n), zeros(n), zeros(n, dtype=int), zeros(n, dtype=int), *(zeros(n, dtype=bool) for _ in range(3))
+
+    @staticmethod
     def column(a: np.ndarray) -> np.ndarray:
         """``a`` with a trailing axis, to broadcast against (..., m) arrays."""
         return a[..., None]
@@ -52,6 +58,10 @@ def _where(condition: bool, a: Any, b: Any) -> Any:
 
 def _zeros(shape: Any, dtype: type = float) -> Any:
     return dtype(0)
+
+
+def _decision_totals(n: int) -> tuple[Any, ...]:
+    return 0.0, 0.0, 0, 0, False, False, False
 
 
 def _identity(a: Any) -> Any:
@@ -77,6 +87,7 @@ class ScalarMath:
     any = staticmethod(bool)
     column = staticmethod(_identity)
     row_min = staticmethod(_row_min)
+    decision_totals = staticmethod(_decision_totals)
 
 
 Math = type[ArrayMath] | type[ScalarMath]

@@ -117,9 +117,7 @@ class FreeFlightCore:
         """
         settings, xp, n = self.settings, self.xp, self.n_rows
         speed_change, heading_change = self._speed_change[actions], self._heading_change[actions]
-        goal_part, safety_part = xp.zeros(n), xp.zeros(n)
-        conflict_steps, env_steps = xp.zeros(n, dtype=int), xp.zeros(n, dtype=int)
-        collided, reached, irregular = xp.zeros(n, dtype=bool), xp.zeros(n, dtype=bool), xp.zeros(n, dtype=bool)
+        goal_part, safety_part, conflict_steps, env_steps, collided, reached, irregular = xp.decision_totals(n)
         distance_before = self.goal_distance
         active: Any = None  # None: every row is still flying this decision
         for _ in range(settings.action_repeat):

@@ -75,10 +75,14 @@ def write_others(
     complex scaled velocities (rows, m); ``origin`` (rows,) makes the positions relative to it."""
     if origin is not None:
         positions = positions - xp.column(origin)
-    out[..., 0] = positions.real * POSITION_SCALE
-    out[..., 1] = positions.imag * POSITION_SCALE
-    out[..., 2] = velocity_features.real
-    out[..., 3] = velocity_features.imag
+    out[..., :2] = _pairs(positions) * POSITION_SCALE
+    out[..., 2:] = _pairs(velocity_features)
+
+
+def _pairs(z: np.ndarray) -> np.ndarray:
+    """A complex array's (real, imag) as a trailing axis of two floats, without a copy where it can."""
+    z = np.ascontiguousarray(z)
+    return z.view(np.float64).reshape(*z.shape, 2)
 
 
 def own_features(
