@@ -19,9 +19,9 @@ import numpy as np
 from freeflight import scenario as sc
 from freeflight.backend import ArrayMath, Math, ScalarMath
 from freeflight.dynamics import FAR, HEADING_CHANGE, SPEED_CHANGE, RouteTraffic, advance_aircraft, distances
-from freeflight.info import DecisionResult, InfoBuilder
+from freeflight.info import InfoBuilder
 from freeflight.observation import nearest_slots, observation_size, own_features, write_others
-from freeflight.rules import classify, goal_distance, progress_shaping, reward_parts
+from freeflight.rules import DecisionResult, DecisionTotals, classify, goal_distance, typical_goal_part
 from freeflight.settings import FreeFlightSettings
 
 
@@ -55,10 +55,9 @@ class FreeFlightCore:
         self._m = settings.n_observed
         self._relative = settings.relative_positions
         self._knn = settings.observation == "knn"
-        self._shaped = settings.progress_reward != 0.0
         self._clock = 0
         self._speed_change, self._heading_change = SPEED_CHANGE, HEADING_CHANGE
-        self._info = InfoBuilder(n, self._typical_goal_part(), settings.action_repeat, self._shaped)
+        self._info = InfoBuilder(n, typical_goal_part(settings), settings.action_repeat, settings.progress_reward != 0.0)
         self._init_ownship()
 
     def _init_ownship(self) -> None:
@@ -72,13 +71,6 @@ class FreeFlightCore:
         # The episode's noise, (row, step) flattened: one gather per step.
         self._speed_noise, self._heading_noise = np.zeros(n * steps), np.zeros(n * steps)
         self._noise_base = self.rows * steps
-
-    def _typical_goal_part(self) -> float:
-        """The goal part of a decision in which every env step is plain, computed as :meth:`step` computes it."""
-        goal_part, plain_step = np.zeros(1), classify(np.full(1, FAR), np.full(1, FAR))
-        for _ in range(self.settings.action_repeat):
-            goal_part += reward_parts(self.settings, plain_step)[0]
-        return float(goal_part[0])
 
     # ------------------------------------------------------------------ scenarios
     def load(self, row: int, scenario: sc.Scenario) -> None:
@@ -115,55 +107,39 @@ class FreeFlightCore:
         Rewards and conflict steps are summed over the repeat; a row stops at a collision, at its
         goal or at the step limit, and flies no further env steps of this decision.
         """
-        settings, xp, n = self.settings, self.xp, self.n_rows
+        settings, xp = self.settings, self.xp
         speed_change, heading_change = self._speed_change[actions], self._heading_change[actions]
-        goal_part, safety_part, conflict_steps, env_steps, collided, reached, irregular = xp.decision_totals(n)
+        totals = DecisionTotals(settings, self.n_rows, xp)
         distance_before = self.goal_distance
-        active: Any = None  # None: every row is still flying this decision
         for _ in range(settings.action_repeat):
-            speed_noise, heading_noise = self._noise_at(self.t)
-            moved = advance_aircraft(
-                self.x, self.y, self.speed, self.heading, speed_change, heading_change, speed_noise, heading_noise, xp
-            )
-            if active is None:
-                self.x, self.y, self.speed, self.heading, self.cos, self.sin = moved
-                self.t += 1
-                env_steps += 1
-            else:
-                old = (self.x, self.y, self.speed, self.heading, self.cos, self.sin)
-                self.x, self.y, self.speed, self.heading, self.cos, self.sin = (
-                    xp.where(active, new, before) for new, before in zip(moved, old, strict=True)
-                )
-                self.t += active
-                env_steps += active
+            active = totals.active
+            self._fly(speed_change, heading_change, active)
             self._clock += 1
             self.traffic.advance(self.t, self._clock, active)
             self.distances = distances(self.x + 1j * self.y, self.traffic.position, xp)
             self.intruder_distance = nearest = xp.row_min(self.distances)
             self.goal_distance = goal_distance(self.x, self.y, self.goal_x, self.goal_y, xp)
-            outcome = classify(nearest, self.goal_distance, active, xp)
-            goal, safety = reward_parts(settings, outcome)
-            goal_part += goal
-            safety_part += safety
-            conflict_steps += outcome.collision | outcome.conflict
-            collided |= outcome.collision
-            reached |= outcome.reach
-            irregular |= xp.logical_not(outcome.plain)
             self._record_trail(active)
-            stopped = outcome.collision | outcome.reach | (self.t >= settings.max_steps)
-            if xp.any(stopped):
-                active = xp.logical_not(stopped) if active is None else active & xp.logical_not(stopped)
-                if not xp.any(active):
-                    break
-        if settings.action_repeat > 1:  # a row that stopped early flew fewer env steps than the common case
-            irregular |= env_steps != settings.action_repeat
-        if self._shaped:
-            goal_part += progress_shaping(settings, distance_before, self.goal_distance)
-        terminated = collided | reached
-        truncated = xp.logical_not(terminated) & (self.t >= settings.max_steps)
-        return DecisionResult(
-            goal_part, safety_part, collided, reached, conflict_steps, env_steps, terminated, truncated, irregular
+            if not totals.add(classify(nearest, self.goal_distance, active, xp), self.t):
+                break
+        return totals.result(distance_before, self.goal_distance, self.t)
+
+    def _fly(self, speed_change: np.ndarray, heading_change: np.ndarray, active: np.ndarray | None) -> None:
+        """One env step of the ownship of every ``active`` row (all when None)."""
+        xp = self.xp
+        speed_noise, heading_noise = self._noise_at(self.t)
+        moved = advance_aircraft(
+            self.x, self.y, self.speed, self.heading, speed_change, heading_change, speed_noise, heading_noise, xp
         )
+        if active is None:
+            self.x, self.y, self.speed, self.heading, self.cos, self.sin = moved
+            self.t += 1
+        else:
+            old = (self.x, self.y, self.speed, self.heading, self.cos, self.sin)
+            self.x, self.y, self.speed, self.heading, self.cos, self.sin = (
+                xp.where(active, new, before) for new, before in zip(moved, old, strict=True)
+            )
+            self.t += active
 
     def _record_trail(self, active: np.ndarray | None) -> None:
         """Keep the positions of this env step (only the single env keeps a trail)."""

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
+
+from freeflight.rules import DecisionResult
 
 #: The keys of every FreeFlight ``info``, in order. The reward parts follow the reward-split protocol:
 #: ``reward == goal_reward + safety_reward``. Counts are env steps within this decision, except
@@ -32,22 +34,6 @@ def info_dict(**values: Any) -> dict[str, Any]:
     if set(values) != set(INFO_KEYS):
         raise KeyError(f"an info needs exactly the keys {INFO_KEYS}; got {sorted(values)}")
     return {key: values[key] for key in INFO_KEYS}
-
-
-class DecisionResult(NamedTuple):
-    """What one decision (``action_repeat`` env steps) gave each row: arrays of shape (rows,)."""
-
-    goal_part: np.ndarray
-    safety_part: np.ndarray
-    collided: np.ndarray
-    reached: np.ndarray
-    conflict_steps: np.ndarray
-    env_steps: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    #: Rows whose decision was not the common case (every env step flown, none in conflict, no
-    #: collision, goal not reached): their outcome keys are written one by one.
-    irregular: np.ndarray
 
 
 class InfoBuilder:

@@ -1,8 +1,10 @@
-"""FreeFlight's outcome and reward rules: what one env step means for each controlled aircraft.
+"""FreeFlight's outcome and reward rules: what one env step means for each controlled aircraft, and
+how a decision (``action_repeat`` env steps) sums them.
 
 They read only the distances (to the nearest other aircraft and to the goal), so they hold for any
 batch shape: a row per airspace, or an (airspace, aircraft) grid in a multi-agent env, where an NMAC
-between two controlled aircraft shows in both their nearest distances.
+between two controlled aircraft shows in both their nearest distances. Each takes the math namespace
+``xp`` of :mod:`freeflight.backend` (arrays, or the Python scalars of one aircraft).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import numpy as np
 
 from freeflight import scenario as sc
 from freeflight.backend import ArrayMath, Math
+from freeflight.dynamics import FAR
 from freeflight.settings import FreeFlightSettings
 
 
@@ -65,3 +68,75 @@ def goal_distance(
 ) -> np.ndarray:
     """Distance (px) from each aircraft to its goal."""
     return xp.hypot(x - goal_x, y - goal_y)
+
+
+class DecisionResult(NamedTuple):
+    """What one decision gave each aircraft: arrays of shape (rows,), or scalars for one aircraft."""
+
+    goal_part: np.ndarray
+    safety_part: np.ndarray
+    collided: np.ndarray
+    reached: np.ndarray
+    conflict_steps: np.ndarray  # env steps in conflict (a collision step counts)
+    env_steps: np.ndarray  # env steps flown in this decision
+    terminated: np.ndarray  # collided or reached
+    truncated: np.ndarray  # at the step limit, not terminated
+    #: Not the common case (every env step flown, none in conflict, no collision, goal not reached).
+    irregular: np.ndarray
+
+
+class DecisionTotals:
+    """The running totals of one decision, env step by env step: rewards are summed over the repeat,
+    and an aircraft stops at a collision, at its goal or at the step limit.
+
+    :param settings: the env settings.
+    :param n: number of aircraft.
+    :param xp: the math namespace.
+    """
+
+    def __init__(self, settings: FreeFlightSettings, n: int, xp: Math = ArrayMath) -> None:
+        self.settings, self.xp = settings, xp
+        (self.goal_part, self.safety_part, self.conflict_steps, self.env_steps, self.collided, self.reached,
+         self.irregular) = xp.decision_totals(n)  # fmt: skip
+        #: The aircraft still flying this decision (None: all of them).
+        self.active: np.ndarray | None = None
+
+    def add(self, outcome: StepOutcome, t: np.ndarray) -> bool:
+        """Count one env step that ended at episode step ``t``; return whether any aircraft still flies."""
+        xp = self.xp
+        goal, safety = reward_parts(self.settings, outcome)
+        self.goal_part += goal
+        self.safety_part += safety
+        self.conflict_steps += outcome.collision | outcome.conflict
+        self.env_steps += 1 if self.active is None else self.active
+        self.collided |= outcome.collision
+        self.reached |= outcome.reach
+        self.irregular |= xp.logical_not(outcome.plain)
+        stopped = outcome.collision | outcome.reach | (t >= self.settings.max_steps)
+        if not xp.any(stopped):
+            return True
+        flying = xp.logical_not(stopped)
+        self.active = flying if self.active is None else self.active & flying
+        return xp.any(self.active)
+
+    def result(self, distance_before: np.ndarray, distance_after: np.ndarray, t: np.ndarray) -> DecisionResult:
+        """The decision's result, with the progress shaping from the goal distances before and after it."""
+        settings, xp = self.settings, self.xp
+        if settings.action_repeat > 1:  # an aircraft that stopped early flew fewer env steps than the common case
+            self.irregular |= self.env_steps != settings.action_repeat
+        if settings.progress_reward != 0.0:
+            self.goal_part += progress_shaping(settings, distance_before, distance_after)
+        terminated = self.collided | self.reached
+        truncated = xp.logical_not(terminated) & (t >= settings.max_steps)
+        return DecisionResult(
+            self.goal_part, self.safety_part, self.collided, self.reached, self.conflict_steps, self.env_steps,
+            terminated, truncated, self.irregular,
+        )  # fmt: skip
+
+
+def typical_goal_part(settings: FreeFlightSettings) -> float:
+    """The goal part of a decision of the common case (before any progress shaping), summed as a decision sums it."""
+    totals, plain = DecisionTotals(settings, 1), classify(np.full(1, FAR), np.full(1, FAR))
+    for _ in range(settings.action_repeat):
+        totals.add(plain, np.zeros(1, dtype=np.int64))
+    return float(totals.goal_part[0])
