@@ -17,6 +17,7 @@ import numpy as np
 from _timing import interleaved_rates, machine, median
 
 REFERENCE_STEPS_PER_SECOND = 2600.0
+FLOOR = 10 * REFERENCE_STEPS_PER_SECOND  # at 10 routes
 
 
 def stepper(n_routes: int, steps: int):
@@ -46,6 +47,8 @@ def main() -> None:
     for n in routes:
         value = median(results[str(n)])
         print(f"{n:>6} {value:>10,.0f} {value / REFERENCE_STEPS_PER_SECOND:>30.1f}")
+    headline = median(results["10"])
+    print(f"floor: {FLOOR:,.0f} steps/s at 10 routes: {'met' if headline >= FLOOR else 'MISSED'} ({headline:,.0f})")
 
 
 if __name__ == "__main__":

@@ -16,6 +16,8 @@ from _timing import interleaved_rates, machine, median
 from freeflight import FreeFlightEnv, FreeFlightVecEnv
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+TARGET = 1_000_000.0
+
 
 def stepper(venv, steps: int, n_envs: int, action_repeat: int):
     venv.seed(0)
@@ -35,6 +37,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     th.set_num_threads(1)
+    headline = 0.0
     print(f"FreeFlightVecEnv throughput ({machine()}; median of {args.repeats}, interleaved)")
     header = ("n_envs", "routes", "repeat", "vec env-steps/s", "decisions/s", "Dummy env-steps/s", "ratio")
     print(" ".join(f"{name:>{width}}" for name, width in zip(header, (6, 6, 6, 16, 12, 18, 7), strict=True)))
@@ -59,6 +62,10 @@ def main() -> None:
         results = interleaved_rates(works, args.repeats)
         vec, dummy = median(results["vec"]), median(results["dummy"])
         print(f"{n_envs:>6} {routes:>6} {repeat:>6} {vec:>16,.0f} {vec / repeat:>12,.0f} {dummy:>18,.0f} {vec / dummy:>6.1f}x")
+        if (n_envs, routes, repeat) == (1024, 10, 1):
+            headline = vec
+    verdict = "met" if headline >= TARGET else "MISSED"
+    print(f"target: {TARGET:,.0f} env-steps/s at 1024 envs, 10 routes, action_repeat 1: {verdict} ({headline:,.0f})")
 
 
 if __name__ == "__main__":
