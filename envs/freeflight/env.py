@@ -34,6 +34,9 @@ class FreeFlightEnv(gym.Env):
     re-enters at its route's start. The routes are the first ``n_routes`` of a fixed catalogue of 25
     drawn from ``route_seed`` (``random_routes=True`` draws new ones every episode instead).
 
+    The rules live in :mod:`freeflight.core` and the modules it composes (docs/freeflight.md);
+    :class:`~freeflight.FreeFlightVecEnv` plays them for many envs at once, seed for seed the same.
+
     ## Action Space
 
     ``Discrete(9)``: ``action = 3 * speed + heading`` with speed in {0: decelerate, 1: keep,
@@ -49,7 +52,7 @@ class FreeFlightEnv(gym.Env):
     :func:`freeflight.observation.observation_bounds`):
 
     * ``m`` intruders, 4 values each: x / 800, y / 800, (vx + v_max) / (2 v_max), (vy + v_max) / (2 v_max).
-      ``"knn"`` (SafeDQN-X, default): the ``k_neighbors`` nearest, sorted by distance; with fewer
+      ``"knn"`` (SafeDQN-X, default): the ``k_neighbors`` nearest, sorted by distance (ties by route order); with fewer
       routes than ``k`` the farthest intruder is repeated. ``"global"``: every intruder in route
       order, which needs a fixed ``n_routes``. With ``relative_positions=True`` the intruders' and
       the goal's x, y are relative to the ownship (in [-1, 1]).
