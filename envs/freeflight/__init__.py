@@ -8,9 +8,18 @@ from gymnasium.envs.registration import register
 
 from freeflight.env import FreeFlightEnv
 from freeflight.scenario import ACTION_NAMES, Scenario, route_catalogue
+from freeflight.settings import FreeFlightSettings
 from freeflight.vec_env import FreeFlightVecEnv
 
-__all__ = ["ACTION_NAMES", "FreeFlightEnv", "FreeFlightVecEnv", "Scenario", "paired_scenarios", "route_catalogue"]
+__all__ = [
+    "ACTION_NAMES",
+    "FreeFlightEnv",
+    "FreeFlightSettings",
+    "FreeFlightVecEnv",
+    "Scenario",
+    "paired_scenarios",
+    "route_catalogue",
+]
 
 
 def paired_scenarios(n: int, n_routes: int, base_seed: int = 0):

@@ -1,4 +1,4 @@
-"""Constants, routes and scenario sampling shared by :class:`FreeFlightEnv` and :class:`FreeFlightVecEnv`.
+"""FreeFlight's constants, routes and scenario sampling, shared by every FreeFlight env.
 
 Everything is in the reference code's units: pixels and env steps, with 1 px ~ 30 m.
 A scenario (routes, intruder positions, ownship start, goal and the episode's noise) is a pure
@@ -276,23 +276,6 @@ def _as_array(value: object, name: str, shape: Sequence[int]) -> np.ndarray:
     if not np.all(np.isfinite(array)):
         raise ValueError(f"options[{name!r}] must be finite, got {array.tolist()}")
     return array.copy()
-
-
-def observation_bounds(n_intruders: int, relative_positions: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Per-feature bounds of the observation.
-
-    Layout: intruders (x, y, vx, vy) * n, then ownship (x, y, vx, vy, speed, heading), then goal (x, y).
-
-    Positions are divided by the airspace size, velocities map [-max_speed, max_speed] to [0, 1],
-    speed maps [min_speed, max_speed] to [0, 1] and heading [0, 2 pi) to [0, 1).
-    With ``relative_positions`` the intruders' and the goal's x, y are relative to the ownship and lie in [-1, 1].
-    """
-    low = np.zeros(4 * n_intruders + 8, dtype=np.float32)
-    high = np.ones(4 * n_intruders + 8, dtype=np.float32)
-    if relative_positions:
-        low[: 4 * n_intruders].reshape(n_intruders, 4)[:, :2] = -1.0
-        low[-2:] = -1.0
-    return low, high
 
 
 def placement_keys() -> tuple[str, ...]:
