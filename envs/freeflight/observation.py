@@ -81,8 +81,9 @@ def write_others(
 
 def _pairs(z: np.ndarray) -> np.ndarray:
     """A complex array's (real, imag) as a trailing axis of two floats, without a copy where it can."""
-    z = np.ascontiguousarray(z)
-    return z.view(np.float64).reshape(*z.shape, 2)
+    if not z.flags.c_contiguous:
+        z = z.copy()
+    return z.view(np.float64).reshape(z.shape + (2,))
 
 
 def own_features(
