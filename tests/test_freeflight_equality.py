@@ -80,3 +80,25 @@ def test_vec_env_plays_the_single_envs_episodes(kwargs, seed, actions):
                 assert set(infos[i]) == set(info)
             np.testing.assert_array_equal(obs[i], single_obs)
         assert venv.get_attr("ownship_state") == [env.ownship_state for env in envs]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    rows=st.integers(1, 80),
+    slots=st.integers(1, 30),
+    k=st.integers(1, 6),
+    seed=st.integers(0, 2**32 - 1),
+    ties=st.booleans(),
+)
+def test_nearest_slots_is_the_stable_sort_whatever_the_shape(rows, slots, k, seed, ties):
+    """Many rows take a cheaper path than a stable argsort; it must pick the same slots, ties and padding included."""
+    from freeflight.dynamics import FAR
+    from freeflight.observation import nearest_slots
+
+    rng = np.random.default_rng(seed)
+    distances = rng.integers(0, 4, (rows, slots)).astype(float) if ties else rng.random((rows, slots)) * 800
+    counts = rng.integers(1, slots + 1, rows)
+    distances[np.arange(slots)[None, :] >= counts[:, None]] = FAR  # unused slots
+    order = np.argsort(distances, axis=1, kind="stable")
+    expected = order[np.arange(rows)[:, None], np.minimum(np.arange(k)[None, :], counts[:, None] - 1)]
+    np.testing.assert_array_equal(nearest_slots(distances, counts, k), expected)

@@ -155,7 +155,7 @@ class RouteTraffic:
         if active is None:
             self.position += self.velocity
         else:
-            self.position += self.velocity * active[:, None]
+            np.add(self.position, self.velocity, out=self.position, where=active[:, None])
         if clock < self._soonest_exit:
             return
         t_column = np.reshape(t, (-1, 1))

@@ -46,9 +46,9 @@ def nearest_slots(distances: np.ndarray, counts: np.ndarray, k: int, may_pad: bo
     :param may_pad: False when the caller knows that every row has at least ``k`` candidates.
     """
     rows, slots = distances.shape
-    if 4 * k <= slots:
-        # A few of many: pick the nearest k times over. argmin takes the first of equals, so the order is
-        # exactly the stable sort's, at a fraction of its cost.
+    if 4 * k <= slots and rows >= 32:
+        # A few of many, in many rows: pick the nearest k times over. argmin takes the first of equals,
+        # so the order is exactly the stable sort's, at a fraction of its cost.
         order = np.empty((rows, k), dtype=np.int64)
         remaining = distances.copy()
         flat, offsets = remaining.reshape(-1), np.arange(rows) * slots
