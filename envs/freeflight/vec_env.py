@@ -23,7 +23,7 @@ PER_ENV_ATTRIBUTES = ("ownship_state", "intruder_positions", "ownship_steps", "g
 SHARED_ATTRIBUTES = (
     *(f.name for f in fields(FreeFlightSettings)),
     "n_routes_range", "observation_mode", "n_observed", "catalogue",
-    "observation_space", "action_space", "render_mode",
+    "settings", "observation_space", "action_space", "render_mode",
 )  # fmt: skip
 
 
@@ -183,7 +183,7 @@ class FreeFlightVecEnv(VecEnv):
         if attr_name in SHARED_ATTRIBUTES:
             if attr_name == "render_mode":
                 return [None for _ in rows]
-            source = self if attr_name in ("observation_space", "action_space") else self.settings
+            source = self if attr_name in ("settings", "observation_space", "action_space") else self.settings
             return [getattr(source, attr_name) for _ in rows]
         hint = " (FreeFlightVecEnv does not record trails: replay the seed in a FreeFlightEnv)" if attr_name == "trail" else ""
         raise AttributeError(
