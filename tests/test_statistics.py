@@ -1,0 +1,97 @@
+"""Cross-seed statistics (rliable): per-seed values, IQMs with stratified bootstrap intervals, probability of improvement."""
+
+import sys
+
+import numpy as np
+import pytest
+
+from sb3_safedqn.evaluation import cross_seed_statistics, evaluate_safety, interquartile_mean
+
+rliable = pytest.importorskip("rliable")
+from rliable import metrics as rl_metrics  # noqa: E402
+
+# Per-seed evaluations as results/table1.json keeps them ("per_seed"): SafetyMetrics.as_dict() entries.
+SAFE = [{"collision_rate": c, "success_rate": s} for c, s in [(0.010, 0.97), (0.014, 0.95), (0.012, 0.96), (0.008, 0.98)]]
+BASE = [{"collision_rate": c, "success_rate": s} for c, s in [(0.030, 0.94), (0.026, 0.96), (0.034, 0.93)]]
+
+
+def test_iqm_and_probability_of_improvement():
+    stats = cross_seed_statistics(
+        {"SafeDQN-X": SAFE, "DQN-X": BASE}, ["collision_rate", "success_rate"], comparisons=[("SafeDQN-X", "DQN-X")], reps=300
+    )
+    np.testing.assert_array_equal(stats.per_seed["DQN-X"]["collision_rate"], [[0.030], [0.026], [0.034]])
+    safe_collisions = np.array([0.010, 0.014, 0.012, 0.008])
+    iqm = stats.iqm["SafeDQN-X"]["collision_rate"]
+    assert iqm.value == pytest.approx(rl_metrics.aggregate_iqm(safe_collisions[:, None])) == pytest.approx(0.011)
+    assert safe_collisions.min() <= iqm.low <= iqm.value <= iqm.high <= safe_collisions.max()
+    # Every SafeDQN-X seed has fewer collisions than every DQN-X seed: P(improvement) = 1, lower being better.
+    collisions = stats.improvement("SafeDQN-X", "DQN-X", "collision_rate")
+    assert collisions.probability.value == 1.0 and not collisions.higher_is_better
+    assert collisions.probability.low > 0.5 and collisions.significant
+    # Success (higher is better): pairs 0.97>0.94, 0.97>0.96, ... P = (#greater + #ties/2) / 12 = 10.5 / 12.
+    success = stats.improvement("SafeDQN-X", "DQN-X", "success_rate")
+    assert success.higher_is_better and success.probability.value == pytest.approx(10.5 / 12)
+    assert success.probability.low <= success.probability.value <= success.probability.high
+    assert "SafeDQN-X better" in str(collisions)
+    reverse = cross_seed_statistics({"a": BASE, "b": SAFE}, ["collision_rate"], comparisons=[("a", "b")], reps=100)
+    assert reverse.improvement("a", "b", "collision_rate").probability.value == 0.0
+    assert stats.as_dict()["probability_of_improvement"][0]["probability"][0] == 1.0
+
+
+def test_seeded_reproducible_and_leaves_the_global_generator_alone():
+    noisy = {"a": {"score": np.random.default_rng(1).random(8)}, "b": {"score": np.random.default_rng(2).random(8)}}
+    kwargs = {"comparisons": [("a", "b")], "higher_is_better": {"score": True}, "reps": 200}
+    np.random.seed(123)
+    before = np.random.get_state()[1].copy()
+    first = cross_seed_statistics(noisy, ["score"], seed=5, **kwargs)
+    assert np.array_equal(np.random.get_state()[1], before)
+    again = cross_seed_statistics(noisy, ["score"], seed=5, **kwargs)
+    assert first.iqm == again.iqm and first.improvements == again.improvements
+    other = cross_seed_statistics(noisy, ["score"], seed=6, **kwargs)
+    assert other.iqm["a"]["score"] != first.iqm["a"]["score"]  # the seed matters: resamples differ
+
+
+def test_tasks_are_strata_and_safety_metrics_are_accepted():
+    from tests.test_evaluation import Constant, ScriptedEnv
+
+    runs = [evaluate_safety(Constant(), ScriptedEnv(), seeds=range(seed, seed + 4)) for seed in range(3)]
+    stats = cross_seed_statistics({"m": runs, "two tasks": {"collision_rate": np.full((3, 2), 0.5)}}, ["collision_rate"])
+    assert stats.per_seed["m"]["collision_rate"].shape == (3, 1)
+    assert stats.iqm["two tasks"]["collision_rate"].value == 0.5
+
+
+@pytest.mark.parametrize(
+    "per_seed, kwargs, match",
+    [
+        ({"a": [{"collision_rate": None}]}, {}, "not reported"),
+        ({"a": [{"collision_rate": float("nan")}]}, {}, "non-finite"),
+        ({"a": {"other": [1.0]}}, {}, "has no values"),
+        ({"a": SAFE}, {"comparisons": [("a", "b")]}, "pair of the models"),
+        ({"a": {"speed": [1.0]}, "b": {"speed": [2.0]}}, {"comparisons": [("a", "b")], "metrics": ["speed"]}, "direction"),
+        ({"a": SAFE}, {"reps": 0}, "reps"),
+        ({"a": SAFE}, {"confidence": 1.0}, "confidence"),
+        ({"a": SAFE}, {"metrics": "collision_rate"}, "list of metric names"),
+    ],
+)
+def test_bad_input(per_seed, kwargs, match):
+    kwargs = {"metrics": ["collision_rate"], **kwargs}
+    with pytest.raises(ValueError, match=match):
+        cross_seed_statistics(per_seed, **kwargs)
+
+
+def test_interquartile_mean_is_rliables():
+    values = [1, 2, 3, 4, 5, 6, 7, 100]
+    assert (
+        interquartile_mean(values) == pytest.approx(4.5) == pytest.approx(rl_metrics.aggregate_iqm(np.array(values)[:, None]))
+    )
+    assert interquartile_mean([2.0, 4.0]) == 3.0
+    with pytest.raises(ValueError):
+        interquartile_mean([])
+
+
+def test_without_rliable_the_error_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "rliable", None)  # import rliable now raises ImportError
+    with pytest.raises(ImportError, match=r'pip install "sb3-safedqn\[stats\]"'):
+        cross_seed_statistics({"a": SAFE}, ["collision_rate"])
+    with pytest.raises(ImportError, match="stats"):
+        interquartile_mean([1.0, 2.0])
