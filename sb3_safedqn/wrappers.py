@@ -8,17 +8,17 @@ same wrapped env unchanged, so baselines and SafeDQN share one environment.
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
 
+from sb3_safedqn._checks import check_real, is_real
 from sb3_safedqn.common.safety import SafetyRewardError
 
 
 def _finite(value: Any, what: str, info: Mapping[str, Any]) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(float(value)):
+    if not is_real(value) or not math.isfinite(float(value)):
         raise SafetyRewardError(f"{what} must be a finite real number, got {value!r}; info keys present: {sorted(info)}")
     return float(value)
 
@@ -36,9 +36,8 @@ class CostToSafetyReward(gym.Wrapper):
 
     def __init__(self, env: gym.Env, cost_key: str = "cost", cost_weight: float = 1.0, safety_key: str = "safety_reward"):
         super().__init__(env)
-        if not (isinstance(cost_weight, (int, float)) and math.isfinite(cost_weight) and cost_weight > 0):
-            raise ValueError(f"cost_weight must be a finite number > 0, got {cost_weight!r}")
-        self.cost_key, self.cost_weight, self.safety_key = cost_key, float(cost_weight), safety_key
+        self.cost_weight = check_real(cost_weight, "cost_weight", 0.0, low_open=True)
+        self.cost_key, self.safety_key = cost_key, safety_key
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
@@ -74,13 +73,10 @@ class RewardTermsToSplit(gym.Wrapper):
         safety_key: str = "safety_reward",
     ):
         super().__init__(env)
-        self.weights = dict(weights)
+        self.weights = {name: check_real(weight, f"weight of term {name!r}") for name, weight in dict(weights).items()}
         self.safety_terms = frozenset(safety_terms)
         if not self.weights:
             raise ValueError("weights must name at least one reward term")
-        for name, weight in self.weights.items():
-            if not (isinstance(weight, (int, float)) and math.isfinite(weight)):
-                raise ValueError(f"weight of term {name!r} must be a finite number, got {weight!r}")
         missing = self.safety_terms - set(self.weights)
         if missing:
             raise ValueError(f"safety_terms {sorted(missing)} have no weight; weighted terms: {sorted(self.weights)}")

@@ -387,3 +387,57 @@ def test_integer_observations_keep_their_dtype():
     adversarial, _, _ = env.attack(clean)
     assert adversarial.dtype == np.uint8
     assert np.abs(adversarial.astype(int) - clean).max() <= 3
+
+
+def test_numpy_scalars_are_numbers():
+    # Issue 12, case 6: numpy scalars were refused as "must be a finite number".
+    fgsm = FGSM(np.float32(0.1))
+    pgd = PGD(np.float64(0.2), steps=np.int64(5), step_size=np.float32(0.05))
+    uniform, strategic = Uniform(np.float64(0.5)), StrategicallyTimed(np.float32(0.1), temperature=np.int64(2))
+    assert type(fgsm.epsilon) is float and fgsm.epsilon == pytest.approx(0.1)
+    assert pgd.steps == 5 and type(pgd.steps) is int and pgd.step_size == pytest.approx(0.05)
+    assert uniform.frequency == 0.5 and strategic.temperature == 2.0
+    grouped = StrategicallyTimed(0.1, action_groups=np.array([[0, 1], [2, 2]]))
+    assert grouped.action_groups == [[0, 1], [2, 2]]
+    model = DQN("MlpPolicy", SplitRewardEnv(), buffer_size=10)
+    for perturbation, timing in ((fgsm, uniform), (pgd, strategic), (fgsm, grouped)):
+        env = VecAttack(vec(SplitRewardEnv), model, perturbation, timing, seed=np.int64(3))
+        obs = env.reset()
+        env.step(model.predict(obs, deterministic=True)[0])
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: FGSM(True), "epsilon"),
+        (lambda: FGSM("0.1"), "epsilon"),
+        (lambda: PGD(0.1, steps=5.0), "steps"),
+        (lambda: PGD(0.1, steps=True), "steps"),
+        (lambda: Uniform(np.float64("nan")), "frequency"),
+        (lambda: StrategicallyTimed(0.1, action_groups=[[0, 1.5]]), "action_groups"),
+        (lambda: StrategicallyTimed(0.1, action_groups=[[0], []]), "action_groups"),
+        (lambda: StrategicallyTimed(0.1, action_groups="01"), "action_groups"),
+    ],
+)
+def test_non_numbers_are_refused(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_action_groups_are_checked_against_the_model_when_the_attack_is_built():
+    # Issue 12, case 5: action_groups=[[0, 99]] was accepted and failed with an IndexError on first use.
+    model = DQN("MlpPolicy", SplitRewardEnv(), buffer_size=10)  # Discrete(3)
+    with pytest.raises(ValueError, match=r"name actions \[99\], outside the model's Discrete\(3\)"):
+        VecAttack(vec(SplitRewardEnv), model, FGSM(0.1), StrategicallyTimed(0.1, action_groups=[[0, 99]]))
+    with pytest.raises(ValueError, match=r"\[-1\]"):
+        VecAttack(vec(SplitRewardEnv), model, FGSM(0.1), StrategicallyTimed(0.1, action_groups=[[-1, 0], [1, 2]]))
+    VecAttack(vec(SplitRewardEnv), model, FGSM(0.1), StrategicallyTimed(0.1, action_groups=[[0, 2], [1]]))
+
+
+def test_a_gymnasium_env_is_refused_with_the_way_to_a_vec_env():
+    # Issue 12, case 7: "'TimeLimit' object has no attribute 'num_envs'".
+    env = gym.make("CartPole-v1")
+    model = DQN("MlpPolicy", env, buffer_size=10)
+    with pytest.raises(TypeError, match=r"wraps an SB3 VecEnv, got TimeLimit.*DummyVecEnv\(\[lambda: env\]\)"):
+        VecAttack(env, model, FGSM(0.1))
+    VecAttack(DummyVecEnv([lambda: env]), model, FGSM(0.1)).reset()

@@ -91,3 +91,20 @@ def test_callable_adapter():
     bad.reset()
     with pytest.raises(SafetyRewardError, match="safety_fn"):
         bad.step(0)
+
+
+def test_numpy_scalars_are_numbers_and_bools_are_not():
+    env = CostToSafetyReward(InfoEnv([{"cost": np.float32(2.0)}]), cost_weight=np.float32(0.25))
+    env.reset()
+    _, reward, *_, info = env.step(0)
+    assert info["safety_reward"] == -0.5 and reward == 0.5 and type(env.cost_weight) is float
+    terms = RewardTermsToSplit(
+        InfoEnv([{"rewards": {"a": 1.0, "b": 2.0}}]), weights={"a": np.float64(-1.0), "b": np.int64(2)}, safety_terms=["a"]
+    )
+    terms.reset()
+    _, reward, *_, info = terms.step(0)
+    assert info["safety_reward"] == -1.0 and reward == 3.0
+    with pytest.raises(ValueError, match="cost_weight"):
+        CostToSafetyReward(InfoEnv([{}]), cost_weight=True)
+    with pytest.raises(ValueError, match="weight of term 'a'"):
+        RewardTermsToSplit(InfoEnv([{}]), weights={"a": True}, safety_terms=["a"])

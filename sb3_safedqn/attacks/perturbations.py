@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import torch as th
 from torch.nn import functional as F
+
+from sb3_safedqn._checks import check_integer, check_real
 
 ScoresOf = Callable[[th.Tensor], th.Tensor]
 
@@ -21,9 +22,7 @@ class Perturbation:
     """
 
     def __init__(self, epsilon: float, targeted: bool = False) -> None:
-        if not (isinstance(epsilon, (int, float)) and math.isfinite(epsilon) and epsilon >= 0):
-            raise ValueError(f"epsilon must be a finite number >= 0 (an l-inf budget), got {epsilon!r}")
-        self.epsilon = float(epsilon)
+        self.epsilon = check_real(epsilon, "epsilon", low=0.0, meaning="an l-inf budget")
         self.targeted = bool(targeted)
 
     def _gradient_sign(self, scores_of: ScoresOf, x: th.Tensor, labels: th.Tensor) -> th.Tensor:
@@ -98,12 +97,11 @@ class PGD(Perturbation):
         targeted: bool = False,
     ) -> None:
         super().__init__(epsilon, targeted)
-        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
-            raise ValueError(f"steps must be an int >= 1, got {steps!r}")
-        if step_size is not None and not (isinstance(step_size, (int, float)) and math.isfinite(step_size) and step_size > 0):
-            raise ValueError(f"step_size must be a finite number > 0, got {step_size!r}")
-        self.steps = steps
-        self.step_size = 2.5 * self.epsilon / steps if step_size is None else float(step_size)
+        self.steps = check_integer(steps, "steps", minimum=1)
+        if step_size is None:
+            self.step_size = 2.5 * self.epsilon / self.steps
+        else:
+            self.step_size = check_real(step_size, "step_size", 0.0, low_open=True)
         self.random_start = bool(random_start)
 
     def perturb(

@@ -8,6 +8,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch as th
 
+from sb3_safedqn._checks import check_real, is_integer
+
 
 def action_preference(
     scores: th.Tensor, temperature: float = 1.0, action_groups: Sequence[Sequence[int]] | None = None
@@ -35,6 +37,10 @@ class Timing:
     def preference(self, scores: th.Tensor) -> th.Tensor:
         return action_preference(scores)
 
+    def check_actions(self, n_actions: int) -> None:
+        """Raise a ValueError if this timing cannot work with ``n_actions`` discrete actions
+        (called when a :class:`~sb3_safedqn.attacks.VecAttack` is built)."""
+
 
 class Always(Timing):
     """Attack every decision (the paper's "uniform attack at frequency 1")."""
@@ -53,9 +59,7 @@ class Uniform(Timing):
     """
 
     def __init__(self, frequency: float) -> None:
-        if not (isinstance(frequency, (int, float)) and 0.0 <= frequency <= 1.0):
-            raise ValueError(f"frequency must be a probability in [0, 1], got {frequency!r}")
-        self.frequency = float(frequency)
+        self.frequency = check_real(frequency, "frequency", 0.0, 1.0, meaning="a probability")
 
     def attack_mask(self, preference: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return rng.random(len(preference)) < self.frequency
@@ -74,14 +78,9 @@ class StrategicallyTimed(Timing):
     """
 
     def __init__(self, beta: float, temperature: float = 1.0, action_groups: Sequence[Sequence[int]] | None = None) -> None:
-        if not (isinstance(beta, (int, float)) and 0.0 <= beta <= 1.0):
-            raise ValueError(f"beta must lie in [0, 1] (a difference of probabilities), got {beta!r}")
-        if not (isinstance(temperature, (int, float)) and math.isfinite(temperature) and temperature > 0):
-            raise ValueError(f"temperature must be a finite number > 0, got {temperature!r}")
-        if action_groups is not None and (not action_groups or any(len(group) == 0 for group in action_groups)):
-            raise ValueError("action_groups must be a non-empty list of non-empty groups of action indices")
-        self.beta, self.temperature = float(beta), float(temperature)
-        self.action_groups = None if action_groups is None else [list(group) for group in action_groups]
+        self.beta = check_real(beta, "beta", 0.0, 1.0, meaning="a difference of probabilities")
+        self.temperature = check_real(temperature, "temperature", 0.0, low_open=True)
+        self.action_groups = None if action_groups is None else _action_groups(action_groups)
 
     def preference(self, scores: th.Tensor) -> th.Tensor:
         return action_preference(scores, self.temperature, self.action_groups)
@@ -89,5 +88,27 @@ class StrategicallyTimed(Timing):
     def attack_mask(self, preference: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return preference >= self.beta
 
+    def check_actions(self, n_actions: int) -> None:
+        if self.action_groups is None:
+            return
+        outside = sorted({a for group in self.action_groups for a in group if not 0 <= a < n_actions})
+        if outside:
+            raise ValueError(
+                f"action_groups {self.action_groups} name actions {outside}, outside the model's Discrete({n_actions}) "
+                f"(indices 0..{n_actions - 1})"
+            )
+
     def __repr__(self) -> str:
         return f"StrategicallyTimed(beta={self.beta}, temperature={self.temperature})"
+
+
+def _action_groups(action_groups: Sequence[Sequence[int]]) -> list[list[int]]:
+    message = f"action_groups must be a non-empty list of non-empty groups of action indices (ints), got {action_groups!r}"
+    try:
+        groups = [list(group) for group in action_groups]
+    except TypeError:
+        raise ValueError(message) from None
+    valid = all(group and all(is_integer(a) for a in group) for group in groups)
+    if isinstance(action_groups, str) or not groups or not valid:
+        raise ValueError(message)
+    return [[int(a) for a in group] for group in groups]

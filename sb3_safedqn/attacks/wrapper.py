@@ -12,6 +12,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecFrameStack, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
+from sb3_safedqn._checks import check_integer
 from sb3_safedqn.attacks.perturbations import Perturbation
 from sb3_safedqn.attacks.scores import ScoreAdapter, find_adapter
 from sb3_safedqn.attacks.timing import Always, Timing
@@ -74,6 +75,13 @@ class VecAttack(VecEnvWrapper):
         label: str = "model",
         seed: int | None = None,
     ) -> None:
+        if not isinstance(venv, VecEnv):
+            raise TypeError(
+                f"VecAttack wraps an SB3 VecEnv, got {type(venv).__name__}. Make one from a Gymnasium env with "
+                "DummyVecEnv([lambda: env]) (from stable_baselines3.common.vec_env), or make_vec_env(env_id, n_envs)."
+            )
+        if seed is not None:
+            seed = check_integer(seed, "seed", minimum=0)
         super().__init__(venv)
         if not isinstance(perturbation, Perturbation):
             raise TypeError(f"perturbation must be an FGSM or PGD instance, got {perturbation!r}")
@@ -88,6 +96,7 @@ class VecAttack(VecEnvWrapper):
                 f"target {target!r} is not available for {type(model).__name__}; its targets: {list(self.adapter.targets)} "
                 "('goal' and 'safety' need a multi-head model such as SafeDQN)"
             )
+        timing.check_actions(int(model.action_space.n))
         if label not in TARGET_LABELS:
             raise ValueError(f"label must be one of {TARGET_LABELS}, got {label!r}")
         if model.observation_space.shape != self.observation_space.shape:
@@ -158,8 +167,9 @@ class VecAttack(VecEnvWrapper):
 
         When ``observation`` is the batch this wrapper last returned and ``deterministic`` is
         True, the decisions it already computed on the clean observations are reused for the
-        rows it did not attack, and the model is run on the attacked rows only. Evaluation
-        (:func:`~sb3_safedqn.evaluation.evaluate_safety`) calls this, so that a rarely-firing
+        rows it did not attack, and the model is run on the attacked rows only. This makes
+        VecAttack a :class:`~sb3_safedqn.evaluation.CleanDecisions`: evaluation
+        (:func:`~sb3_safedqn.evaluation.evaluate_safety`) calls it, so that a rarely-firing
         attack costs little more than clean evaluation.
 
         :param observation: a batch of observations, one per env.
