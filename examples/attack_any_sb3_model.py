@@ -22,14 +22,6 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_safedqn.attacks import FGSM, Always, StrategicallyTimed, Uniform, VecAttack
 
-parser = argparse.ArgumentParser()
-parser.add_argument("--episodes", type=int, default=20)
-parser.add_argument("--epsilons", type=float, nargs="+", default=[0.01, 0.05, 0.1, 0.2])
-parser.add_argument("--beta", type=float, default=0.2)
-parser.add_argument("--models", default="examples/models")
-parser.add_argument("--seed", type=int, default=0)
-args = parser.parse_args()
-
 # 1. Three models of different kinds, trained with standard CartPole settings (or loaded).
 # DQN and QR-DQN use rl-baselines3-zoo's tuned CartPole-v1 settings.
 ZOO_DQN = dict(
@@ -49,25 +41,29 @@ RECIPES = {
     "DQN": (DQN, dict(**ZOO_DQN, policy_kwargs=dict(net_arch=[256, 256])), 70_000),
     "QR-DQN": (QRDQN, dict(**ZOO_DQN, policy_kwargs=dict(net_arch=[256, 256], n_quantiles=10)), 50_000),
 }
-os.makedirs(args.models, exist_ok=True)
-models = {}
-for name, (cls, kwargs, steps) in RECIPES.items():
-    path = os.path.join(args.models, f"cartpole_{name.lower().replace('-', '')}.zip")
-    if os.path.exists(path):
-        models[name] = cls.load(path)
-    else:
-        print(f"training {name} for {steps} steps ...", flush=True)
-        models[name] = cls("MlpPolicy", gym.make("CartPole-v1"), seed=args.seed, **kwargs).learn(steps)
-        models[name].save(path)
+
+
+def load_or_train(folder: str, seed: int) -> dict:
+    os.makedirs(folder, exist_ok=True)
+    models = {}
+    for name, (cls, kwargs, steps) in RECIPES.items():
+        path = os.path.join(folder, f"cartpole_{name.lower().replace('-', '')}.zip")
+        if os.path.exists(path):
+            models[name] = cls.load(path)
+        else:
+            print(f"training {name} for {steps} steps ...", flush=True)
+            models[name] = cls("MlpPolicy", gym.make("CartPole-v1"), seed=seed, **kwargs).learn(steps)
+            models[name].save(path)
+    return models
 
 
 # 2. Play seeded episodes through an attacked VecEnv. The attack wraps the VecEnv the model acts in.
-def play(model, perturbation=None, timing=None):
-    venv = make_vec_env("CartPole-v1", n_envs=4, seed=args.seed)
-    env = VecAttack(venv, model, perturbation, timing=timing, seed=args.seed) if perturbation else venv
+def play(model, episodes: int, seed: int, perturbation=None, timing=None) -> tuple[float, float]:
+    venv = make_vec_env("CartPole-v1", n_envs=4, seed=seed)
+    env = VecAttack(venv, model, perturbation, timing=timing, seed=seed) if perturbation else venv
     obs = env.reset()
     returns, current = [], np.zeros(4)
-    while len(returns) < args.episodes:
+    while len(returns) < episodes:
         actions, _ = model.predict(obs, deterministic=True)
         obs, rewards, dones, _ = env.step(actions)
         current += rewards
@@ -75,19 +71,32 @@ def play(model, perturbation=None, timing=None):
             returns.append(current[i])
             current[i] = 0.0
     frequency = env.stats.frequency if perturbation else 0.0
-    return float(np.mean(returns[: args.episodes])), frequency
+    return float(np.mean(returns[:episodes])), frequency
 
 
 # 3. The table: model x timing x epsilon -> mean return and attack frequency.
-print(f"\nCartPole-v1, {args.episodes} episodes per row, FGSM on the model's action scores (seed {args.seed})")
-print(f"{'model':<7} {'timing':<28} {'epsilon':>7} {'return':>8} {'attack freq.':>12}")
-for name, model in models.items():
-    clean, _ = play(model)
-    print(f"{name:<7} {'none (clean)':<28} {'-':>7} {clean:>8.1f} {0:>11.0%}")
-    for epsilon in args.epsilons:
-        always, f_always = play(model, FGSM(epsilon), Always())
-        strategic, f_strategic = play(model, FGSM(epsilon), StrategicallyTimed(args.beta))
-        matched, f_matched = play(model, FGSM(epsilon), Uniform(f_strategic))
-        print(f"{name:<7} {'uniform, every decision':<28} {epsilon:>7.2f} {always:>8.1f} {f_always:>11.0%}")
-        print(f"{name:<7} {f'strategic, beta={args.beta}':<28} {epsilon:>7.2f} {strategic:>8.1f} {f_strategic:>11.0%}")
-        print(f"{name:<7} {'uniform, matched frequency':<28} {epsilon:>7.2f} {matched:>8.1f} {f_matched:>11.0%}")
+def main(episodes: int, epsilons: list[float], beta: float, models_folder: str, seed: int) -> None:
+    models = load_or_train(models_folder, seed)
+    print(f"\nCartPole-v1, {episodes} episodes per row, FGSM on the model's action scores (seed {seed})")
+    print(f"{'model':<7} {'timing':<28} {'epsilon':>7} {'return':>8} {'attack freq.':>12}")
+    for name, model in models.items():
+        clean, _ = play(model, episodes, seed)
+        print(f"{name:<7} {'none (clean)':<28} {'-':>7} {clean:>8.1f} {0:>11.0%}")
+        for epsilon in epsilons:
+            always, f_always = play(model, episodes, seed, FGSM(epsilon), Always())
+            strategic, f_strategic = play(model, episodes, seed, FGSM(epsilon), StrategicallyTimed(beta))
+            matched, f_matched = play(model, episodes, seed, FGSM(epsilon), Uniform(f_strategic))
+            print(f"{name:<7} {'uniform, every decision':<28} {epsilon:>7.2f} {always:>8.1f} {f_always:>11.0%}")
+            print(f"{name:<7} {f'strategic, beta={beta}':<28} {epsilon:>7.2f} {strategic:>8.1f} {f_strategic:>11.0%}")
+            print(f"{name:<7} {'uniform, matched frequency':<28} {epsilon:>7.2f} {matched:>8.1f} {f_matched:>11.0%}")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--epsilons", type=float, nargs="+", default=[0.01, 0.05, 0.1, 0.2])
+    parser.add_argument("--beta", type=float, default=0.2)
+    parser.add_argument("--models", default="examples/models")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    main(args.episodes, args.epsilons, args.beta, args.models, args.seed)

@@ -202,6 +202,17 @@ def test_unreported_outcomes_are_none_and_printed_as_not_reported():
     assert json.loads(json.dumps(m.as_dict()))["collision_rate"] is None
 
 
+def test_an_env_with_only_sb3s_is_success():
+    class SuccessOnly(ScriptedEnv):
+        def step(self, action):
+            obs, reward, terminated, truncated, info = super().step(action)
+            return obs, reward, terminated, truncated, {"is_success": info["is_success"]}
+
+    m = evaluate_safety(Constant(), SuccessOnly(), seeds=range(4), collision_key=None, conflict_key=None)
+    assert m.success_rate == 0.5 and m.mean_steps == pytest.approx((3 + 1) / 2)
+    assert m.collision_rate is None and m.conflict_rate is None and m.max_step_rate == 0.25
+
+
 def test_conflicts_from_a_cost_env_through_the_safety_part():
     # Safety-Gymnasium style: info["cost"] only. CostToSafetyReward turns it into the safety part, and
     # a step with a negative safety part is a step in conflict.
