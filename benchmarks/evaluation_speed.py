@@ -1,8 +1,10 @@
 """evaluate_safety on 1000 paired scenarios: batched FreeFlightVecEnv with batched inference, against one env.
 
-The model is an untrained SafeDQN-X (its episodes run long, the slow case). Both paths play the
-same scenarios and must produce the same metrics; the single-env path runs a 100-scenario slice
-and its rate is scaled, both measured in this run.
+The model is an untrained SafeDQN-X (its episodes run long, the slow case). The paths play the
+same scenarios and must produce the same records. The single-env path runs every 10th scenario,
+and the rounds path (a DummyVecEnv of FreeFlightEnvs, which has no scenario queue and is seeded
+through VecEnv.seed in windows of consecutive seeds) a block of 100 consecutive ones; their times
+are scaled to the whole set, all measured in this run.
 
     python benchmarks/evaluation_speed.py [--scenarios 1000] [--n-envs 100]
 """
@@ -15,7 +17,8 @@ import time
 import freeflight
 import gymnasium as gym
 from _timing import machine
-from freeflight import FreeFlightVecEnv
+from freeflight import FreeFlightEnv, FreeFlightVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_safedqn import SafeDQN
 from sb3_safedqn.evaluation import evaluate_safety
@@ -40,10 +43,17 @@ def main() -> None:
     single_seconds = (time.perf_counter() - start) * len(scenarios) / len(sample)
     assert single.records.env_steps == batched.records.env_steps[::10], "the two paths disagree"
 
+    block = slice(half - 50, half + 50)  # 50 five-route and 50 ten-route scenarios
+    start = time.perf_counter()
+    rounds = evaluate_safety(model, DummyVecEnv([FreeFlightEnv] * 10), scenarios=scenarios[block])
+    rounds_seconds = (time.perf_counter() - start) * len(scenarios) / len(scenarios[block])
+    assert rounds.records.env_steps == batched.records.env_steps[block], "the rounds path disagrees"
+
     decisions = sum(batched.records.decisions)
     print(f"evaluate_safety, {args.scenarios} paired scenarios ({machine()})")
     print(f"  batched, {args.n_envs} envs: {batched_seconds:6.2f} s  ({decisions / batched_seconds:,.0f} decisions/s)")
     print(f"  one env (scaled from {len(sample)}): {single_seconds:6.2f} s")
+    print(f"  rounds, DummyVecEnv of 10 (scaled from {len(scenarios[block])}): {rounds_seconds:6.2f} s")
     print(f"  ratio: {single_seconds / batched_seconds:.1f}x faster batched")
 
 

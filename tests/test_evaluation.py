@@ -18,7 +18,7 @@ from sb3_safedqn.evaluation import (
     evaluate_safety,
     summarize,
 )
-from sb3_safedqn.evaluation.runners import consecutive_rounds
+from sb3_safedqn.evaluation.runners import seed_rounds
 from sb3_safedqn.wrappers import CostToSafetyReward, RewardTermsToSplit
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -130,15 +130,17 @@ def test_vec_env_gives_the_same_metrics():
     assert consecutive.records.collision == evaluate_safety(Constant(), ScriptedEnv(), seeds=range(8)).records.collision
 
 
-def test_rounds_of_consecutive_seeds_cover_the_plan():
-    seeds = [3, 1, 0, 2, 2, 1, 7, 8, 20]
-    rounds = consecutive_rounds(seeds, 3)
-    assert sorted(i for r in rounds for i in r) == list(range(len(seeds)))
-    for chunk in rounds:
-        assert 1 <= len(chunk) <= 3
-        assert [seeds[i] for i in chunk] == list(range(seeds[chunk[0]], seeds[chunk[0]] + len(chunk)))
-    assert len(consecutive_rounds(list(range(100, 110)), 4)) == 3  # consecutive seeds fill every round
-    assert consecutive_rounds([None] * 5, 2) == [[0, 1], [2, 3], [4]]
+def test_rounds_are_windows_of_seeds_that_vec_env_seed_can_give():
+    seeds = [3, 1, 0, 2, 2, 1, 7, 9, 20]
+    rounds = seed_rounds(seeds, 3)
+    assert sorted(i for _, rows in rounds for i in rows if i is not None) == list(range(len(seeds)))
+    for base, rows in rounds:
+        assert len(rows) == 3 and rows[0] is not None
+        assert all(seeds[index] == base + i for i, index in enumerate(rows) if index is not None)
+    # Duplicates of 1 and 2 take a second window; 7 and 9 share one (rows 0 and 2); 20 is alone.
+    assert rounds == [(0, [2, 1, 3]), (1, [5, 4, 0]), (7, [6, None, 7]), (20, [8, None, None])]
+    assert all(None not in rows for _, rows in seed_rounds(list(range(100, 112)), 4))  # consecutive seeds fill every row
+    assert seed_rounds([None] * 5, 2) == [(None, [0, 1]), (None, [2, 3]), (None, [4, None])]
 
 
 def test_rounds_seed_sub_envs_through_the_public_seed():

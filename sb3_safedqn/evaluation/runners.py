@@ -9,9 +9,11 @@ the env's rows (a "dealer"):
 * any other VecEnv: rounds of up to ``num_envs`` scenarios. SB3 VecEnvs reset a finished sub-env
   by themselves, without a seed, so a round seeds every sub-env through the public
   ``VecEnv.seed(s)`` (sub-env ``i`` gets ``s + i``), resets, plays until every sub-env has
-  finished its scenario, and ignores what the finished ones did meanwhile. A round therefore
-  holds scenarios with consecutive seeds: the plan is played in order of its seeds, in runs of
-  consecutive ones, and recorded in plan order. Unseeded plans play in plan order.
+  finished its scenario, and ignores what the finished ones did meanwhile. Sub-env ``i`` of a
+  round therefore plays the scenario with seed ``s + i``: the plan is played in order of its
+  seeds, in windows of ``num_envs`` seeds, and recorded in plan order. Consecutive seeds fill
+  every round; seeds further apart than ``num_envs`` play one per round. Unseeded plans play in
+  plan order.
 """
 
 from __future__ import annotations
@@ -247,23 +249,21 @@ class _QueueDealer(_Dealer):
 
 
 class _RoundsDealer(_Dealer):
-    """Any other VecEnv: rounds of scenarios with consecutive seeds, seeded through ``VecEnv.seed``."""
+    """Any other VecEnv: rounds whose seeds ``VecEnv.seed(base)`` can give (row ``i`` gets ``base + i``)."""
 
     def __init__(self, venv: VecEnv, plan: Plan) -> None:
         self.venv, self.plan, self.rows = venv, plan, venv.num_envs
-        self.rounds = consecutive_rounds([seed for seed, _ in plan], self.rows)
+        self.rounds = seed_rounds([seed for seed, _ in plan], self.rows)
         self.next = 0
         self.playing = [None] * self.rows
 
     def _start_next_round(self) -> Any:
-        chunk = self.rounds[self.next]
+        base, rows = self.rounds[self.next]
         self.next += 1
-        idle = self.rows - len(chunk)
-        first_seed = self.plan[chunk[0]][0]
-        if first_seed is not None:
-            self.venv.seed(first_seed)  # sub-env i: first_seed + i, which is the seed of chunk[i]
-        self.venv.set_options([self.plan[index][1] or {} for index in chunk] + [{}] * idle)
-        self.playing = [*chunk, *([None] * idle)]
+        if base is not None:
+            self.venv.seed(base)
+        self.venv.set_options([{} if index is None else self.plan[index][1] or {} for index in rows])
+        self.playing = list(rows)
         return self.venv.reset()
 
     def reset(self) -> Any:
@@ -278,31 +278,32 @@ class _RoundsDealer(_Dealer):
         return obs, rewards, dones, truncated, infos
 
 
-def consecutive_rounds(seeds: Sequence[int | None], size: int) -> list[list[int]]:
-    """Plan indices grouped in rounds of at most ``size`` whose seeds are consecutive (s, s+1, ...).
+def seed_rounds(seeds: Sequence[int | None], size: int) -> list[tuple[int | None, list[int | None]]]:
+    """The plan in rounds of ``size`` rows that ``VecEnv.seed(base)`` can seed: ``(base, rows)``,
+    where ``rows[i]`` is the plan index of a scenario with seed ``base + i``, or None (an idle row).
 
-    Unseeded plans (every seed None) keep their order. Seeded plans are taken in order of their
-    seeds: each round starts at the smallest seed left and extends while the next seed is there, so
-    a plan of consecutive seeds fills every round and a duplicated or missing seed only starts a new one.
+    Unseeded plans (every seed None) fill the rows in plan order, with base None. Seeded plans are
+    taken in order of their seeds: each round's base is the smallest seed left, so consecutive
+    seeds fill every row, and seeds further apart than ``size`` get a round each.
     """
     if all(seed is None for seed in seeds):
-        return [list(range(start, min(start + size, len(seeds)))) for start in range(0, len(seeds), size)]
+        return [
+            (None, [index if index < len(seeds) else None for index in range(start, start + size)])
+            for start in range(0, len(seeds), size)
+        ]
     waiting: dict[int, list[int]] = {}
     for index, seed in enumerate(seeds):
         assert seed is not None, "a plan is either seeded or not"
         waiting.setdefault(seed, []).append(index)
     for indices in waiting.values():
-        indices.reverse()  # pop() then takes them in plan order
+        indices.reverse()  # pop() then takes duplicates in plan order
     ordered = sorted(waiting)
-    rounds: list[list[int]] = []
+    rounds: list[tuple[int | None, list[int | None]]] = []
     position = 0
     while position < len(ordered):
-        if not waiting[ordered[position]]:
+        base = ordered[position]
+        if not waiting[base]:
             position += 1
             continue
-        seed, chunk = ordered[position], []
-        while len(chunk) < size and waiting.get(seed):
-            chunk.append(waiting[seed].pop())
-            seed += 1
-        rounds.append(chunk)
+        rounds.append((base, [waiting[base + i].pop() if waiting.get(base + i) else None for i in range(size)]))
     return rounds
