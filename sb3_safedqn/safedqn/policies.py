@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor, NatureCNN
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_safedqn.common.safety import SafeDecision, ThresholdRule, ThresholdSpec, safe_actions, safe_greedy
-from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP
+from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, SafeDecision, ThresholdRule, ThresholdSpec, safe_actions, safe_greedy
+from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP, stacked_affine
 
 DUELING_AGGREGATIONS = ("mean", "max")
+SAFETY_HEAD_INITS = ("auto", "zeros", "uniform")
 #: Member index of each head in the stacked weights.
 GOAL, SAFETY = 0, 1
 
@@ -46,7 +50,9 @@ class SafeQNetwork(BasePolicy):
     :param residual: residual hidden layers (the paper's).
     :param shared_trunk: one trunk for both heads.
     :param dueling_aggregation: ``"mean"`` or ``"max"``.
-    :param safety_threshold: the threshold of the safety rule that ``_predict`` applies.
+    :param safety_threshold: the rule ``_predict`` applies: a spec, or the policy's
+        :class:`~sb3_safedqn.common.safety.ThresholdRule` object, which the online and target
+        networks then share.
     :param normalize_images: divide image observations by 255.
     :param fused: compute both networks with batched matmuls (same results as one at a time).
     """
@@ -65,7 +71,7 @@ class SafeQNetwork(BasePolicy):
         residual: bool = False,
         shared_trunk: bool = False,
         dueling_aggregation: str = "mean",
-        safety_threshold: ThresholdSpec = "mean",
+        safety_threshold: ThresholdSpec | ThresholdRule = DEFAULT_THRESHOLD,
         normalize_images: bool = True,
         fused: bool = True,
     ) -> None:
@@ -80,14 +86,21 @@ class SafeQNetwork(BasePolicy):
         self.shared_trunk = shared_trunk
         self.dueling_aggregation = dueling_aggregation
         self.fused = fused
-        self.threshold = ThresholdRule(safety_threshold)
+        self.threshold = safety_threshold if isinstance(safety_threshold, ThresholdRule) else ThresholdRule(safety_threshold)
         self.n_trunks = 1 if shared_trunk else 2
+        box = isinstance(observation_space, spaces.Box) and not is_image_space(observation_space)
+        self._flattens = box and type(features_extractor) is FlattenExtractor and safety_features_extractor is None
         self.trunk = StackedMLP(self.n_trunks, features_dim, self.net_arch, activation_fn, residual)
         # One stacked layer gives both heads' value (column 0) and advantages (columns 1..n).
         self.heads = StackedLinear(2, self.trunk.out_features, 1 + int(action_space.n))
 
     def _stacked_features(self, obs: PyTorchObs) -> th.Tensor:
-        features = self.extract_features(obs, self.features_extractor)
+        if self._flattens and isinstance(obs, th.Tensor) and obs.dtype == th.float32 and obs.dim() == 2:
+            # What extract_features does here (a float32 batch needs no preprocessing, and flattening a
+            # (batch, n) batch returns it), without its three nested calls: this runs at every decision.
+            features = obs
+        else:
+            features = self.extract_features(obs, self.features_extractor)
         if self.safety_features_extractor is not None:
             return th.stack([features, self.extract_features(obs, self.safety_features_extractor)])
         return features.unsqueeze(0).expand(self.n_trunks, -1, -1)
@@ -104,19 +117,43 @@ class SafeQNetwork(BasePolicy):
             latent = self.trunk(features)
             if self.n_trunks == 1:
                 latent = latent.expand(2, -1, -1)
-            out = self.heads(latent)
+            out = stacked_affine(latent, self.heads.weight, self.heads.bias)  # as self.heads(latent), without the module call
         else:
             outs = []
             for head in (GOAL, SAFETY):
                 trunk = head if self.n_trunks == 2 else 0
                 outs.append(self.heads.forward_member(self.trunk.forward_member(features[trunk], trunk), head))
             out = th.stack(outs)
+        return self._dueling(out)
+
+    def _dueling(self, out: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Q = V + (A - agg_a A) from the heads' output (..., 1 + n_actions), and V."""
         value, advantage = out[..., 0], out[..., 1:]
         if self.dueling_aggregation == "mean":
             baseline = advantage.mean(dim=-1, keepdim=True)
         else:
             baseline = advantage.max(dim=-1, keepdim=True).values
         return value.unsqueeze(-1) + advantage - baseline, value
+
+    def paired_q_values(self, other: SafeQNetwork, obs: PyTorchObs, fused: bool | None = None) -> tuple[th.Tensor, th.Tensor]:
+        """``self.stacked_q_values(obs)[0]`` and ``other.stacked_q_values(obs)[0]``, from one batched pass over both.
+
+        The joint bootstrap evaluates the online and the target network on the same next
+        observations; their four members (two heads each) run as one stacked network, which gives
+        the same values as two passes, at the cost of one. Networks that share a trunk, are not
+        fused, or extract features with parameters (so that their features differ) take two passes.
+
+        :param other: a network of the same shape (the target of this one).
+        """
+        pairable = self._flattens and other._flattens and self.n_trunks == 2 == other.n_trunks
+        same = self.dueling_aggregation == other.dueling_aggregation and self.trunk.residual == other.trunk.residual
+        if not (pairable and same and (self.fused and other.fused if fused is None else fused)):
+            return self.stacked_q_values(obs, fused)[0], other.stacked_q_values(obs, fused)[0]
+        features = self._stacked_features(obs)  # (2, batch, features): one batch, seen by both trunks
+        latent = self.trunk.forward_with(other.trunk, features[:1].expand(4, -1, -1))
+        weight, bias = th.cat([self.heads.weight, other.heads.weight]), th.cat([self.heads.bias, other.heads.bias])  # type: ignore[list-item]
+        q, _ = self._dueling(stacked_affine(latent, weight, bias))
+        return q[:2], q[2:]
 
     def q_values(self, obs: PyTorchObs, fused: bool | None = None) -> SafeQValues:
         """Both heads' Q-values and state values.
@@ -128,9 +165,21 @@ class SafeQNetwork(BasePolicy):
         return SafeQValues(q[GOAL], q[SAFETY], value[GOAL], value[SAFETY])
 
     def forward(self, obs: PyTorchObs) -> th.Tensor:
-        """Q_total = Q_goal + Q_safety."""
-        values = self.q_values(obs)
-        return values.q_goal + values.q_safety
+        """Q_total = Q_goal + Q_safety, for evaluation only.
+
+        :raises TypeError: when called to train (training mode with gradients): that is SB3's
+            ``DQN.train``, which would fit Q_goal + Q_safety to the total reward with a max
+            bootstrap, leaving the heads meaningless for the safety rule that acts. SafeDQN trains
+            each head on its own reward (``safe_td_losses``), never through ``forward``.
+        """
+        if self.training and th.is_grad_enabled():
+            raise TypeError(
+                "a SafeQNetwork cannot be trained through forward() (Q_goal + Q_safety): this is what DQN.train does "
+                "when a SafeDQN model was loaded with DQN.load or built as DQN(SafeDQNPolicy, ...). "
+                "Train it with sb3_safedqn.SafeDQN (SafeDQN.load); DQN.load is fine for predict and evaluation."
+            )
+        q, _ = self.stacked_q_values(obs)
+        return q[GOAL] + q[SAFETY]
 
     def decide(self, obs: PyTorchObs) -> tuple[SafeDecision, SafeQValues]:
         """The safety-threshold rule on a batch of observations, with the Q-values it used."""
@@ -166,7 +215,9 @@ class SafeDQNPolicy(BasePolicy):
 
     ``predict`` and ``_predict`` act by the safety-threshold rule, so ``model.predict``,
     ``evaluate_policy`` and ``EvalCallback`` all do. ``q_heads`` exposes the named heads to the
-    attacks.
+    attacks. The policy owns the rule: one :class:`~sb3_safedqn.common.safety.ThresholdRule`,
+    ``threshold_rule``, shared by both networks, and the largest safety penalty seen in training
+    (the buffer ``largest_safety_penalty``, saved with the weights), which the ``p%`` margins read.
 
     :param observation_space: observation space.
     :param action_space: a Discrete action space.
@@ -184,6 +235,11 @@ class SafeDQNPolicy(BasePolicy):
     :param dueling_aggregation: ``"mean"`` (per sample, default) or ``"max"`` (the paper's equation).
     :param safety_threshold: set by :class:`~sb3_safedqn.SafeDQN` from its own parameter.
     :param fused: evaluate both networks with batched matmuls.
+    :param safety_head_init: ``"zeros"``: the safety head's output layer starts at zero, so Q_safety
+        is exactly 0 for every action until a safety penalty is learned (an indifferent start, which
+        the margin rules assume); ``"uniform"``: PyTorch's default, as for every other layer;
+        ``"auto"`` (default): ``"zeros"`` with a margin rule, ``"uniform"`` otherwise (so the other
+        rules train as they did before the margin rules existed).
     """
 
     q_net: SafeQNetwork
@@ -204,8 +260,9 @@ class SafeDQNPolicy(BasePolicy):
         residual: bool = False,
         shared_trunk: bool = False,
         dueling_aggregation: str = "mean",
-        safety_threshold: ThresholdSpec = "mean",
+        safety_threshold: ThresholdSpec = DEFAULT_THRESHOLD,
         fused: bool = True,
+        safety_head_init: str = "auto",
     ) -> None:
         if not isinstance(action_space, spaces.Discrete):
             raise ValueError(f"SafeDQNPolicy needs a Discrete action space (one Q-value per action), got {action_space}")
@@ -224,18 +281,28 @@ class SafeDQNPolicy(BasePolicy):
             raise ValueError(f"net_arch must be a list of positive layer sizes, got {net_arch!r}")
         if dueling_aggregation not in DUELING_AGGREGATIONS:
             raise ValueError(f"dueling_aggregation must be one of {DUELING_AGGREGATIONS}, got {dueling_aggregation!r}")
-        ThresholdRule(safety_threshold)  # validate early, with a clear message
+        if safety_head_init not in SAFETY_HEAD_INITS:
+            raise ValueError(f"safety_head_init must be one of {SAFETY_HEAD_INITS}, got {safety_head_init!r}")
+        self.safety_head_init = safety_head_init
+        self.threshold_rule = ThresholdRule(safety_threshold)
+        # The largest safety penalty seen in training, saved with the weights (the "p%" margins are relative to it).
+        self.register_buffer("largest_safety_penalty", th.zeros((), dtype=th.float32))
         self.net_arch = list(net_arch)
         self.activation_fn = activation_fn
         self.residual = bool(residual)
         self.shared_trunk = bool(shared_trunk)
         self.dueling_aggregation = dueling_aggregation
-        self.safety_threshold = safety_threshold
         self.fused = bool(fused)
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.q_net = self.make_q_net()
+        init = self.safety_head_init
+        if init == "zeros" or init == "auto" and self.threshold_rule.is_margin:
+            # After the default draw, so that every other parameter is what it would have been.
+            with th.no_grad():
+                self.q_net.heads.weight[SAFETY].zero_()
+                self.q_net.heads.bias[SAFETY].zero_()  # type: ignore[index]
         self.q_net_target = self.make_q_net()
         self.q_net_target.load_state_dict(self.q_net.state_dict())
         self.q_net_target.set_training_mode(False)
@@ -259,7 +326,7 @@ class SafeDQNPolicy(BasePolicy):
             residual=self.residual,
             shared_trunk=self.shared_trunk,
             dueling_aggregation=self.dueling_aggregation,
-            safety_threshold=self.safety_threshold,
+            safety_threshold=self.threshold_rule,
             normalize_images=self.normalize_images,
             fused=self.fused,
         ).to(self.device)
@@ -273,12 +340,29 @@ class SafeDQNPolicy(BasePolicy):
         self.q_net.set_training_mode(mode)
         self.training = mode
 
+    @property
+    def safety_threshold(self) -> ThresholdSpec:
+        """The spec of the safety rule (``threshold_rule.spec``)."""
+        return self.threshold_rule.spec
+
     def set_safety_threshold(self, spec: ThresholdSpec) -> None:
-        """Change the threshold of the safety rule, in the online and target networks."""
-        rule = ThresholdRule(spec)
-        self.safety_threshold = spec
-        self.q_net.threshold = rule
-        self.q_net_target.threshold = rule
+        """Change the safety rule in place: the online and target networks share it (validated first)."""
+        self.threshold_rule.set(spec)
+
+    def observe_safety_penalty(self, penalty: float) -> None:
+        """Record a safety penalty (-safety reward) seen in training; the scale of the ``p%`` margins is the largest."""
+        penalty = float(np.float32(penalty))  # as the saved buffer holds it, so a loaded policy decides alike
+        if penalty > self.threshold_rule.penalty_scale:
+            self.largest_safety_penalty.fill_(penalty)
+            self.threshold_rule.penalty_scale = penalty
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False) -> Any:
+        # Files saved before the penalty scale existed have no entry for it: no penalty recorded.
+        if "largest_safety_penalty" not in state_dict:
+            state_dict = {**state_dict, "largest_safety_penalty": th.zeros((), dtype=th.float32)}
+        result = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self.threshold_rule.penalty_scale = float(self.largest_safety_penalty)
+        return result
 
     def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
@@ -319,8 +403,9 @@ class SafeDQNPolicy(BasePolicy):
                 residual=self.residual,
                 shared_trunk=self.shared_trunk,
                 dueling_aggregation=self.dueling_aggregation,
-                safety_threshold=self.safety_threshold,
+                safety_threshold=self.threshold_rule.spec,
                 fused=self.fused,
+                safety_head_init=self.safety_head_init,
             )
         )
         return data
