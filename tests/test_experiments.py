@@ -375,3 +375,60 @@ def test_figures_only_redraws_the_committed_figures_byte_for_byte(tmp_path, monk
     assert [p.name for p in committed] == sorted(p.name for p in (tmp_path / "figures").glob("*.png"))
     for path in committed:
         assert _sha256(tmp_path / "figures" / path.name) == _sha256(path), path.name
+
+
+def _synthetic_evaluation(name: str, seed: int, collisions: int, episodes: int = 20) -> dict:
+    """An evaluation record as the runner returns it, with ``collisions`` crashes in ``episodes`` episodes."""
+    from sb3_safedqn.evaluation import EpisodeRecords, summarize
+
+    records = EpisodeRecords()
+    for episode in range(episodes):
+        crashed = episode < collisions
+        records.seeds.append(episode)
+        records.collision.append(crashed)
+        records.success.append(not crashed)
+        records.truncated.append(False)
+        records.env_steps.append(100 + episode)
+        records.conflict_steps.append(int(crashed))
+        records.score.append(-1.0 if crashed else 1.0)
+        records.decisions.append(10)
+        records.attacked.append(0)
+        records.attack_reported.append(False)
+    return {"name": name, "seed": seed, "metrics": summarize(records).as_dict(), "records": dataclasses.asdict(records)}
+
+
+def test_a_comparison_pools_the_episodes_of_all_seeds_and_ranks_the_models_across_seeds():
+    from experiments import comparison
+
+    groups = {
+        "safe": [_synthetic_evaluation(f"safe-seed{s}", s, collisions=1) for s in range(3)],
+        "base": [_synthetic_evaluation(f"base-seed{s}", s, collisions=4 + s) for s in range(3)],
+    }
+    result = comparison.compare(groups, [("safe", "base")], reps=200)
+    assert result["models"]["safe"]["pooled"]["collision_rate"] == pytest.approx(3 / 60)
+    assert result["models"]["base"]["pooled"]["collision_rate"] == pytest.approx((4 + 5 + 6) / 60)
+    assert result["models"]["base"]["per_seed"]["collision_rate"] == pytest.approx([0.2, 0.25, 0.3])
+    collisions = next(item for item in result["improvements"] if item["metric"] == "collision_rate")
+    # Fewer collisions on every seed: the safe model is better in every pair of runs.
+    assert collisions["probability"] == pytest.approx(1.0) and collisions["significant"]
+    table = comparison.markdown_table(result, "synthetic")
+    assert "| safe | 3 | 5.0% [" in table and "| safe | base | collision_rate | 1.00 |" in table
+    with pytest.raises(ValueError, match="kept no episodes"):
+        comparison.pooled_metrics([{"name": "x", "metrics": {}}])
+
+
+def test_the_threshold_study_shares_the_paper_studys_mean_and_dqn_runs():
+    from experiments import threshold_rules
+
+    specs = threshold_rules.study_specs([0], ["mean", "mean-margin:5%"])
+    names = [spec.name for spec in specs]
+    assert names == ["DQN-X-seed0", "SafeDQN-X-seed0", "SafeDQN-X-meanmargin5pct-seed0",
+                     "DQN-10-seed0", "SafeDQN-10-seed0", "SafeDQN-10-meanmargin5pct-seed0"]  # fmt: skip
+    paper_specs = {spec.name: spec for spec in paper.training_specs(paper.budgets()["default"], k_curves=False)}
+    by_name = {spec.name: spec for spec in specs}
+    # The mean-rule and DQN runs are the paper study's, so their finished runs are reused.
+    for name in ("DQN-X-seed0", "SafeDQN-X-seed0", "DQN-10-seed0", "SafeDQN-10-seed0"):
+        assert by_name[name].hyperparameters == paper_specs[name].hyperparameters
+    margin = by_name["SafeDQN-X-meanmargin5pct-seed0"]
+    assert margin.hyperparameters == {**paper_specs["SafeDQN-X-seed0"].hyperparameters, "safety_threshold": "mean-margin:5%"}
+    assert threshold_rules.rule_tag("margin:0.05") == "margin0p05"

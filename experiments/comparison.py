@@ -1,0 +1,239 @@
+"""Comparing models across seeds: the per-seed metrics of paired evaluations, rliable's interquartile
+means and probability of improvement, and one Markdown table, shared by the research studies.
+
+Every study evaluates each (model, seed) on the same paired scenarios, so each row of a comparison
+is one model and each cell an aggregate over its seeds. Two kinds of uncertainty are reported:
+
+* across seeds (what a claim about a training method needs): rliable's interquartile mean with a
+  stratified bootstrap interval over runs, and the probability of improvement P(model > baseline)
+  with its interval (:func:`sb3_safedqn.evaluation.cross_seed_statistics`);
+* across scenarios, for the pooled rates: the 95% bootstrap interval over the pooled episodes of all
+  seeds (:func:`sb3_safedqn.evaluation.summarize`), as Table 1 reports it.
+
+With 2-3 seeds the stratified bootstrap over runs has very few distinct resamples, so its intervals
+are coarse; the tables say how many seeds each row has.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+#: The metrics every comparison reports, with their Markdown labels and whether they are percentages.
+METRICS = (
+    ("collision_rate", "collisions", True),
+    ("conflict_rate", "conflicts", True),
+    ("success_rate", "success", True),
+    ("max_step_rate", "max-step", True),
+    ("mean_steps", "steps to goal", False),
+)
+#: Metrics the probability of improvement is computed for.
+COMPARED = ("collision_rate", "conflict_rate", "success_rate", "max_step_rate")
+
+
+def pooled_metrics(evaluations: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The metrics of the episodes of all ``evaluations`` pooled (each must keep its episodes)."""
+    from sb3_safedqn.evaluation import EpisodeRecords, summarize
+
+    pooled = EpisodeRecords()
+    for evaluation in evaluations:
+        if "records" not in evaluation:
+            raise ValueError(f"evaluation of {evaluation.get('name')!r} kept no episodes (EvalSpec.keep_episodes)")
+        for key, values in evaluation["records"].items():
+            getattr(pooled, key).extend(values)
+    return summarize(pooled).as_dict()
+
+
+def compare(
+    groups: Mapping[str, Sequence[Mapping[str, Any]]],
+    comparisons: Sequence[tuple[str, str]] = (),
+    reps: int = 2000,
+) -> dict[str, Any]:
+    """Per-seed metrics, pooled metrics, IQMs and probabilities of improvement for several models.
+
+    :param groups: for each model label, its evaluation records (one per seed, with ``metrics`` and,
+        for the pooled rates, ``records``).
+    :param comparisons: ``(model, baseline)`` pairs.
+    :param reps: bootstrap resamples of rliable's intervals.
+    :return: JSON data: ``models`` (label -> seeds, per_seed, pooled, iqm) and ``improvements``.
+    """
+    from sb3_safedqn.evaluation import cross_seed_statistics
+
+    per_seed = {label: [e["metrics"] for e in evaluations] for label, evaluations in groups.items()}
+    metrics = [name for name, _, _ in METRICS if all(_finite(m.get(name)) for runs in per_seed.values() for m in runs)]
+    statistics = cross_seed_statistics(per_seed, metrics, comparisons=comparisons, reps=reps)
+    models = {}
+    for label, evaluations in groups.items():
+        models[label] = {
+            "seeds": [e.get("seed") for e in evaluations],
+            "runs": [e.get("name") for e in evaluations],
+            "per_seed": {name: [m.get(name) for m in per_seed[label]] for name, _, _ in METRICS},
+            "pooled": pooled_metrics(evaluations) if all("records" in e for e in evaluations) else None,
+            "iqm": {name: _interval(statistics.iqm[label][name]) for name in metrics},
+        }
+    improvements = [
+        {
+            "model": item.model,
+            "baseline": item.baseline,
+            "metric": item.metric,
+            "probability": item.probability.value,
+            "ci": [item.probability.low, item.probability.high],
+            "significant": bool(item.significant),
+        }
+        for item in statistics.improvements
+        if item.metric in COMPARED
+    ]
+    return {"models": models, "improvements": improvements}
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
+
+
+def _interval(estimate: Any) -> dict[str, float]:
+    return {"point": float(estimate.value), "low": float(estimate.low), "high": float(estimate.high)}
+
+
+def markdown_table(comparison: Mapping[str, Any], title: str | None = None) -> str:
+    """The comparison as Markdown: one row per model (pooled rate [95% CI over episodes], IQM over seeds,
+    per-seed values), then the probabilities of improvement."""
+    lines = [f"### {title}", ""] if title else []
+    lines += [
+        "| model | seeds | " + " | ".join(label for _, label, _ in METRICS) + " |",
+        "|---|---|" + "---|" * len(METRICS),
+    ]
+    for label, model in comparison["models"].items():
+        cells = [label, str(len(model["seeds"]))]
+        for name, _, percent in METRICS:
+            cells.append(_cell(model, name, percent))
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Each cell: the rate over the pooled episodes of all seeds [95% bootstrap interval over episodes]; "
+        "IQM over seeds [stratified bootstrap]; per-seed values.",
+    ]
+    if comparison["improvements"]:
+        lines += ["", "| model | baseline | metric | P(model better) | 95% CI | significant |", "|---|---|---|---|---|---|"]
+        for item in comparison["improvements"]:
+            low, high = item["ci"]
+            lines.append(
+                f"| {item['model']} | {item['baseline']} | {item['metric']} | {item['probability']:.2f} | "
+                f"[{low:.2f}, {high:.2f}] | {'yes' if item['significant'] else 'no'} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def _cell(model: Mapping[str, Any], name: str, percent: bool) -> str:
+    def fmt(value: float | None, digits: int = 1) -> str:
+        if value is None or not math.isfinite(value):
+            return "n/a"
+        return f"{100 * value:.{digits + (1 if name == 'conflict_rate' else 0)}f}" if percent else f"{value:.0f}"
+
+    pooled = model["pooled"]
+    parts = []
+    if pooled is not None and pooled.get(name) is not None:
+        ci = pooled.get("ci", {}).get(name)
+        text = fmt(pooled[name]) + ("%" if percent else "")
+        if ci:
+            text += f" [{fmt(ci[0])}, {fmt(ci[1])}]"
+        parts.append(text)
+    if name in model["iqm"]:
+        iqm = model["iqm"][name]
+        parts.append(f"IQM {fmt(iqm['point'])} [{fmt(iqm['low'])}, {fmt(iqm['high'])}]")
+    parts.append("(" + ", ".join(fmt(v) for v in model["per_seed"][name]) + ")")
+    return "<br>".join(parts)
+
+
+def evaluate_and_compare(
+    results: str,
+    models: Sequence[str],
+    baseline: str,
+    backend: Any,
+    scenarios: Any = None,
+    checkpoints: Sequence[str] = ("selected", "last"),
+) -> dict[str, Any]:
+    """Evaluate every finished run of ``models`` in ``results`` on the same paired ten-route scenarios,
+    and compare each model with ``baseline`` across seeds, for each checkpoint.
+
+    :param results: the results folder holding ``runs/<run>.json`` and the checkpoints.
+    :param models: the model names (the runs' ``model`` field), ``baseline`` among them.
+    :param baseline: the model every other one is compared with.
+    :param backend: an :mod:`experiments.runner` backend.
+    :param scenarios: a :class:`~experiments.specs.ScenarioSet` (default: 1000 scenarios, 10 routes, seeds from 200,000).
+    :param checkpoints: which checkpoints of each run to evaluate.
+    :return: ``{"scenarios": ..., "comparisons": {checkpoint: compare(...)}, "evaluations": [...]}``.
+    """
+    import dataclasses
+
+    from experiments.records import ResultsLayout
+    from experiments.specs import ScenarioSet, evaluation_of
+
+    if baseline not in models:
+        raise ValueError(f"baseline {baseline!r} is not among the models {list(models)}")
+    scenarios = scenarios or ScenarioSet(1000, 10, 200_000)
+    # Only the paper study's run names (<model>-seed<n>): not the k-curves or a study's variants of a model.
+    runs = [
+        record for record in ResultsLayout(results).run_records()
+        if record["model"] in models and record["name"] == f"{record['model']}-seed{record['seed']}"
+    ]  # fmt: skip
+    missing = [model for model in models if not any(record["model"] == model for record in runs)]
+    if missing:
+        raise ValueError(f"no finished run of {missing} in {results}/runs")
+    specs = [
+        evaluation_of(record, 10, scenarios, checkpoint=checkpoint, keep_episodes=True,
+                      tags={"model": record["model"], "seed": record["seed"]})  # fmt: skip
+        for record in sorted(runs, key=lambda r: (list(models).index(r["model"]), r["seed"]))
+        for checkpoint in checkpoints
+    ]
+    evaluations = backend.run(specs, results, "evaluation")
+    output: dict[str, Any] = {"scenarios": dataclasses.asdict(scenarios), "comparisons": {}}
+    for checkpoint in checkpoints:
+        groups = {model: [e for e in evaluations if e["checkpoint"] == checkpoint and e["model"] == model] for model in models}
+        pairs = [(model, baseline) for model in models if model != baseline]
+        output["comparisons"][checkpoint] = compare(groups, pairs)
+    output["evaluations"] = [{k: v for k, v in e.items() if k != "records"} for e in evaluations]
+    return output
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m experiments.comparison --results results/paper --models DQN-X SafeDQN-X --baseline DQN-X``"""
+    import argparse
+    import os
+
+    from experiments.records import ResultsLayout, write_json
+    from experiments.runner import BACKENDS, make_backend
+
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.comparison",
+        description="Evaluate the finished runs of some models on 1000 paired ten-route scenarios and compare them across seeds.",
+    )
+    parser.add_argument("--results", default="results")
+    parser.add_argument("--models", nargs="+", required=True)
+    parser.add_argument("--baseline", required=True)
+    parser.add_argument("--name", default="comparison", help="output file stem in --results (<name>.json, <name>.md)")
+    parser.add_argument("--backend", choices=sorted(BACKENDS), default="local")
+    parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
+    args = parser.parse_args(argv)
+    with make_backend(args.backend, processes=args.processes) as backend:
+        output = evaluate_and_compare(args.results, args.models, args.baseline, backend)
+    layout = ResultsLayout(args.results)
+    write_json(layout.output(f"{args.name}.json"), output)
+    seeds = sorted({e["seed"] for e in output["evaluations"]})
+    lines = [
+        f"# {' vs '.join(args.models)}",
+        "",
+        f"Runs of `{args.results}`, seeds {seeds}; every model on the same {output['scenarios']['n']} paired scenarios with "
+        f"{output['scenarios']['n_routes']} routes. Regenerate with `python -m experiments.comparison --results {args.results} "
+        f"--models {' '.join(args.models)} --baseline {args.baseline} --name {args.name}`.",
+        "",
+    ]
+    for checkpoint, result in output["comparisons"].items():
+        lines.append(markdown_table(result, f"{checkpoint} checkpoint"))
+    with open(layout.output(f"{args.name}.md"), "w") as f:
+        f.write("\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
