@@ -206,7 +206,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     parser = argparse.ArgumentParser(
         prog="python -m experiments.comparison",
-        description="Evaluate the finished runs of some models on 1000 paired ten-route scenarios and compare them across seeds.",
+        description="Evaluate finished runs on 1000 paired ten-route scenarios and compare the models across seeds.",
     )
     parser.add_argument("--results", default="results")
     parser.add_argument("--models", nargs="+", required=True)
@@ -223,9 +223,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     lines = [
         f"# {' vs '.join(args.models)}",
         "",
-        f"Runs of `{args.results}`, seeds {seeds}; every model on the same {output['scenarios']['n']} paired scenarios with "
-        f"{output['scenarios']['n_routes']} routes. Regenerate with `python -m experiments.comparison --results {args.results} "
-        f"--models {' '.join(args.models)} --baseline {args.baseline} --name {args.name}`.",
+        f"Runs of `{args.results}`, seeds {seeds}; every model on the same {output['scenarios']['n']} paired scenarios "
+        f"with {output['scenarios']['n_routes']} routes. Regenerate with `python -m experiments.comparison "
+        f"--results {args.results} --models {' '.join(args.models)} --baseline {args.baseline} --name {args.name}`.",
         "",
     ]
     for checkpoint, result in output["comparisons"].items():

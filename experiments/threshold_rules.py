@@ -123,7 +123,8 @@ def write_markdown(output: dict[str, Any], path: str, specs: Sequence[TrainSpec]
     ]
     for name, result in output["comparisons"].items():
         family, checkpoint = name.split()
-        title = f"{'random 3-25 routes, k = 3 (X)' if family == 'X' else '10 fixed routes, global state'}, {checkpoint} checkpoint"
+        routes = "random 3-25 routes, k = 3 (X)" if family == "X" else "10 fixed routes, global state"
+        title = f"{routes}, {checkpoint} checkpoint"
         lines.append(comparison.markdown_table(result, title))
     with open(path, "w") as f:
         f.write("\n".join(lines))
