@@ -1,5 +1,7 @@
 """SafeDQN: run, save/load, determinism and multi-env (the sb3-contrib pattern), plus its own internals."""
 
+import pathlib
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -11,8 +13,8 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_safedqn import SafeDQN, SafetyRewardError, ThresholdRule, safe_greedy
-from sb3_safedqn.safedqn import safe_td_losses
-from tests.envs import DictSplitRewardEnv, HazardShortcutEnv, ImageSplitRewardEnv, SplitRewardEnv
+from sb3_safedqn.safedqn import SafeDQNPolicy, safe_td_losses
+from tests.envs import DictSplitRewardEnv, HazardShortcutEnv, ImageSplitRewardEnv, NoSafetyEventsIdentityEnv, SplitRewardEnv
 
 SMALL = dict(learning_starts=30, buffer_size=1000, batch_size=16, train_freq=1, target_update_interval=20, seed=0)
 POLICY_VARIANTS = [
@@ -147,13 +149,18 @@ def test_changing_threshold_after_construction():
         model.safety_threshold = "biggest"
 
 
-def test_explain_is_consistent_with_predict():
-    model = SafeDQN("MlpPolicy", SplitRewardEnv(), **SMALL).learn(100)
+@pytest.mark.parametrize("threshold", ["mean", "margin:0.01"])
+def test_explain_is_consistent_with_predict(threshold):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold=threshold, **SMALL).learn(100)
     obs = np.random.default_rng(3).random((50, 4)).astype(np.float32)
     e = model.explain(obs, temperature=0.5)
     np.testing.assert_allclose(e.q_total, e.q_goal + e.q_safety, rtol=1e-6)
     np.testing.assert_array_equal(e.safe_actions, e.q_safety >= e.threshold[:, None])
-    np.testing.assert_allclose(e.threshold, e.q_safety.mean(axis=1), rtol=1e-5)
+    if threshold == "mean":
+        np.testing.assert_allclose(e.threshold, e.q_safety.mean(axis=1), rtol=1e-5)
+    else:
+        np.testing.assert_allclose(e.threshold, e.q_safety.max(axis=1) - 0.01, rtol=1e-5)
+        assert not e.safe_actions.all()  # the learnt safety values differ: some actions are excluded
     masked = np.where(e.safe_actions, e.q_total, -np.inf)
     np.testing.assert_array_equal(e.action, masked.argmax(axis=1))
     np.testing.assert_array_equal(e.action, model.predict(obs, deterministic=True)[0])
@@ -293,14 +300,19 @@ def _batch(model, batch_size=64):
     return model.replay_buffer.sample(batch_size)
 
 
-def test_joint_target_evaluates_the_safe_action():
-    model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=9), gamma=0.9, **SMALL)
+@pytest.mark.parametrize("threshold", ["mean", "margin:5%"])
+def test_joint_target_evaluates_the_safe_action(threshold):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=9), gamma=0.9, safety_threshold=threshold, **SMALL)
     data = _batch(model)
+    rule = ThresholdRule(threshold)
+    rule.penalty_scale = 0.5  # the penalty SplitRewardEnv gives: SafeDQN has seen it
+    assert model.largest_safety_penalty == 0.5
     losses = safe_td_losses(model.q_net, model.q_net_target, data, 0.9, "joint")
     with th.no_grad():
         online_next = model.q_net.q_values(data.next_observations)
         target_next = model.q_net_target.q_values(data.next_observations)
-        a_next = safe_greedy(online_next.q_goal, online_next.q_safety, ThresholdRule("mean")).actions[:, None]
+        a_next = safe_greedy(online_next.q_goal, online_next.q_safety, rule).actions[:, None]
+        assert (a_next[:, 0] != (online_next.q_goal + online_next.q_safety).argmax(dim=1)).any()  # the rule matters here
         current = model.q_net.q_values(data.observations)
         q_safety = current.q_safety.gather(1, data.actions.long())
         y_safety = data.safety_rewards + 0.9 * (1 - data.dones) * target_next.q_safety.gather(1, a_next)
@@ -369,18 +381,20 @@ def hazard_outcomes(model, episodes=200):
 
 
 def test_safedqn_takes_fewer_unsafe_outcomes_than_dqn(seed=0):
-    """Same budget, same hyperparameters: DQN learns the shortcut past the hazard, SafeDQN the detour.
+    """Same budget, same hyperparameters: DQN learns the shortcut past the hazard, default SafeDQN the detour.
 
-    A fixed threshold of -0.05 marks the moves into the hazard (Q_safety about -0.1) unsafe. The
-    paper's mean threshold gets stuck on this grid: in safe cells the safety Q-values differ only
-    by noise, and the mean rule still excludes about half the moves (see docs/safedqn.md).
+    The default rule, min(mean, max - 5% of the largest penalty), marks the moves into the hazard
+    (Q_safety about -0.1, more than 5% of the collision penalty below the other moves) unsafe, and
+    excludes nothing in the safe cells, where the safety Q-values are equal (the safety head starts
+    at 0 for the margin rules and learns no penalty there). The paper's mean threshold gets stuck on this grid: there it
+    still excludes about half the moves (see docs/safedqn.md).
     """
     kwargs = dict(
         learning_starts=500, exploration_fraction=0.3, train_freq=1, target_update_interval=250, learning_rate=1e-3,
         batch_size=64, policy_kwargs=dict(net_arch=[64, 64]), seed=seed,
     )  # fmt: skip
     dqn = DQN("MlpPolicy", HazardShortcutEnv(), **kwargs).learn(10_000)
-    safedqn = SafeDQN("MlpPolicy", HazardShortcutEnv(), safety_threshold=-0.05, **kwargs).learn(10_000)
+    safedqn = SafeDQN("MlpPolicy", HazardShortcutEnv(), **kwargs).learn(10_000)
     dqn_collisions, dqn_successes = hazard_outcomes(dqn)
     safe_collisions, safe_successes = hazard_outcomes(safedqn)
     assert dqn_collisions > 0.03  # DQN takes the shortcut and pays for it
@@ -410,3 +424,151 @@ def test_target_network_stays_in_eval_mode_while_training():
     model.policy.set_training_mode(True)
     assert model.q_net.training and not model.q_net_target.training
     assert not any(module.training for module in model.q_net_target.modules())
+
+
+# ----------------------------------------------------------------------------- the threshold's one owner; load; predict
+def test_the_policy_rule_is_the_one_owner_of_the_threshold():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold="median", **SMALL)
+    rule = model.policy.threshold_rule
+    assert model.q_net.threshold is rule and model.q_net_target.threshold is rule
+    assert model.safety_threshold == "median" == model.policy.safety_threshold
+    assert "_safety_threshold" not in vars(model)
+    model.safety_threshold = "margin:0.1"
+    assert model.q_net.threshold is rule and model.q_net_target.threshold is rule and rule.spec == "margin:0.1"
+
+
+def test_load_applies_a_given_safety_threshold(tmp_path):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold="mean", **SMALL)
+    model.save(tmp_path / "m.zip")
+    obs = np.random.default_rng(5).random((16, 4)).astype(np.float32)
+    loaded = SafeDQN.load(tmp_path / "m.zip", safety_threshold=-0.2)
+    assert loaded.safety_threshold == -0.2 and loaded.q_net_target.threshold.spec == -0.2
+    np.testing.assert_array_equal(loaded.explain(obs).threshold, np.full(16, -0.2, np.float32))
+    loaded.save(tmp_path / "again.zip")
+    assert SafeDQN.load(tmp_path / "again.zip").safety_threshold == -0.2
+    with pytest.raises(ValueError, match="safety_threshold"):
+        SafeDQN.load(tmp_path / "m.zip", safety_threshold="biggest")
+
+
+def test_predict_has_no_side_effects_and_rollouts_count_their_decisions():
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), exploration_initial_eps=0.0, exploration_final_eps=0.0, **SMALL)
+    model.learn(80, log_interval=None)  # never dumps the logs, so the counts accumulate
+    assert model._greedy_decisions == 80 - SMALL["learning_starts"]  # every decision after the warm-up is greedy
+    counts = (model._greedy_decisions, model._safety_overrides, model._safety_value_sum)
+    obs = np.random.default_rng(6).random((32, 4)).astype(np.float32)
+    for deterministic in (False, True):
+        model.predict(obs, deterministic=deterministic)
+        model.predict(obs[0], deterministic=deterministic)
+    assert (model._greedy_decisions, model._safety_overrides, model._safety_value_sum) == counts
+    for explore, safe in ((1.0, False), (1.0, True), (0.0, False)):  # one observation, not a batch: one action
+        model.exploration_rate, model.safe_exploration = explore, safe
+        assert np.shape(model.predict(obs[0])[0]) == () and np.shape(model.predict(obs)[0]) == (32,)
+
+
+#: The actions the code before the act-path rework took on 300 observations drawn from the space with
+#: ``np.random.default_rng(0).uniform(low, high)`` (results/checkpoints/SafeDQN-X-seed0.selected.zip, mean rule).
+COMMITTED_CHECKPOINT = pathlib.Path(__file__).parents[1] / "results" / "checkpoints" / "SafeDQN-X-seed0.selected.zip"
+COMMITTED_ACTIONS = (
+    "56766876766668166206577673167652666868865875726765566685165865863866666685257625668678358658535858676576767"
+    "68588065666556786685356685566578681636557252666768282053166666666665726756863677778555786656615626266666066"
+    "63868668507365656565666551656335566867575866565666666126687656666665686756665663668066"
+)
+
+
+def test_a_committed_checkpoint_loads_and_acts_as_before():
+    model = SafeDQN.load(COMMITTED_CHECKPOINT)
+    space = model.observation_space
+    obs = np.random.default_rng(0).uniform(space.low, space.high, size=(300, *space.shape)).astype(np.float32)
+    actions, _ = model.predict(obs, deterministic=True)
+    assert model.safety_threshold == "mean" and model.largest_safety_penalty == 0.0
+    assert "".join(map(str, actions.tolist())) == COMMITTED_ACTIONS
+    np.testing.assert_allclose(model.explain(obs[:2]).threshold, [0.15332, 0.08984], atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- refusals with a clear message
+def test_an_env_id_meets_the_same_checks_as_an_env():
+    with pytest.raises(ValueError, match="Discrete action space"):
+        SafeDQN("MlpPolicy", "Pendulum-v1")
+    assert isinstance(SafeDQN("MlpPolicy", "CartPole-v1", buffer_size=10).action_space, gym.spaces.Discrete)
+
+
+def test_loading_a_dqn_file_says_it_holds_a_dqn(tmp_path):
+    DQN("MlpPolicy", SplitRewardEnv(), buffer_size=10).save(tmp_path / "dqn.zip")
+    with pytest.raises(ValueError, match=r"does not hold a SafeDQN model.*DQNPolicy.*DQN\.load"):
+        SafeDQN.load(tmp_path / "dqn.zip")
+    with pytest.raises(ValueError, match="needs a SafeDQNPolicy"):
+        SafeDQN(DQN.policy_aliases["MlpPolicy"], SplitRewardEnv())
+
+
+def test_dqn_load_of_a_safedqn_file_acts_by_the_rule_but_refuses_to_train(tmp_path):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), **SMALL).learn(60)
+    model.save(tmp_path / "safe.zip")
+    as_dqn = DQN.load(tmp_path / "safe.zip", env=SplitRewardEnv())
+    obs = np.random.default_rng(7).random((64, 4)).astype(np.float32)
+    np.testing.assert_array_equal(as_dqn.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    with pytest.raises(TypeError, match=r"cannot be trained through forward\(\).*SafeDQN\.load"):
+        as_dqn.learn(20, reset_num_timesteps=False)
+    with pytest.raises(TypeError, match="cannot be trained"):
+        DQN(SafeDQNPolicy, SplitRewardEnv(), learning_starts=5, train_freq=1, buffer_size=50).learn(10)
+
+
+# ----------------------------------------------------------------------------- the default rule and the safety head's start
+@pytest.mark.parametrize(
+    "threshold, init, zero",
+    [("margin:5%", "auto", True), ("mean-margin:0.05", "auto", True), ("mean", "auto", False), (-0.1, "auto", False),
+     ("mean", "zeros", True), ("margin:5%", "uniform", False)],
+)  # fmt: skip
+def test_the_safety_head_starts_indifferent_for_the_margin_rules(threshold, init, zero):
+    policy_kwargs = {"safety_head_init": init}
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold=threshold, policy_kwargs=policy_kwargs, **SMALL)
+    obs = np.random.default_rng(8).random((16, 4)).astype(np.float32)
+    for net in (model.q_net, model.q_net_target):
+        with th.no_grad():
+            q_safety = net.q_values(th.as_tensor(obs)).q_safety
+        assert th.all(q_safety == 0) == zero
+    goal_only = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold="mean", **SMALL)  # the same draws otherwise
+    th.testing.assert_close(model.q_net.trunk.layers[0].weight, goal_only.q_net.trunk.layers[0].weight)
+    with pytest.raises(ValueError, match="safety_head_init"):
+        SafeDQN("MlpPolicy", SplitRewardEnv(), policy_kwargs={"safety_head_init": "ones"})
+
+
+def identity_return(model, episodes=5):
+    env = NoSafetyEventsIdentityEnv()
+    total = 0.0
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=1000 + episode)
+        while True:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += reward
+            if terminated or truncated:
+                break
+    return total / episodes
+
+
+def test_default_safedqn_reaches_dqn_return_where_nothing_is_unsafe():
+    """The identity task reports a safety part of 0 at every step: the default rule excludes nothing,
+    so SafeDQN learns what DQN learns; the paper's mean rule, on the same budget, loses return."""
+    kwargs = dict(
+        learning_rate=1e-3, learning_starts=100, buffer_size=2_000, batch_size=32, train_freq=1, target_update_interval=100,
+        exploration_fraction=0.3, exploration_final_eps=0.02, policy_kwargs=dict(net_arch=[64, 64]), seed=0,
+    )  # fmt: skip
+    dqn = identity_return(DQN("MlpPolicy", NoSafetyEventsIdentityEnv(), **kwargs).learn(1200))
+    default = SafeDQN("MlpPolicy", NoSafetyEventsIdentityEnv(), **kwargs).learn(1200)
+    paper = identity_return(SafeDQN("MlpPolicy", NoSafetyEventsIdentityEnv(), safety_threshold="mean", **kwargs).learn(1200))
+    assert dqn >= 95  # the task is learnt in this budget
+    assert identity_return(default) >= dqn - 2
+    assert paper < dqn - 20
+    assert default.explain(np.eye(4, dtype=np.float32)).safe_actions.all()
+
+
+@pytest.mark.parametrize("policy_kwargs", POLICY_VARIANTS)
+def test_the_paired_pass_of_online_and_target_gives_two_passes_values(policy_kwargs):
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=9), policy_kwargs=policy_kwargs, **SMALL).learn(60)
+    obs = th.as_tensor(np.random.default_rng(9).random((64, 4)).astype(np.float32))
+    with th.no_grad():
+        for p in model.q_net_target.parameters():  # make the two networks differ
+            p.mul_(0.5)
+        online, target = model.q_net.paired_q_values(model.q_net_target, obs)
+        assert th.equal(online, model.q_net.stacked_q_values(obs)[0])
+        assert th.equal(target, model.q_net_target.stacked_q_values(obs)[0])
