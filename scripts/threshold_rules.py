@@ -9,11 +9,18 @@ Every model of a task trains with the same hyperparameters, budget and seed, and
   hyperparameters of the hazard learning test.
 * ``cartpole``: CartPole-v1 with a cost for leaving a safe zone, the env and hyperparameters of
   examples/safedqn_on_your_env.py (copied here), 40,000 steps.
+* ``highway``: highway-env's highway-fast-v0 through ``RewardTermsToSplit``, with the reward terms and
+  hyperparameters of the ``highway-fast-v0`` entry of hyperparams/safedqn.yml (the rl-zoo3 entry),
+  10,000 steps (half that entry's budget, for CPU time); collision: ``info["crashed"]``, success: the
+  episode reached its time limit without a crash.
 
 Raw results (one row per model and seed) go to ``results/threshold_rules/<task>.json``; the
 table printed at the end is the one in docs/safedqn.md.
 
-    python scripts/threshold_rules.py [--tasks identity hazard cartpole] [--seeds 0 1 2] [--rules mean ...] [--skip-dqn]
+    python scripts/threshold_rules.py [--tasks identity hazard cartpole highway] [--seeds 0 1 2] [--rules mean ...]
+                                      [--skip-dqn] [--safety-head-init auto|zeros|uniform] [--out DIR]
+
+results/threshold_rules/ablation_uniform_init came from ``--tasks identity hazard --safety-head-init uniform``.
 """
 
 from __future__ import annotations
@@ -30,13 +37,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+import yaml
 from stable_baselines3 import DQN
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # the small tasks live in tests/envs.py
 
 from sb3_safedqn import SafeDQN  # noqa: E402
-from sb3_safedqn.wrappers import CostToSafetyReward  # noqa: E402
+from sb3_safedqn.wrappers import CostToSafetyReward, RewardTermsToSplit  # noqa: E402
 from tests.envs import HazardShortcutEnv, NoSafetyEventsIdentityEnv  # noqa: E402
 
 RULES = ["mean", "margin:5%", "mean-margin:5%", "margin:0.05", "mean-margin:0.05"]
@@ -55,6 +63,37 @@ class SafeZoneCost(gym.Wrapper):
 
 def cartpole_safe_zone() -> gym.Env:
     return CostToSafetyReward(SafeZoneCost(gym.make("CartPole-v1")), cost_weight=0.5)
+
+
+def _highway_entry() -> dict[str, Any]:
+    with open(ROOT / "hyperparams" / "safedqn.yml") as f:
+        return yaml.safe_load(f)["highway-fast-v0"]
+
+
+class CrashOutcome(gym.Wrapper):
+    """highway-env's outcome flags in the evaluation's keys: a crash is a collision, the time limit without one a success."""
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        crashed = bool(info["crashed"])
+        info.update(is_collision=crashed, is_success=bool(truncated) and not crashed, is_conflict=crashed)
+        return obs, reward, terminated, truncated, info
+
+
+def highway() -> gym.Env:
+    import highway_env  # noqa: F401  (registers the env ids)
+
+    [adapter] = _highway_entry()["env_wrapper"]
+    [(_, adapter_kwargs)] = adapter.items()
+    return CrashOutcome(RewardTermsToSplit(gym.make("highway-fast-v0"), **adapter_kwargs))
+
+
+def highway_hyperparameters() -> dict[str, Any]:
+    from experiments.settings import parse_kwargs_string
+
+    entry = {k: v for k, v in _highway_entry().items() if k not in ("n_timesteps", "policy", "env_wrapper")}
+    entry["policy_kwargs"] = parse_kwargs_string(entry["policy_kwargs"])
+    return entry
 
 
 @dataclass
@@ -86,6 +125,10 @@ TASKS = {
              target_update_interval=500, exploration_fraction=0.2, exploration_final_eps=0.02,
              policy_kwargs=dict(net_arch=[64, 64])),
         range(1000, 1050), "collision: the pole fell or the cart left the track; conflict: steps outside the safe zone",
+    ),
+    "highway": Task(
+        highway, 10_000, highway_hyperparameters(), range(2000, 2030),
+        "collision: info['crashed']; success: the time limit without a crash; conflict steps: the crash steps",
     ),
 }  # fmt: skip
 
@@ -120,13 +163,15 @@ def evaluate(model: DQN, make_env: Callable[[], gym.Env], seeds: range) -> dict[
     }
 
 
-def run(task_name: str, model_name: str, seed: int) -> dict[str, Any]:
+def run(task_name: str, model_name: str, seed: int, safety_head_init: str = "auto") -> dict[str, Any]:
     task = TASKS[task_name]
     start = time.perf_counter()
     if model_name == "DQN":
         model = DQN("MlpPolicy", task.make_env(), seed=seed, **task.hyperparameters)
     else:
-        model = SafeDQN("MlpPolicy", task.make_env(), seed=seed, safety_threshold=model_name, **task.hyperparameters)
+        hyperparameters = dict(task.hyperparameters)
+        hyperparameters["policy_kwargs"] = {**hyperparameters.get("policy_kwargs", {}), "safety_head_init": safety_head_init}
+        model = SafeDQN("MlpPolicy", task.make_env(), seed=seed, safety_threshold=model_name, **hyperparameters)
     model.learn(task.steps)
     row = {"task": task_name, "model": model_name, "seed": seed, "steps": task.steps}
     row.update(evaluate(model, task.make_env, task.eval_seeds))
@@ -170,6 +215,8 @@ def main() -> None:
     parser.add_argument("--rules", nargs="+", default=RULES, help="SafeDQN safety_threshold specs (DQN always runs)")
     parser.add_argument("--skip-dqn", action="store_true", help="only the SafeDQN rules (DQN measured already)")
     parser.add_argument("--out", type=pathlib.Path, default=ROOT / "results" / "threshold_rules")
+    parser.add_argument("--safety-head-init", default="auto", choices=["auto", "zeros", "uniform"],
+                        help="SafeDQN's policy_kwargs safety_head_init")  # fmt: skip
     args = parser.parse_args()
     th.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -183,7 +230,7 @@ def main() -> None:
             for model in models:
                 if any(row["model"] == model and row["seed"] == seed for row in rows):
                     continue  # measured already: the file doubles as a resume point
-                row = run(task, model, seed)
+                row = run(task, model, seed, args.safety_head_init)
                 print(json.dumps(row), flush=True)
                 rows.append(row)
                 spec = TASKS[task]
