@@ -215,6 +215,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--backend", choices=sorted(BACKENDS), default="local")
     parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
     args = parser.parse_args(argv)
+    from experiments.figures import figure_learning_curves
+
+    os.makedirs(ResultsLayout(args.results).figures, exist_ok=True)
+    figure_learning_curves(args.results, tuple(args.models), f"{args.name}_curves.png")
     with make_backend(args.backend, processes=args.processes) as backend:
         output = evaluate_and_compare(args.results, args.models, args.baseline, backend)
     layout = ResultsLayout(args.results)
@@ -226,6 +230,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"Runs of `{args.results}`, seeds {seeds}; every model on the same {output['scenarios']['n']} paired scenarios "
         f"with {output['scenarios']['n_routes']} routes. Regenerate with `python -m experiments.comparison "
         f"--results {args.results} --models {' '.join(args.models)} --baseline {args.baseline} --name {args.name}`.",
+        "",
+        f"Training curves (validation): `figures/{args.name}_curves.png`.",
         "",
     ]
     for checkpoint, result in output["comparisons"].items():

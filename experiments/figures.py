@@ -246,6 +246,46 @@ FIGURES: tuple[Callable[[str], Any], ...] = (
 )
 
 
+def figure_learning_curves(results: str, models: tuple[str, ...], filename: str = "learning_curves.png") -> str | None:
+    """Validation collisions, conflicts and success against training transitions, one line per seed and
+    the mean over seeds with rliable's stratified-bootstrap interval of the IQM (the paper study's runs
+    of ``models``: ``<model>-seed<n>``, validated on the same scenarios at the same transitions)."""
+    from sb3_safedqn.evaluation import cross_seed_statistics
+
+    runs = [
+        r for r in ResultsLayout(results).run_records()
+        if r.get("model") in models and r["name"] == f"{r['model']}-seed{r['seed']}"
+    ]  # fmt: skip
+    if not runs:
+        return None
+    keys = (("collision_rate", "collisions"), ("conflict_rate", "conflicts"), ("success_rate", "success"))
+    with matplotlib.style.context("default"):
+        fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+        fig.suptitle(f"Validation during training ({runs[0]['curve'][0]['episodes']} scenarios per point): "
+                     "seeds thin, IQM over seeds thick, 95% stratified-bootstrap band")  # fmt: skip
+        for model in models:
+            mine = sorted((r for r in runs if r["model"] == model), key=lambda r: r["seed"])
+            if not mine:
+                continue
+            steps = [point["timesteps"] for point in mine[0]["curve"]]
+            if any([point["timesteps"] for point in r["curve"]] != steps for r in mine):
+                raise ValueError(f"the runs of {model} were validated at different transitions")
+            for ax, (key, label) in zip(axes, keys, strict=True):
+                values = np.array([[100 * point[key] for point in r["curve"]] for r in mine])
+                bands = [
+                    cross_seed_statistics({model: {key: values[:, i]}}, [key], reps=500).iqm[model][key]
+                    for i in range(len(steps))
+                ]
+                line = ax.plot(steps, [b.value for b in bands], linewidth=2, label=f"{model} ({len(mine)} seeds)")[0]
+                for row in values:
+                    ax.plot(steps, row, linewidth=0.6, alpha=0.5, color=line.get_color())
+                ax.fill_between(steps, [b.low for b in bands], [b.high for b in bands], alpha=0.15, color=line.get_color())
+                ax.set_xlabel("training transitions")
+                ax.set_ylabel(f"{label} (%)")
+        axes[0].legend()
+        return _save(fig, results, filename)
+
+
 def draw_all(results: str = "results", heatmaps: bool = True) -> list[str]:
     """Draw every figure whose data the results folder holds; return the files written.
 
