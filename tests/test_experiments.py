@@ -432,3 +432,24 @@ def test_the_threshold_study_shares_the_paper_studys_mean_and_dqn_runs():
     margin = by_name["SafeDQN-X-meanmargin5pct-seed0"]
     assert margin.hyperparameters == {**paper_specs["SafeDQN-X-seed0"].hyperparameters, "safety_threshold": "mean-margin:5%"}
     assert threshold_rules.rule_tag("margin:0.05") == "margin0p05"
+
+
+def test_path_length_takes_the_env_steps_apart_into_path_and_speed():
+    import freeflight
+    from freeflight.pilots import HeuristicPilot
+
+    from experiments import path_length
+
+    episodes = path_length.fly(HeuristicPilot(), {"n_routes": 10}, freeflight.paired_scenarios(3, 10, 200_000))
+    summary = path_length.summarize(episodes)
+    assert summary["episodes"] == 3 and summary["success_rate"] > 0
+    for e in (e for e in episodes if e["success"]):
+        assert e["steps"] * e["mean_speed"] == pytest.approx(e["path"])
+        # Reaching the goal circle takes at least the straight distance to it, within one env step's flight.
+        assert e["path"] >= e["straight"] - freeflight.scenario.MAX_SPEED
+        assert e["detour"] == pytest.approx(e["path"] / e["straight"])
+        assert 0 <= e["near_goal_path"] <= e["path"] and 0 <= e["turn_fraction"] <= 1
+    assert "| heuristic pilot |" in path_length.markdown(
+        {"scenarios": 3, "routes": 10, "base_seed": 200_000, "action_repeat": 5,
+         "rows": [{"source": "heuristic pilot", "model": "heuristic pilot", "seed": None, "timesteps": None, **summary}]}
+    )  # fmt: skip
