@@ -10,6 +10,8 @@ import math
 import numbers
 from typing import Any
 
+import numpy as np
+
 
 def is_real(value: Any) -> bool:
     """``value`` is a real number (NumPy scalars included) and not a bool."""
@@ -67,3 +69,25 @@ def check_integer(value: Any, name: str, minimum: int | None = None) -> int:
         expected = "an int" + (f" >= {minimum}" if minimum is not None else "")
         raise ValueError(f"{name} must be {expected}, got {value!r}")
     return int(value)
+
+
+def check_bool(value: Any, name: str) -> bool:
+    """``value`` as a bool (NumPy bools included), or a ValueError: a string such as ``"no"`` is not quietly True.
+
+    :param value: the argument.
+    :param name: its name, for the message.
+    """
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be a bool (True or False), got {value!r}")
+    return bool(value)
+
+
+def check_key(value: Any, name: str) -> str:
+    """``value`` as an info key, or a ValueError: a key is a non-empty string.
+
+    :param value: the argument.
+    :param name: its name, for the message.
+    """
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{name} must be a non-empty string (an info key), got {value!r}")
+    return value

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
 import torch as th
 
+from sb3_safedqn._checks import check_real
 from sb3_safedqn.common.safety import SafeDecision
 
 
@@ -49,8 +49,7 @@ def build_explanation(
     batched: bool,
 ) -> SafetyExplanation:
     """Assemble a :class:`SafetyExplanation` from one forward pass."""
-    if not (isinstance(temperature, (int, float)) and math.isfinite(temperature) and temperature > 0):
-        raise ValueError(f"temperature must be a finite number > 0, got {temperature!r}")
+    temperature = check_real(temperature, "temperature", 0.0, low_open=True, meaning="of the softmax")
 
     def out(tensor: th.Tensor) -> np.ndarray:
         array = tensor.detach().cpu().numpy()

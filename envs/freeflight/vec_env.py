@@ -81,8 +81,18 @@ class FreeFlightVecEnv(VecEnv):
         tags = [None] * len(scenarios) if tags is None else list(tags)
         if len(tags) != len(scenarios):
             raise ValueError(f"got {len(tags)} tags for {len(scenarios)} scenarios")
-        for (seed, options), tag in zip(scenarios, tags, strict=True):
-            self._queue.append((None if seed is None else int(seed), options, tag))
+        checked = []
+        for scenario, tag in zip(scenarios, tags, strict=True):
+            if isinstance(scenario, str) or not isinstance(scenario, Sequence) or len(scenario) != 2:
+                raise TypeError(f"a scenario must be a (seed, options) pair, got {scenario!r}")
+            seed, options = scenario
+            valid_seed = isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)) and seed >= 0
+            if seed is not None and not valid_seed:
+                raise ValueError(f"a scenario's seed must be an int >= 0 or None, got {seed!r}")
+            if options is not None and not isinstance(options, dict):
+                raise TypeError(f"a scenario's options must be a dict or None, got {options!r}")
+            checked.append((None if seed is None else int(seed), options, tag))
+        self._queue.extend(checked)  # all or nothing: a bad scenario queues none
 
     def clear_queue(self) -> None:
         """Drop the scenarios still waiting in the queue."""

@@ -7,7 +7,7 @@ from collections.abc import Callable
 import torch as th
 from torch.nn import functional as F
 
-from sb3_safedqn._checks import check_integer, check_real
+from sb3_safedqn._checks import check_bool, check_integer, check_real
 
 ScoresOf = Callable[[th.Tensor], th.Tensor]
 
@@ -23,13 +23,15 @@ class Perturbation:
 
     def __init__(self, epsilon: float, targeted: bool = False) -> None:
         self.epsilon = check_real(epsilon, "epsilon", low=0.0, meaning="an l-inf budget")
-        self.targeted = bool(targeted)
+        self.targeted = check_bool(targeted, "targeted")
 
     def _gradient_sign(self, scores_of: ScoresOf, x: th.Tensor, labels: th.Tensor) -> th.Tensor:
-        x = x.detach().requires_grad_(True)
-        loss = F.cross_entropy(scores_of(x), labels, reduction="sum")
-        # autograd.grad with inputs=x only: the model's parameters get no .grad.
-        (gradient,) = th.autograd.grad(loss, x)
+        # enable_grad: an attack stepped inside a caller's th.no_grad() still has its input gradient.
+        with th.enable_grad():
+            x = x.detach().requires_grad_(True)
+            loss = F.cross_entropy(scores_of(x), labels, reduction="sum")
+            # autograd.grad with inputs=x only: the model's parameters get no .grad.
+            (gradient,) = th.autograd.grad(loss, x)
         direction = gradient.sign()
         return -direction if self.targeted else direction
 
@@ -102,7 +104,7 @@ class PGD(Perturbation):
             self.step_size = 2.5 * self.epsilon / self.steps
         else:
             self.step_size = check_real(step_size, "step_size", 0.0, low_open=True)
-        self.random_start = bool(random_start)
+        self.random_start = check_bool(random_start, "random_start")
 
     def perturb(
         self,

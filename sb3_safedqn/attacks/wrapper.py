@@ -53,6 +53,10 @@ class VecAttack(VecEnvWrapper):
     each env, on the *targeted* scores of the clean observation; gradients are computed only for
     the attacked ones.
 
+    What it never changes: the env's state (only the returned copies of observations are perturbed),
+    the model's parameters and their ``.grad`` (the gradient is taken with respect to the observation
+    alone), and the model's training mode (it scores in evaluation mode and restores the mode after).
+
     :param venv: the env to attack (a VecEnv).
     :param model: the model under attack (DQN, QR-DQN, PPO, A2C, TRPO, MaskablePPO, SafeDQN, or
         one added with :func:`~sb3_safedqn.attacks.register_scores`).
@@ -99,6 +103,8 @@ class VecAttack(VecEnvWrapper):
         timing.check_actions(int(model.action_space.n))
         if label not in TARGET_LABELS:
             raise ValueError(f"label must be one of {TARGET_LABELS}, got {label!r}")
+        if model.action_space != venv.action_space:
+            raise ValueError(f"the model acts in {model.action_space}, the env takes {venv.action_space}")
         if model.observation_space.shape != self.observation_space.shape:
             raise ValueError(
                 f"the model expects observations of shape {model.observation_space.shape}, "
@@ -218,10 +224,19 @@ class VecAttack(VecEnvWrapper):
     def _attack(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
         # Also returns the model's deterministic actions on the clean observations when they are
         # known exactly as model.predict would give them (not with action masks, which predict does not see).
-        obs = np.asarray(obs)
         policy = self.model.policy
-        if policy.training:
-            policy.set_training_mode(False)
+        if not policy.training:
+            return self._attack_in_eval_mode(obs)
+        # The scores are the model's acting ones (no dropout, batch-norm statistics frozen), and the
+        # mode is put back after: a model trained under attack keeps the mode its training loop set.
+        policy.set_training_mode(False)
+        try:
+            return self._attack_in_eval_mode(obs)
+        finally:
+            policy.set_training_mode(True)
+
+    def _attack_in_eval_mode(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        obs = np.asarray(obs)
         self._action_masks = self._fetch_action_masks(len(obs))
         clean = th.as_tensor(obs, dtype=th.float32, device=self.model.device)
         with th.no_grad():

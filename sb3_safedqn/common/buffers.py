@@ -11,6 +11,7 @@ from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import TensorDict
 from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_safedqn._checks import check_integer
 from sb3_safedqn.common.safety import check_stored_rewards, extract_safety_rewards
 
 
@@ -69,6 +70,7 @@ class SafetyRewardStorage:
     ) -> None:
         if not isinstance(safety_key, str) or not safety_key:
             raise ValueError(f"safety_key must be a non-empty string, got {safety_key!r}")
+        check_integer(buffer_size, "buffer_size", minimum=1)  # SB3's buffer would quietly hold one transition
         # The SB3 buffer this is mixed into (ReplayBuffer or DictReplayBuffer) comes next in the MRO.
         super().__init__(  # type: ignore[call-arg]
             buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage, handle_timeout_termination

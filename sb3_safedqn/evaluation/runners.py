@@ -18,7 +18,7 @@ the env's rows (a "dealer"):
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -113,17 +113,37 @@ def make_plan(
     given = sum(x is not None for x in (n_episodes, seeds, scenarios))
     if given != 1:
         raise ValueError("pass exactly one of n_episodes, seeds or scenarios")
+    _check_options(options, "options")
     if scenarios is not None:
         if options is not None:
             raise ValueError("options go inside scenarios as (seed, options) pairs")
-        plan: Plan = [(check_integer(seed, "a scenario's seed"), opts) for seed, opts in scenarios]
+        plan: Plan = [_scenario(scenario) for scenario in _sequence(scenarios, "scenarios", "(seed, options) pairs")]
     elif seeds is not None:
-        plan = [(check_integer(seed, "a seed"), options) for seed in seeds]
+        plan = [(check_integer(seed, "a seed"), options) for seed in _sequence(seeds, "seeds", "ints")]
     else:
         plan = [(None, options)] * check_integer(n_episodes, "n_episodes", minimum=1)
     if not plan:
         raise ValueError("no episodes to evaluate: the seeds or scenarios are empty")
     return plan
+
+
+def _sequence(values: Any, name: str, items: str) -> list[Any]:
+    if isinstance(values, (str, bytes, dict)) or not isinstance(values, Iterable):
+        raise TypeError(f"{name} must be a sequence of {items}, got {type(values).__name__}: {values!r}")
+    return list(values)
+
+
+def _check_options(options: Any, name: str) -> None:
+    if options is not None and not isinstance(options, Mapping):
+        raise TypeError(f"{name} must be a dict of reset options or None, got {type(options).__name__}: {options!r}")
+
+
+def _scenario(scenario: Any) -> tuple[int, dict[str, Any] | None]:
+    if isinstance(scenario, (str, bytes)) or not isinstance(scenario, Sequence) or len(scenario) != 2:
+        raise TypeError(f"a scenario must be a (seed, options) pair, got {scenario!r}")
+    seed, options = scenario
+    _check_options(options, "a scenario's options")
+    return check_integer(seed, "a scenario's seed"), options
 
 
 def play(

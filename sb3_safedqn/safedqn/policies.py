@@ -14,6 +14,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Combine
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from sb3_safedqn._checks import check_bool, is_integer
 from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, SafeDecision, ThresholdRule, ThresholdSpec, safe_actions, safe_greedy
 from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP, stacked_affine
 
@@ -277,7 +278,7 @@ class SafeDQNPolicy(BasePolicy):
         )
         if net_arch is None:
             net_arch = [] if features_extractor_class == NatureCNN else [128, 64, 32]
-        if not isinstance(net_arch, (list, tuple)) or not all(isinstance(n, int) and n > 0 for n in net_arch):
+        if not isinstance(net_arch, (list, tuple)) or not all(is_integer(n) and n > 0 for n in net_arch):
             raise ValueError(f"net_arch must be a list of positive layer sizes, got {net_arch!r}")
         if dueling_aggregation not in DUELING_AGGREGATIONS:
             raise ValueError(f"dueling_aggregation must be one of {DUELING_AGGREGATIONS}, got {dueling_aggregation!r}")
@@ -287,12 +288,12 @@ class SafeDQNPolicy(BasePolicy):
         self.threshold_rule = ThresholdRule(safety_threshold)
         # The largest safety penalty seen in training, saved with the weights (the "p%" margins are relative to it).
         self.register_buffer("largest_safety_penalty", th.zeros((), dtype=th.float32))
-        self.net_arch = list(net_arch)
+        self.net_arch = [int(n) for n in net_arch]
         self.activation_fn = activation_fn
-        self.residual = bool(residual)
-        self.shared_trunk = bool(shared_trunk)
+        self.residual = check_bool(residual, "residual")
+        self.shared_trunk = check_bool(shared_trunk, "shared_trunk")
         self.dueling_aggregation = dueling_aggregation
-        self.fused = bool(fused)
+        self.fused = check_bool(fused, "fused")
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:

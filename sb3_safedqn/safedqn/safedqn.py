@@ -19,6 +19,7 @@ from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from torch.nn import functional as F
 
+from sb3_safedqn._checks import check_bool, check_integer, check_real, is_real
 from sb3_safedqn.common.buffers import (
     SafetyDictReplayBuffer,
     SafetyReplayBuffer,
@@ -177,15 +178,25 @@ class SafeDQN(ResumableOffPolicy, DQN):
             raise ValueError(f"SafeDQN supports n_steps=1 only (got {n_steps}): n-step returns would mix the reward parts")
         if policy_kwargs and "safety_threshold" in policy_kwargs:
             raise ValueError("pass safety_threshold to SafeDQN itself, not in policy_kwargs")
-        if not callable(learning_rate) and not (isinstance(learning_rate, (int, float)) and learning_rate >= 0):
-            raise ValueError(f"learning_rate must be a number >= 0 or a schedule, got {learning_rate!r}")
-        probabilities = {"exploration_initial_eps": exploration_initial_eps, "exploration_final_eps": exploration_final_eps}
+        if not callable(learning_rate):
+            check_real(learning_rate, "learning_rate", 0.0, meaning="or a schedule")
+        probabilities = {"exploration_initial_eps": exploration_initial_eps, "exploration_final_eps": exploration_final_eps,
+                         "exploration_fraction": exploration_fraction}  # fmt: skip
         for name, value in probabilities.items():
-            if not (isinstance(value, (int, float)) and 0 <= value <= 1):
+            if not (is_real(value) and 0 <= value <= 1):
                 raise ValueError(f"{name} is a probability and must lie in [0, 1], got {value!r}")
+        # DQN's own parameters, which SB3 takes unchecked: a gamma of 1.5 or a batch of 0 would train on
+        # diverging targets or empty batches (NaN losses) without a word.
+        check_real(gamma, "gamma", 0.0, 1.0, meaning="the discount factor")
+        check_real(tau, "tau", 0.0, 1.0, low_open=True, meaning="the soft update coefficient, 1 for hard updates")
+        check_real(max_grad_norm, "max_grad_norm", 0.0, low_open=True, meaning="the gradient clipping norm")
+        check_integer(buffer_size, "buffer_size", minimum=1)
+        check_integer(batch_size, "batch_size", minimum=1)
+        check_integer(learning_starts, "learning_starts", minimum=0)
+        check_integer(target_update_interval, "target_update_interval", minimum=1)
         self.safety_key = safety_key
         self.bootstrap = bootstrap
-        self.safe_exploration = bool(safe_exploration)
+        self.safe_exploration = check_bool(safe_exploration, "safe_exploration")
         self._reset_decision_stats()
         super().__init__(
             policy,
@@ -427,6 +438,7 @@ class SafeDQN(ResumableOffPolicy, DQN):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSafeDQN:
+        check_integer(total_timesteps, "total_timesteps", minimum=0)
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
