@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+import zipfile
 from collections.abc import Iterable
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
@@ -280,9 +281,11 @@ class SafeDQN(ResumableOffPolicy, DQN):
     ) -> SelfSafeDQN:
         """SB3's ``load``; ``safety_threshold=...`` among ``kwargs`` replaces the saved rule.
 
-        :raises ValueError: when the file holds another algorithm's model (a DQN, say).
+        :raises ValueError: when the file is not a zip archive, lacks the model's description or
+            parameters, or holds another algorithm's model (a DQN, say).
         """
         threshold = kwargs.pop("safety_threshold", _UNSET)
+        _check_archive(path)
         try:
             model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         except _NotASafeDQNPolicy as error:
@@ -472,3 +475,28 @@ class SafeDQN(ResumableOffPolicy, DQN):
 
 
 _UNSET = object()
+
+
+#: The members of a saved model that ``load`` needs: its description and the policy's parameters.
+ARCHIVE_MEMBERS = ("data", "policy.pth")
+
+
+def _check_archive(path: str | pathlib.Path | io.BufferedIOBase) -> None:
+    """A ValueError naming the missing members of a zip archive at ``path`` (SB3 would raise an
+    AssertionError for a missing description and a KeyError about the optimizer for missing parameters).
+
+    Paths SB3 would not find, files that are not zip archives and file objects are left to SB3's own errors.
+    """
+    if not isinstance(path, (str, pathlib.Path)):
+        return
+    candidates = [pathlib.Path(path), pathlib.Path(f"{path}.zip")]  # SB3 adds the suffix where it is missing
+    found = next((candidate for candidate in candidates if candidate.is_file()), None)
+    if found is None or not zipfile.is_zipfile(found):
+        return
+    with zipfile.ZipFile(found) as archive:
+        missing = [name for name in ARCHIVE_MEMBERS if name not in archive.namelist()]
+    if missing:
+        raise ValueError(
+            f"{str(found)!r} is not a complete saved model: it lacks {missing} (a file SB3's save writes holds "
+            f"{list(ARCHIVE_MEMBERS)}: the model's description and its parameters)"
+        )
