@@ -1,8 +1,12 @@
 """Reward adapters: each brings its convention to reward == total, info["safety_reward"] == safety part."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sb3_safedqn import SafeDQN, SafetyRewardError
 from sb3_safedqn.wrappers import CostToSafetyReward, RewardTermsToSplit, SplitReward
@@ -108,3 +112,85 @@ def test_numpy_scalars_are_numbers_and_bools_are_not():
         CostToSafetyReward(InfoEnv([{}]), cost_weight=True)
     with pytest.raises(ValueError, match="weight of term 'a'"):
         RewardTermsToSplit(InfoEnv([{}]), weights={"a": True}, safety_terms=["a"])
+
+
+# ----------------------------------------------------------------------------- fuzz: reward == goal part + safety part
+class OneStepEnv(gym.Env):
+    """One step with the given reward and info."""
+
+    observation_space = gym.spaces.Box(0, 1, (2,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def __init__(self, reward, info):
+        self.reward, self.info = reward, info
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(2, np.float32), self.reward, False, True, dict(self.info)
+
+
+def stepped(env):
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(0)
+    return reward, info
+
+
+def close(a, b, *scale):
+    # Sums of up to a handful of terms of magnitude <= 1e3: a few ulps of the largest.
+    return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9 * max([1.0, *map(abs, scale)]))
+
+
+finite = st.floats(-1e3, 1e3, allow_nan=False)
+
+
+@settings(max_examples=100, deadline=None)
+@given(reward=finite, cost=st.floats(0, 1e3), weight=st.floats(1e-3, 1e2))
+def test_cost_adapter_keeps_reward_the_sum_of_its_parts(reward, cost, weight):
+    total, info = stepped(CostToSafetyReward(OneStepEnv(reward, {"cost": cost}), cost_weight=weight))
+    safety = info["safety_reward"]
+    assert safety == -weight * cost and safety <= 0
+    assert close(total - safety, reward, reward, safety)  # the goal part is the env's own reward
+    assert total == reward + safety
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    terms=st.dictionaries(st.sampled_from("abcdef"), finite, min_size=1),
+    weights=st.lists(st.floats(-10, 10, allow_nan=False), min_size=6, max_size=6),
+    data=st.data(),
+)
+def test_terms_adapter_keeps_reward_the_sum_of_its_parts(terms, weights, data):
+    names = sorted(terms)
+    weighted = data.draw(st.lists(st.sampled_from(names), min_size=1, unique=True))
+    safety_terms = data.draw(st.lists(st.sampled_from(weighted), min_size=1, unique=True))
+    term_weights = {name: weights[i] for i, name in enumerate(weighted)}
+    env = RewardTermsToSplit(OneStepEnv(0.0, {"rewards": terms}), weights=term_weights, safety_terms=safety_terms)
+    goal = sum(term_weights[name] * terms[name] for name in weighted if name not in safety_terms)
+    safety = sum(term_weights[name] * terms[name] for name in weighted if name in safety_terms)
+    if safety > 0:  # not a penalty: refused, not stored
+        with pytest.raises(SafetyRewardError, match="must be <= 0"):
+            stepped(env)
+        return
+    total, info = stepped(env)
+    parts = [term_weights[name] * terms[name] for name in weighted]
+    assert close(info["safety_reward"], safety, *parts)
+    assert close(total - info["safety_reward"], goal, *parts)
+
+
+@settings(max_examples=100, deadline=None)
+@given(reward=finite, safety=finite, add_to_reward=st.booleans())
+def test_callable_adapter_keeps_reward_the_sum_of_its_parts(reward, safety, add_to_reward):
+    env = SplitReward(OneStepEnv(reward, {}), lambda o, a, r, i: safety, add_to_reward=add_to_reward)
+    if safety > 0:
+        with pytest.raises(SafetyRewardError, match="safety_fn's result is .* must be <= 0"):
+            stepped(env)
+        return
+    total, info = stepped(env)
+    assert info["safety_reward"] == safety
+    goal = total - safety
+    # add_to_reward: the env's reward is the goal part; otherwise it is already the total.
+    assert close(goal, reward if add_to_reward else reward - safety, reward, safety)
+    assert total == (reward + safety if add_to_reward else reward)
