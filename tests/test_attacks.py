@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from sb3_contrib import QRDQN, TRPO, MaskablePPO, RecurrentPPO
 from stable_baselines3 import A2C, DQN, PPO, SAC
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper, VecFrameStack, VecNormalize
@@ -442,3 +444,96 @@ def test_a_gymnasium_env_is_refused_with_the_way_to_a_vec_env():
     with pytest.raises(TypeError, match=r"wraps an SB3 VecEnv, got TimeLimit.*DummyVecEnv\(\[lambda: env\]\)"):
         VecAttack(env, model, FGSM(0.1))
     VecAttack(DummyVecEnv([lambda: env]), model, FGSM(0.1)).reset()
+
+
+# ----------------------------------------------------------------------------- what an attack never changes
+class BoxEnv(SplitRewardEnv):
+    """SplitRewardEnv with a given Box observation space; observations are drawn from it."""
+
+    def __init__(self, space):
+        super().__init__(obs_dim=space.shape[0], n_actions=3)
+        self.observation_space = space
+
+    def _observe(self, state):
+        return self.observation_space.sample()
+
+    def reset(self, *, seed=None, options=None):
+        self.observation_space.seed(seed)
+        return super().reset(seed=seed, options=options)
+
+
+@pytest.mark.parametrize("algorithm", [DQN, SafeDQN])
+@pytest.mark.parametrize("perturbation", [FGSM(0.2), PGD(0.2, steps=3)])
+def test_an_attack_changes_neither_the_env_nor_the_model(algorithm, perturbation):
+    model = algorithm("MlpPolicy", MixedBoundsEnv(), buffer_size=10)
+    parameters = {name: p.detach().clone() for name, p in model.policy.state_dict().items()}
+    for p in model.policy.parameters():  # gradients a training step left behind must survive the attack
+        p.grad = th.full_like(p, 0.5)
+    clean_env, attacked_inner = vec(MixedBoundsEnv, n=2, seed=3), vec(MixedBoundsEnv, n=2, seed=3)
+    attacked = VecAttack(attacked_inner, model, perturbation, seed=0)
+    clean_env.reset(), attacked.reset()
+    rng = np.random.default_rng(0)
+    for training in (True, False, True, False):
+        model.policy.set_training_mode(training)
+        actions = rng.integers(3, size=2)
+        clean_step, attacked_step = clean_env.step(actions), attacked.step(actions)
+        # The env's state: the same trajectory, state for state, as the env without the attack.
+        for clean, under_attack in zip(clean_env.envs, attacked_inner.envs, strict=True):
+            np.testing.assert_array_equal(clean.state, under_attack.state)
+        np.testing.assert_array_equal(clean_step[1], attacked_step[1])  # rewards
+        np.testing.assert_array_equal(clean_step[2], attacked_step[2])  # dones
+        assert model.policy.training is training  # the mode the caller set, after the step
+    assert attacked.stats.attacks == 8
+    for name, value in model.policy.state_dict().items():
+        assert th.equal(value, parameters[name]), name
+    assert all(th.equal(p.grad, th.full_like(p, 0.5)) for p in model.policy.parameters())
+
+
+def test_an_attack_inside_no_grad_still_takes_its_input_gradient():
+    model = sign_dqn()
+    env = VecAttack(vec(SignEnv), model, FGSM(0.5))
+    with th.no_grad():
+        obs = env.reset()
+    clean = np.stack([e.unwrapped.x for e in env.venv.envs])
+    assert np.abs(obs - clean).max() > 0  # the attack moved the observations, as it does outside no_grad
+
+
+def box_bounds():
+    """Per-feature bounds: finite, half-infinite or infinite, with finite widths from 0 to 10."""
+    kinds = st.sampled_from(["both", "low", "high", "none"])
+    feature = st.tuples(st.floats(-5, 5, width=32), st.floats(0, 10, width=32), kinds)
+
+    def to_space(features):
+        low = np.array([lo if kind in ("both", "low") else -np.inf for lo, _, kind in features], np.float32)
+        high = np.array([lo + width if kind in ("both", "high") else np.inf for lo, width, kind in features], np.float32)
+        return spaces.Box(low, np.maximum(high, low), dtype=np.float32)
+
+    return st.lists(feature, min_size=1, max_size=6).map(to_space)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    space=box_bounds(),
+    epsilon=st.floats(0, 2),
+    steps=st.integers(1, 3),
+    kind=st.sampled_from(["fgsm", "pgd", "pgd-targeted"]),
+    algorithm=st.sampled_from([DQN, SafeDQN]),
+    seed=st.integers(0, 2**16),
+)
+def test_perturbations_stay_within_epsilon_and_the_bounds(space, epsilon, steps, kind, algorithm, seed):
+    th.manual_seed(seed)
+    model = algorithm("MlpPolicy", BoxEnv(space), buffer_size=10, policy_kwargs={"net_arch": [8]})
+    perturbation = FGSM(epsilon) if kind == "fgsm" else PGD(epsilon, steps=steps, targeted=kind == "pgd-targeted")
+    env = VecAttack(DummyVecEnv([lambda: BoxEnv(space)]), model, perturbation, seed=seed)
+    space.seed(seed)
+    clean = np.stack([space.sample() for _ in range(16)])
+    finite_low, finite_high = np.isfinite(space.low), np.isfinite(space.high)
+    clean[:4] = np.where(finite_low, space.low, clean[:4])  # on the lower bounds
+    clean[4:8] = np.where(finite_high, space.high, clean[4:8])  # on the upper bounds
+    adversarial, attacked, _ = env.attack(clean)
+    assert attacked.all() and adversarial.dtype == np.float32 and np.isfinite(adversarial).all()
+    # float32 arithmetic: the step may round by an ulp of the observation's magnitude.
+    tolerance = 1e-6 * np.maximum(1.0, np.abs(clean))
+    assert (np.abs(adversarial - clean) <= epsilon + tolerance).all()
+    assert (adversarial >= space.low).all() and (adversarial <= space.high).all()
+    assert no_param_grads(model)
