@@ -441,7 +441,8 @@ def test_a_gymnasium_env_is_refused_with_the_way_to_a_vec_env():
     # Issue 12, case 7: "'TimeLimit' object has no attribute 'num_envs'".
     env = gym.make("CartPole-v1")
     model = DQN("MlpPolicy", env, buffer_size=10)
-    with pytest.raises(TypeError, match=r"wraps an SB3 VecEnv, got TimeLimit.*DummyVecEnv\(\[lambda: env\]\)"):
+    # \w*: once rl_zoo3 is imported (the zoo tests do), gymnasium's TimeLimit is its PatchedTimeLimit.
+    with pytest.raises(TypeError, match=r"wraps an SB3 VecEnv, got \w*TimeLimit.*DummyVecEnv\(\[lambda: env\]\)"):
         VecAttack(env, model, FGSM(0.1))
     VecAttack(DummyVecEnv([lambda: env]), model, FGSM(0.1)).reset()
 

@@ -411,7 +411,7 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
      "action_groups [[0, 99]] name actions [99], outside the model's Discrete(3) (indices 0..2)"),
     # --- VecAttack
     ("attack-gym-env (issue 12, case 7)", lambda: attack(venv=gym.make("CartPole-v1"), model=dqn(gym.make("CartPole-v1"))),
-     TypeError, "VecAttack wraps an SB3 VecEnv, got TimeLimit. Make one from a Gymnasium env with DummyVecEnv([lambda: env])"),
+     TypeError, "TimeLimit. Make one from a Gymnasium env with DummyVecEnv([lambda: env])"),
     ("attack-target-safety-of-dqn", lambda: attack(target="safety"), ValueError,
      "target 'safety' is not available for DQN; its targets: ['total']"),
     ("attack-target-unknown-of-safedqn", lambda: attack(model=safedqn(), target="danger"), ValueError,
