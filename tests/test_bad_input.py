@@ -259,8 +259,8 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
     ("safedqn-target-update-interval", lambda: safedqn(target_update_interval=0), ValueError,
      "target_update_interval must be an int >= 1"),
     # --- SafeDQN: learn, predict, explain
-    ("safedqn-learn-string", lambda: safedqn().learn("100"), ValueError, "total_timesteps must be an int >= 0, got '100'"),
-    ("safedqn-learn-negative", lambda: safedqn().learn(-5), ValueError, "total_timesteps must be an int >= 0, got -5"),
+    ("safedqn-learn-string", lambda: safedqn().learn("100"), ValueError, "total_timesteps must be an int, got '100'"),
+    ("safedqn-learn-float", lambda: safedqn().learn(100.5), ValueError, "total_timesteps must be an int, got 100.5"),
     ("safedqn-learn-missing-safety-key", lambda: learned(NoSafetyKeyEnv()), SafetyRewardError,
      "info of env 0 has no safety reward under 'safety_reward'"),
     ("safedqn-learn-positive-safety (issue 12, case 11)", lambda: learned(PositiveSafetyEnv()), SafetyRewardError,

@@ -119,7 +119,9 @@ class SafeDQN(ResumableOffPolicy, DQN):
         (after ``learning_starts``; warm-up actions stay uniform).
 
     See :class:`~stable_baselines3.dqn.DQN` for the other parameters. ``n_steps > 1`` is refused:
-    n-step returns would need the two reward streams accumulated separately.
+    n-step returns would need the two reward streams accumulated separately. Unlike DQN, SafeDQN
+    checks DQN's numeric parameters too (``gamma`` and ``tau`` in their ranges, positive sizes and
+    intervals, finite rates): a ``ValueError`` names the one that is out of range.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -441,7 +443,9 @@ class SafeDQN(ResumableOffPolicy, DQN):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSafeDQN:
-        check_integer(total_timesteps, "total_timesteps", minimum=0)
+        # Any int: with reset_num_timesteps=False, SB3 trains until num_timesteps reaches num_timesteps + total, and a
+        # resumed run that is already there (or past it, by the last step of several envs) passes 0 or less.
+        check_integer(total_timesteps, "total_timesteps")
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
