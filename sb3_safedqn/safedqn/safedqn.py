@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+import zipfile
 from collections.abc import Iterable
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
@@ -19,6 +20,7 @@ from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from torch.nn import functional as F
 
+from sb3_safedqn._checks import check_bool, check_integer, check_real, is_real
 from sb3_safedqn.common.buffers import (
     SafetyDictReplayBuffer,
     SafetyReplayBuffer,
@@ -117,7 +119,9 @@ class SafeDQN(ResumableOffPolicy, DQN):
         (after ``learning_starts``; warm-up actions stay uniform).
 
     See :class:`~stable_baselines3.dqn.DQN` for the other parameters. ``n_steps > 1`` is refused:
-    n-step returns would need the two reward streams accumulated separately.
+    n-step returns would need the two reward streams accumulated separately. Unlike DQN, SafeDQN
+    checks DQN's numeric parameters too (``gamma`` and ``tau`` in their ranges, positive sizes and
+    intervals, finite rates): a ``ValueError`` names the one that is out of range.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -177,15 +181,25 @@ class SafeDQN(ResumableOffPolicy, DQN):
             raise ValueError(f"SafeDQN supports n_steps=1 only (got {n_steps}): n-step returns would mix the reward parts")
         if policy_kwargs and "safety_threshold" in policy_kwargs:
             raise ValueError("pass safety_threshold to SafeDQN itself, not in policy_kwargs")
-        if not callable(learning_rate) and not (isinstance(learning_rate, (int, float)) and learning_rate >= 0):
-            raise ValueError(f"learning_rate must be a number >= 0 or a schedule, got {learning_rate!r}")
-        probabilities = {"exploration_initial_eps": exploration_initial_eps, "exploration_final_eps": exploration_final_eps}
+        if not callable(learning_rate):
+            check_real(learning_rate, "learning_rate", 0.0, meaning="or a schedule")
+        probabilities = {"exploration_initial_eps": exploration_initial_eps, "exploration_final_eps": exploration_final_eps,
+                         "exploration_fraction": exploration_fraction}  # fmt: skip
         for name, value in probabilities.items():
-            if not (isinstance(value, (int, float)) and 0 <= value <= 1):
+            if not (is_real(value) and 0 <= value <= 1):
                 raise ValueError(f"{name} is a probability and must lie in [0, 1], got {value!r}")
+        # DQN's own parameters, which SB3 takes unchecked: a gamma of 1.5 or a batch of 0 would train on
+        # diverging targets or empty batches (NaN losses) without a word.
+        check_real(gamma, "gamma", 0.0, 1.0, meaning="the discount factor")
+        check_real(tau, "tau", 0.0, 1.0, low_open=True, meaning="the soft update coefficient, 1 for hard updates")
+        check_real(max_grad_norm, "max_grad_norm", 0.0, low_open=True, meaning="the gradient clipping norm")
+        check_integer(buffer_size, "buffer_size", minimum=1)
+        check_integer(batch_size, "batch_size", minimum=1)
+        check_integer(learning_starts, "learning_starts", minimum=0)
+        check_integer(target_update_interval, "target_update_interval", minimum=1)
         self.safety_key = safety_key
         self.bootstrap = bootstrap
-        self.safe_exploration = bool(safe_exploration)
+        self.safe_exploration = check_bool(safe_exploration, "safe_exploration")
         self._reset_decision_stats()
         super().__init__(
             policy,
@@ -269,9 +283,11 @@ class SafeDQN(ResumableOffPolicy, DQN):
     ) -> SelfSafeDQN:
         """SB3's ``load``; ``safety_threshold=...`` among ``kwargs`` replaces the saved rule.
 
-        :raises ValueError: when the file holds another algorithm's model (a DQN, say).
+        :raises ValueError: when the file is not a zip archive, lacks the model's description or
+            parameters, or holds another algorithm's model (a DQN, say).
         """
         threshold = kwargs.pop("safety_threshold", _UNSET)
+        _check_archive(path)
         try:
             model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         except _NotASafeDQNPolicy as error:
@@ -427,6 +443,9 @@ class SafeDQN(ResumableOffPolicy, DQN):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSafeDQN:
+        # Any int: with reset_num_timesteps=False, SB3 trains until num_timesteps reaches num_timesteps + total, and a
+        # resumed run that is already there (or past it, by the last step of several envs) passes 0 or less.
+        check_integer(total_timesteps, "total_timesteps")
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
@@ -460,3 +479,28 @@ class SafeDQN(ResumableOffPolicy, DQN):
 
 
 _UNSET = object()
+
+
+#: The members of a saved model that ``load`` needs: its description and the policy's parameters.
+ARCHIVE_MEMBERS = ("data", "policy.pth")
+
+
+def _check_archive(path: str | pathlib.Path | io.BufferedIOBase) -> None:
+    """A ValueError naming the missing members of a zip archive at ``path`` (SB3 would raise an
+    AssertionError for a missing description and a KeyError about the optimizer for missing parameters).
+
+    Paths SB3 would not find, files that are not zip archives and file objects are left to SB3's own errors.
+    """
+    if not isinstance(path, (str, pathlib.Path)):
+        return
+    candidates = [pathlib.Path(path), pathlib.Path(f"{path}.zip")]  # SB3 adds the suffix where it is missing
+    found = next((candidate for candidate in candidates if candidate.is_file()), None)
+    if found is None or not zipfile.is_zipfile(found):
+        return
+    with zipfile.ZipFile(found) as archive:
+        missing = [name for name in ARCHIVE_MEMBERS if name not in archive.namelist()]
+    if missing:
+        raise ValueError(
+            f"{str(found)!r} is not a complete saved model: it lacks {missing} (a file SB3's save writes holds "
+            f"{list(ARCHIVE_MEMBERS)}: the model's description and its parameters)"
+        )
