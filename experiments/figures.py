@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import glob
 import os
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -80,7 +81,11 @@ def figure_routes(results: str) -> str | None:
 
 def figure_k_curves(results: str) -> str | None:
     """SafeDQN-X's training curves for k = 1..5 nearest intruders (the first seed's runs)."""
-    runs = [r for r in ResultsLayout(results).run_records() if r.get("model") == "SafeDQN-X"]
+    # The paper study's runs only (SafeDQN-X-seed<n>, SafeDQN-X-k<k>-seed<n>), not a study's variants of the model.
+    runs = [
+        r for r in ResultsLayout(results).run_records()
+        if r.get("model") == "SafeDQN-X" and re.fullmatch(r"SafeDQN-X(-k\d+)?-seed\d+", r["name"])
+    ]  # fmt: skip
     first_seed = min((r["seed"] for r in runs), default=0)
     runs = [r for r in runs if r["seed"] == first_seed]
     if not runs:

@@ -175,7 +175,11 @@ def write_table_markdown(
     """table1.md from the rows, with the settings they came from and results/analysis.md appended."""
     from experiments.settings import evaluation_env_kwargs
 
-    main_runs = [r for r in runs if r.get("k") in (None, 3) and r.get("training_episodes") is not None]
+    # This study's main runs: not its k-curve runs, nor another study's variants of its models in the same folder.
+    main_runs = [
+        r for r in runs
+        if r.get("k") in (None, 3) and r.get("training_episodes") is not None and r["name"] == run_name(r["model"], r["seed"])
+    ]  # fmt: skip
     episodes = np.mean([r["training_episodes"] for r in main_runs]) if main_runs else float("nan")
     env = main_runs[0]["env"] if main_runs else load_settings("safedqn").env_kwargs
     trained, measured = aggregate.conflict_penalty_of(env), aggregate.conflict_penalty_of(evaluation_env_kwargs(env))
