@@ -152,6 +152,7 @@ def evaluate_and_compare(
     backend: Any,
     scenarios: Any = None,
     checkpoints: Sequence[str] = ("selected", "last"),
+    attack: Any = None,
 ) -> dict[str, Any]:
     """Evaluate every finished run of ``models`` in ``results`` on the same paired ten-route scenarios,
     and compare each model with ``baseline`` across seeds, for each checkpoint.
@@ -162,11 +163,17 @@ def evaluate_and_compare(
     :param backend: an :mod:`experiments.runner` backend.
     :param scenarios: a :class:`~experiments.specs.ScenarioSet` (default: 1000 scenarios, 10 routes, seeds from 200,000).
     :param checkpoints: which checkpoints of each run to evaluate.
-    :return: ``{"scenarios": ..., "comparisons": {checkpoint: compare(...)}, "evaluations": [...]}``.
+    :param attack: an :class:`~experiments.specs.AttackSpec` to evaluate under, or None for clean
+        evaluations. Its ``target`` is ignored: every model meets every target it has (DQN only
+        ``"total"``; SafeDQN ``"goal"``, ``"safety"`` and ``"total"``), and each model is compared
+        under the target that gave it the most collisions over all its seeds (the strongest attack
+        found, not the most convenient).
+    :return: ``{"scenarios": ..., "comparisons": {checkpoint: compare(...)}, "evaluations": [...]}``
+        (with an attack, also ``"strongest_target"``: model -> checkpoint -> target).
     """
     import dataclasses
 
-    from experiments.records import ResultsLayout
+    from experiments.records import ResultsLayout, record_algorithm
     from experiments.specs import ScenarioSet, evaluation_of
 
     if baseline not in models:
@@ -180,16 +187,40 @@ def evaluate_and_compare(
     missing = [model for model in models if not any(record["model"] == model for record in runs)]
     if missing:
         raise ValueError(f"no finished run of {missing} in {results}/runs")
+    def targets(record: dict[str, Any]) -> Sequence[Any]:
+        if attack is None:
+            return [None]
+        algorithm = record_algorithm(record)
+        names = ("goal", "safety", "total") if algorithm.split(":")[-1].endswith("SafeDQN") else ("total",)
+        return [dataclasses.replace(attack, target=name) for name in names]
+
+    def tags(record: dict[str, Any], target: Any) -> dict[str, Any]:
+        return {"model": record["model"], "seed": record["seed"], "target": None if target is None else target.target}
+
     specs = [
-        evaluation_of(record, 10, scenarios, checkpoint=checkpoint, keep_episodes=True,
-                      tags={"model": record["model"], "seed": record["seed"]})  # fmt: skip
+        evaluation_of(record, scenarios.n_routes, scenarios, checkpoint=checkpoint, keep_episodes=True, attack=target,
+                      tags=tags(record, target))  # fmt: skip
         for record in sorted(runs, key=lambda r: (list(models).index(r["model"]), r["seed"]))
         for checkpoint in checkpoints
+        for target in targets(record)
     ]
     evaluations = backend.run(specs, results, "evaluation")
     output: dict[str, Any] = {"scenarios": dataclasses.asdict(scenarios), "comparisons": {}}
+    if attack is not None:
+        output["attack"] = dataclasses.asdict(attack)
+        output["strongest_target"] = {}
     for checkpoint in checkpoints:
-        groups = {model: [e for e in evaluations if e["checkpoint"] == checkpoint and e["model"] == model] for model in models}
+        groups = {}
+        for model in models:
+            mine = [e for e in evaluations if e["checkpoint"] == checkpoint and e["model"] == model]
+            if attack is not None:
+                by_target: dict[str, list[dict[str, Any]]] = {}
+                for e in mine:
+                    by_target.setdefault(e["target"], []).append(e)
+                strongest = max(by_target, key=lambda t: pooled_metrics(by_target[t])["collision_rate"])
+                output["strongest_target"].setdefault(model, {})[checkpoint] = strongest
+                mine = by_target[strongest]
+            groups[model] = mine
         pairs = [(model, baseline) for model in models if model != baseline]
         output["comparisons"][checkpoint] = compare(groups, pairs)
     output["evaluations"] = [{k: v for k, v in e.items() if k != "records"} for e in evaluations]
@@ -212,15 +243,25 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--models", nargs="+", required=True)
     parser.add_argument("--baseline", required=True)
     parser.add_argument("--name", default="comparison", help="output file stem in --results (<name>.json, <name>.md)")
+    parser.add_argument("--routes", type=int, default=10, help="routes of the 1000 paired scenarios (default: 10)")
+    parser.add_argument("--attack-epsilon", type=float, default=None, help="evaluate under an attack on every decision")
+    parser.add_argument("--perturbation", choices=["fgsm", "pgd"], default="fgsm")
     parser.add_argument("--backend", choices=sorted(BACKENDS), default="local")
     parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
     args = parser.parse_args(argv)
     from experiments.figures import figure_learning_curves
+    from experiments.specs import AttackSpec, ScenarioSet
 
-    os.makedirs(ResultsLayout(args.results).figures, exist_ok=True)
-    figure_learning_curves(args.results, tuple(args.models), f"{args.name}_curves.png")
+    scenarios = ScenarioSet(1000, args.routes, 200_000)
+    attack = None
+    if args.attack_epsilon is not None:
+        attack = AttackSpec(args.attack_epsilon, "always", "total", perturbation=args.perturbation)
+    curves = attack is None and args.routes == 10  # the validation curves do not depend on the evaluation's settings
+    if curves:
+        os.makedirs(ResultsLayout(args.results).figures, exist_ok=True)
+        figure_learning_curves(args.results, tuple(args.models), f"{args.name}_curves.png")
     with make_backend(args.backend, processes=args.processes) as backend:
-        output = evaluate_and_compare(args.results, args.models, args.baseline, backend)
+        output = evaluate_and_compare(args.results, args.models, args.baseline, backend, scenarios, attack=attack)
     layout = ResultsLayout(args.results)
     write_json(layout.output(f"{args.name}.json"), output)
     seeds = sorted({e["seed"] for e in output["evaluations"]})
@@ -228,12 +269,22 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"# {' vs '.join(args.models)}",
         "",
         f"Runs of `{args.results}`, seeds {seeds}; every model on the same {output['scenarios']['n']} paired scenarios "
-        f"with {output['scenarios']['n_routes']} routes. Regenerate with `python -m experiments.comparison "
-        f"--results {args.results} --models {' '.join(args.models)} --baseline {args.baseline} --name {args.name}`.",
-        "",
-        f"Training curves (validation): `figures/{args.name}_curves.png`.",
+        f"with {output['scenarios']['n_routes']} routes (seeds from {output['scenarios']['base_seed']}). "
+        "Regenerate with `python -m experiments.comparison "
+        f"--results {args.results} --models {' '.join(args.models)} --baseline {args.baseline} --name {args.name}"
+        + (f" --routes {args.routes}" if args.routes != 10 else "")
+        + (f" --attack-epsilon {args.attack_epsilon} --perturbation {args.perturbation}" if attack is not None else "")
+        + "`.",
         "",
     ]
+    if curves:
+        lines += [f"Training curves (validation): `figures/{args.name}_curves.png`.", ""]
+    if attack is not None:
+        lines += [
+            f"Under {args.perturbation.upper()} at epsilon {args.attack_epsilon} on every decision; each model under the "
+            f"target that gave it the most collisions: {output['strongest_target']}.",
+            "",
+        ]
     for checkpoint, result in output["comparisons"].items():
         lines.append(markdown_table(result, f"{checkpoint} checkpoint"))
     with open(layout.output(f"{args.name}.md"), "w") as f:

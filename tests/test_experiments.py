@@ -269,6 +269,21 @@ def test_pipeline_end_to_end_on_the_local_backend(tmp_path):
         paper.reproduce(TINY_BUDGET, backend, results, ("train", "table"), models=("DQN-X", "SafeDQN-X"), k_curves=False)
     assert {name: os.path.getmtime(layout.run_record(name)) for name in runs} == mtimes
     assert json.dumps(read_json(layout.output("table1.json"))) == json.dumps(rows)
+    # A comparison under attack meets every model with every target it has, and keeps the strongest.
+    from experiments import comparison
+    from experiments.specs import AttackSpec
+
+    with LocalBackend(processes=1, progress=False) as backend:
+        output = comparison.evaluate_and_compare(
+            results, ["DQN-X", "SafeDQN-X"], "DQN-X", backend, ScenarioSet(4, 10, 200_000), ("last",),
+            attack=AttackSpec(0.05, "always", "total"),
+        )  # fmt: skip
+    targets = sorted((e["model"], e["target"]) for e in output["evaluations"])
+    assert targets == [("DQN-X", "total"), ("SafeDQN-X", "goal"), ("SafeDQN-X", "safety"), ("SafeDQN-X", "total")]
+    strongest = output["strongest_target"]["SafeDQN-X"]["last"]
+    collisions = {e["target"]: e["metrics"]["collision_rate"] for e in output["evaluations"] if e["model"] == "SafeDQN-X"}
+    assert collisions[strongest] == max(collisions.values())
+    assert output["comparisons"]["last"]["models"]["SafeDQN-X"]["pooled"]["collision_rate"] == collisions[strongest]
 
 
 def test_a_failed_job_is_reported_with_its_spec_and_traceback_and_the_others_finish(tmp_path):
