@@ -4,9 +4,13 @@
 with k = 3 (20 values), a decision every 5 env steps.
 """
 
+from typing import Any
+
 from gymnasium.envs.registration import register
 
 from freeflight.env import FreeFlightEnv
+from freeflight.multi_agent_scenario import MultiAgentSettings, multi_agent_flights
+from freeflight.multi_agent_vec_env import FreeFlightMultiAgentVecEnv
 from freeflight.scenario import ACTION_NAMES, Scenario, route_catalogue
 from freeflight.settings import FreeFlightSettings
 from freeflight.vec_env import FreeFlightVecEnv
@@ -14,12 +18,29 @@ from freeflight.vec_env import FreeFlightVecEnv
 __all__ = [
     "ACTION_NAMES",
     "FreeFlightEnv",
+    "FreeFlightMultiAgentVecEnv",
     "FreeFlightSettings",
     "FreeFlightVecEnv",
+    "MultiAgentSettings",
     "Scenario",
+    "multi_agent_flights",
     "paired_scenarios",
+    "parallel_env",
     "route_catalogue",
 ]
+
+
+def parallel_env(n_aircraft: int = 10, n_routes: int | tuple[int, int] = 0, **kwargs: Any) -> Any:
+    """Multi-agent FreeFlight as a PettingZoo ``ParallelEnv`` (:class:`freeflight.multi_agent.FreeFlightParallelEnv`;
+    needs the ``multiagent`` extra, PettingZoo).
+
+    :param n_aircraft: controlled aircraft, ``"aircraft_0"`` ... ``"aircraft_{n-1}"``.
+    :param n_routes: non-cooperative route intruders (0: none), or an inclusive range drawn at each reset.
+    :param kwargs: the single env's other settings (:class:`~freeflight.FreeFlightEnv`), and ``render_mode``.
+    """
+    from freeflight.multi_agent import FreeFlightParallelEnv
+
+    return FreeFlightParallelEnv(n_aircraft=n_aircraft, n_routes=n_routes, **kwargs)
 
 
 def paired_scenarios(n: int, n_routes: int, base_seed: int = 0):

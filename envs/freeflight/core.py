@@ -44,6 +44,9 @@ class FreeFlightCore:
     """
 
     xp: Math = ArrayMath
+    #: The rows whose aircraft fly at the start of a decision (None: every row). Here every row flies
+    #: until it is loaded again; a multi-agent core keeps aircraft that have finished out of the air.
+    flying: np.ndarray | None = None
 
     def __init__(self, settings: FreeFlightSettings, n_rows: int) -> None:
         self.settings = settings
@@ -109,20 +112,26 @@ class FreeFlightCore:
         """
         settings, xp = self.settings, self.xp
         speed_change, heading_change = self._speed_change[actions], self._heading_change[actions]
-        totals = DecisionTotals(settings, self.n_rows, xp)
+        totals = DecisionTotals(settings, self.n_rows, xp, self.flying)
         distance_before = self.goal_distance
         for _ in range(settings.action_repeat):
             active = totals.active
             self._fly(speed_change, heading_change, active)
             self._clock += 1
-            self.traffic.advance(self.t, self._clock, active)
-            self.distances = distances(self.x + 1j * self.y, self.traffic.position, xp)
-            self.intruder_distance = nearest = xp.row_min(self.distances)
+            nearest = self._move_others(active)
             self.goal_distance = goal_distance(self.x, self.y, self.goal_x, self.goal_y, xp)
             self._record_trail(active)
             if not totals.add(classify(nearest, self.goal_distance, active, xp), self.t):
                 break
         return totals.result(distance_before, self.goal_distance, self.t)
+
+    def _move_others(self, active: np.ndarray | None) -> np.ndarray:
+        """One env step of everything but the rows' own aircraft (the route traffic of every ``active`` row),
+        then each row's distances to them; returns the distance to the nearest."""
+        self.traffic.advance(self.t, self._clock, active)
+        self.distances = distances(self.x + 1j * self.y, self.traffic.position, self.xp)
+        self.intruder_distance = nearest = self.xp.row_min(self.distances)
+        return nearest
 
     def _fly(self, speed_change: np.ndarray, heading_change: np.ndarray, active: np.ndarray | None) -> None:
         """One env step of the ownship of every ``active`` row (all when None)."""

@@ -1,8 +1,10 @@
-"""Matplotlib drawing of the airspace: routes, intruders with separation circles, ownship and trail, goal."""
+"""Matplotlib drawing of the airspace: routes, intruders with separation circles, ownship and trail, goal;
+or, for the multi-agent env, every controlled aircraft with its trail and goal."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -11,6 +13,7 @@ from freeflight import scenario as sc
 
 if TYPE_CHECKING:
     from freeflight.env import FreeFlightEnv
+    from freeflight.multi_agent import FreeFlightParallelEnv
 
 
 def draw_airspace(ax: Any, env: FreeFlightEnv, trail_values: np.ndarray | None = None, trail_label: str = "") -> None:
@@ -23,24 +26,8 @@ def draw_airspace(ax: Any, env: FreeFlightEnv, trail_values: np.ndarray | None =
     """
     scenario = env.scenario
     assert scenario is not None
-    size = sc.AIRSPACE_SIZE
-    ax.set_xlim(0, size)
-    ax.set_ylim(0, size)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
-    ax.set_facecolor("#f4f6fa")
-    routes = scenario.routes
-    exits = (
-        routes[:, 0]
-        + scenario.intruder_velocity / sc.INTRUDER_SPEED * sc.exit_distance(routes[:, 0], scenario.intruder_velocity)[:, None]
-    )
-    for start, end in zip(routes[:, 0], exits, strict=False):
-        ax.plot([start[0], end[0]], [start[1], end[1]], color="#7a8fb5", lw=0.8, zorder=1)
-    intruders = env.intruder_positions
-    for x, y in intruders:
-        ax.add_patch(_circle((x, y), sc.CONFLICT_DISTANCE, "#d62728", fill=False, ls="--", lw=0.8))
-    ax.scatter(intruders[:, 0], intruders[:, 1], s=18, color="#d62728", marker="o", zorder=3, label="intruders")
+    _draw_frame(ax)
+    _draw_routes(ax, scenario.routes, scenario.intruder_velocity, env.intruder_positions)
     trail = np.asarray(env.trail)
     if trail_values is not None and len(trail_values) == len(trail):
         points = ax.scatter(trail[:, 0], trail[:, 1], c=trail_values, s=4, cmap="RdYlGn", zorder=2)
@@ -64,16 +51,100 @@ def draw_airspace(ax: Any, env: FreeFlightEnv, trail_values: np.ndarray | None =
     ax.scatter([goal[0]], [goal[1]], s=120, color="#2ca02c", marker="*", zorder=4, label="goal")
 
 
+def _draw_frame(ax: Any) -> None:
+    size = sc.AIRSPACE_SIZE
+    ax.set_xlim(0, size)
+    ax.set_ylim(0, size)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_facecolor("#f4f6fa")
+
+
+def _draw_routes(ax: Any, routes: np.ndarray, velocity: np.ndarray, intruders: np.ndarray) -> None:
+    """The routes up to where their intruders leave the airspace, and the intruders with their separation circles."""
+    exits = routes[:, 0] + velocity / sc.INTRUDER_SPEED * sc.exit_distance(routes[:, 0], velocity)[:, None]
+    for start, end in zip(routes[:, 0], exits, strict=False):
+        ax.plot([start[0], end[0]], [start[1], end[1]], color="#7a8fb5", lw=0.8, zorder=1)
+    for x, y in intruders:
+        ax.add_patch(_circle((x, y), sc.CONFLICT_DISTANCE, "#d62728", fill=False, ls="--", lw=0.8))
+    ax.scatter(intruders[:, 0], intruders[:, 1], s=18, color="#d62728", marker="o", zorder=3, label="intruders")
+
+
+def draw_flights(
+    ax: Any, env: FreeFlightParallelEnv, trail_values: Sequence[np.ndarray] | None = None, trail_label: str = ""
+) -> None:
+    """Draw a multi-agent env's current state: routes and intruders as :func:`draw_airspace` does, and
+    every controlled aircraft with its trail, its goal and (while it flies) its separation circle.
+
+    :param ax: the axes to draw on (cleared by the caller).
+    :param env: a :class:`~freeflight.multi_agent.FreeFlightParallelEnv` after ``reset``.
+    :param trail_values: optional values along each aircraft's trail (one array per aircraft, one
+        value per trail point, for instance the safety value), shown on one colour scale.
+    :param trail_label: colour-bar label for ``trail_values``.
+    """
+    scenario = env.scenario
+    assert scenario is not None
+    _draw_frame(ax)
+    _draw_routes(ax, scenario.routes, scenario.intruder_velocity, env.intruder_positions)
+    colours = _aircraft_colours(len(env.trails))
+    points = None
+    if trail_values is not None:
+        values = [np.asarray(v, dtype=float) for v in trail_values]
+        finite = np.concatenate([v[np.isfinite(v)] for v in values] + [np.zeros(0)])
+        low, high = (float(finite.min()), float(finite.max())) if len(finite) else (0.0, 1.0)
+    for i, (trail_points, state) in enumerate(zip(env.trails, env.aircraft_states, strict=True)):
+        trail, colour = np.asarray(trail_points).reshape(-1, 2), colours[i]
+        if trail_values is not None and len(trail_values[i]) == len(trail):
+            ax.plot(trail[:, 0], trail[:, 1], color=colour, lw=0.6, alpha=0.5, zorder=2)
+            points = ax.scatter(trail[:, 0], trail[:, 1], c=trail_values[i], s=5, cmap="RdYlGn", vmin=low, vmax=high, zorder=2)
+        else:
+            ax.plot(trail[:, 0], trail[:, 1], color=colour, lw=1.2, zorder=2)
+        goal = state["goal"]
+        ax.plot([trail[-1, 0], goal[0]], [trail[-1, 1], goal[1]], color=colour, lw=0.5, ls=":", zorder=1)
+        ax.scatter([goal[0]], [goal[1]], s=70, color=colour, edgecolor="k", linewidths=0.4, marker="*", zorder=4)
+        if state["alive"]:
+            ax.add_patch(_circle((state["x"], state["y"]), sc.CONFLICT_DISTANCE, colour, fill=False, lw=0.8))
+        marker = (3, 0, math.degrees(state["heading"]) - 90)
+        ax.scatter([state["x"]], [state["y"]], s=60 if state["alive"] else 25, color=colour, edgecolor="k", zorder=5,
+                   marker=marker if state["alive"] else "x")  # fmt: skip
+        ax.annotate(str(i), (trail[0, 0], trail[0, 1]), fontsize=6, ha="center", va="center", zorder=6)
+    if points is not None:
+        ax.figure.colorbar(points, ax=ax, fraction=0.046, pad=0.02, label=trail_label)
+
+
+def _aircraft_colours(n: int) -> list[Any]:
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab10" if n <= 10 else "tab20"]
+    return [cmap(i % cmap.N) for i in range(n)]
+
+
 def _circle(center: Any, radius: float, color: str, **kwargs: Any) -> Any:
     from matplotlib.patches import Circle
 
     return Circle(center, radius, edgecolor=color, facecolor="none", **kwargs)
 
 
-class AirspaceRenderer:
-    """Keeps one figure and redraws it for every frame."""
+def _step_caption(env: Any) -> str:
+    return f"step {env.ownship_steps}"
 
-    def __init__(self, human: bool = False, size_px: int = 600) -> None:
+
+def _multi_agent_caption(env: Any) -> str:
+    return f"step {env.env_steps}, {len(env.agents)} of {len(env.possible_agents)} aircraft flying"
+
+
+class AirspaceRenderer:
+    """Keeps one figure and redraws it for every frame.
+
+    :param human: draw in a matplotlib window instead of returning RGB frames.
+    :param size_px: frame size.
+    :param draw: the drawing function, :func:`draw_airspace` (one ownship) or :func:`draw_flights` (multi-agent).
+    """
+
+    def __init__(self, human: bool = False, size_px: int = 600, draw: Callable[[Any, Any], None] | None = None) -> None:
+        self._draw = draw_airspace if draw is None else draw
+        self._caption = _multi_agent_caption if draw is draw_flights else _step_caption
         if not human:
             from matplotlib.backends.backend_agg import FigureCanvasAgg
             from matplotlib.figure import Figure
@@ -89,8 +160,8 @@ class AirspaceRenderer:
 
     def draw(self, env: FreeFlightEnv) -> np.ndarray | None:
         self.axes.clear()
-        draw_airspace(self.axes, env)
-        self.axes.text(10, 780, f"step {env.ownship_steps}", fontsize=8, va="top")
+        self._draw(self.axes, env)
+        self.axes.text(10, 780, self._caption(env), fontsize=8, va="top")
         self.figure.canvas.draw()
         if self.human:
             import matplotlib.pyplot as plt

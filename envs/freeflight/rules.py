@@ -92,14 +92,15 @@ class DecisionTotals:
     :param settings: the env settings.
     :param n: number of aircraft.
     :param xp: the math namespace.
+    :param active: the aircraft that fly this decision (None: all of them); the others fly no env step.
     """
 
-    def __init__(self, settings: FreeFlightSettings, n: int, xp: Math = ArrayMath) -> None:
+    def __init__(self, settings: FreeFlightSettings, n: int, xp: Math = ArrayMath, active: np.ndarray | None = None) -> None:
         self.settings, self.xp = settings, xp
         (self.goal_part, self.safety_part, self.conflict_steps, self.env_steps, self.collided, self.reached,
          self.irregular) = xp.decision_totals(n)  # fmt: skip
         #: The aircraft still flying this decision (None: all of them).
-        self.active: np.ndarray | None = None
+        self.active: np.ndarray | None = active
 
     def add(self, outcome: StepOutcome, t: np.ndarray) -> bool:
         """Count one env step that ended at episode step ``t``; return whether any aircraft still flies."""

@@ -63,9 +63,11 @@ MIN_ROUTE_LENGTH = 300.0
 NRoutes = int | tuple[int, int]
 
 
-def validate_n_routes(n_routes: object, name: str = "n_routes") -> tuple[int, int]:
-    """Return ``(low, high)`` for an int or an inclusive ``(low, high)`` range, both within 1..25.
+def validate_n_routes(n_routes: object, name: str = "n_routes", minimum: int = 1) -> tuple[int, int]:
+    """Return ``(low, high)`` for an int or an inclusive ``(low, high)`` range, both within ``minimum``..25.
 
+    :param minimum: the fewest routes allowed: 1 for the single env (its ownship needs an intruder),
+        0 for the multi-agent env (the other aircraft are traffic enough).
     :raises ValueError: for anything else.
     """
     if isinstance(n_routes, (int, np.integer)) and not isinstance(n_routes, bool):
@@ -79,9 +81,11 @@ def validate_n_routes(n_routes: object, name: str = "n_routes") -> tuple[int, in
         if low > high:
             raise ValueError(f"{name} range must have low <= high, got {tuple(n_routes)!r}")
     else:
-        raise ValueError(f"{name} must be an int or a (low, high) pair of ints within 1..{MAX_ROUTES}, got {n_routes!r}")
-    if low < 1 or high > MAX_ROUTES:
-        raise ValueError(f"{name} must lie within 1..{MAX_ROUTES}, got {n_routes!r}")
+        raise ValueError(
+            f"{name} must be an int or a (low, high) pair of ints within {minimum}..{MAX_ROUTES}, got {n_routes!r}"
+        )
+    if low < minimum or high > MAX_ROUTES:
+        raise ValueError(f"{name} must lie within {minimum}..{MAX_ROUTES}, got {n_routes!r}")
     return low, high
 
 
@@ -161,17 +165,8 @@ def sample_scenario(
     speed = float(rng.uniform(MIN_SPEED, MAX_SPEED))
     goal = rng.uniform(SPAWN_MARGIN, AIRSPACE_SIZE - SPAWN_MARGIN, size=2)
     velocity = route_velocities(routes)
-    path = exit_distance(routes[:, 0], velocity)
-    direction = velocity / INTRUDER_SPEED
     own = CORNERS[corner]
-    # Each intruder starts at a uniform point of its cycle; ones that would start on top of the ownship are redrawn.
-    position = routes[:, 0] + rng.uniform(size=(n_routes, 1)) * path[:, None] * direction
-    for _ in range(100):
-        too_close = np.hypot(*(position - own).T) < MIN_START_SEPARATION
-        if not too_close.any():
-            break
-        k = int(too_close.sum())
-        position[too_close] = routes[too_close, 0] + rng.uniform(size=(k, 1)) * path[too_close, None] * direction[too_close]
+    position = place_intruders(rng, routes, velocity, own[None])
     noise = draw_noise(rng, max_steps, noise_scale)
     return Scenario(
         routes=routes,
@@ -184,6 +179,24 @@ def sample_scenario(
         corner=corner,
         noise=noise,
     )
+
+
+def place_intruders(rng: np.random.Generator, routes: np.ndarray, velocity: np.ndarray, aircraft: np.ndarray) -> np.ndarray:
+    """Starting positions (n, 2) of the route intruders: each at a uniform point of its route's cycle,
+    redrawn (up to 100 times) while within :data:`MIN_START_SEPARATION` of any of the controlled
+    ``aircraft`` (m, 2). Part of the seeding contract: the draws come in this order.
+    """
+    path = exit_distance(routes[:, 0], velocity)
+    direction = velocity / INTRUDER_SPEED
+    position = routes[:, 0] + rng.uniform(size=(len(routes), 1)) * path[:, None] * direction
+    for _ in range(100):
+        gap = np.hypot(*(position[:, None, :] - aircraft[None, :, :]).transpose(2, 0, 1)).min(axis=1)
+        too_close = gap < MIN_START_SEPARATION
+        if not too_close.any():
+            break
+        k = int(too_close.sum())
+        position[too_close] = routes[too_close, 0] + rng.uniform(size=(k, 1)) * path[too_close, None] * direction[too_close]
+    return position
 
 
 def draw_episode(

@@ -6,7 +6,7 @@ import math
 import numbers
 from dataclasses import dataclass, fields
 from functools import cached_property
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -43,9 +43,12 @@ class FreeFlightSettings:
     route_seed: int = 0
     random_routes: bool = False
 
+    #: The fewest routes an env may fly (the multi-agent settings allow none).
+    MIN_ROUTES: ClassVar[int] = 1
+
     def __post_init__(self) -> None:
         set_field = object.__setattr__  # frozen: normalise the validated values once, here
-        low, high = sc.validate_n_routes(self.n_routes)
+        low, high = sc.validate_n_routes(self.n_routes, minimum=self.MIN_ROUTES)
         set_field(self, "n_routes", low if low == high else (low, high))
         if self.observation not in OBSERVATION_MODES:
             raise ValueError(f"observation must be one of {OBSERVATION_MODES}, got {self.observation!r}")
@@ -87,7 +90,7 @@ class FreeFlightSettings:
     @property
     def n_routes_range(self) -> tuple[int, int]:
         """The inclusive ``(low, high)`` route count drawn at each reset."""
-        return sc.validate_n_routes(self.n_routes)
+        return sc.validate_n_routes(self.n_routes, minimum=self.MIN_ROUTES)
 
     @property
     def observation_mode(self) -> str:

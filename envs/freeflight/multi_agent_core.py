@@ -1,0 +1,211 @@
+"""The multi-agent FreeFlight core: ``n_airspaces`` airspaces, each with ``n_aircraft`` controlled
+aircraft (one row each, airspace by airspace) and optional route traffic.
+
+It is :class:`~freeflight.core.FreeFlightCore` with the aircraft as its rows: the same step loop,
+dynamics, outcome and reward rules, decision totals, observation writers and info builder. What it
+adds is who the *others* are. Each aircraft's candidates are the other controlled aircraft of its
+airspace (slots ``0 .. n_aircraft - 1``, its own slot and those of aircraft that are not in the
+air at :data:`~freeflight.dynamics.FAR`) followed by the airspace's route intruders; the nearest of
+them decides a collision or a conflict, so an NMAC between two controlled aircraft shows in both
+their nearest distances, and the k nearest of them, controlled or not, fill its observation.
+
+An aircraft that reaches its goal, collides or is truncated leaves the air at that env step
+(:meth:`MultiAgentCore.land` makes it final); the envs decide whether it waits or respawns.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from freeflight import scenario as sc
+from freeflight.core import FreeFlightCore
+from freeflight.dynamics import FAR, RouteTraffic, distances, velocity_features
+from freeflight.multi_agent_scenario import AirspaceScenario, Flight, MultiAgentSettings
+from freeflight.observation import nearest_slots, observation_size, write_others
+from freeflight.rules import goal_distance
+
+#: An aircraft alone in its airspace (no other aircraft in the air, no routes) sees in every slot of
+#: its observation a stationary phantom at the airspace corner farthest from it: at least 400 * sqrt(2)
+#: (about 566) px away, beyond anything the rules react to, and inside the observation's bounds.
+CORNERS = np.array([0.0, sc.AIRSPACE_SIZE, 1j * sc.AIRSPACE_SIZE, sc.AIRSPACE_SIZE + 1j * sc.AIRSPACE_SIZE])
+#: The scaled velocity features of a stationary aircraft.
+STILL = complex(velocity_features(np.zeros(2)))
+
+
+class MultiAgentCore(FreeFlightCore):
+    """The state of ``n_airspaces`` multi-agent airspaces and the rules that step them.
+
+    Row ``s * n_aircraft + i`` is aircraft ``i`` of airspace ``s``. Every airspace must be loaded
+    (:meth:`load_airspace`) before the first :meth:`step`.
+
+    :param settings: the multi-agent settings.
+    :param n_airspaces: number of airspaces.
+    :param keep_trails: keep every aircraft's positions (for rendering; costs a list append per env step).
+    """
+
+    def __init__(self, settings: MultiAgentSettings, n_airspaces: int, keep_trails: bool = False) -> None:
+        self.n_airspaces = n_airspaces
+        self.n_aircraft = n = settings.n_aircraft
+        super().__init__(settings, n_airspaces * n)
+        self.traffic = RouteTraffic(n_airspaces, settings.n_routes_range[1])
+        self.airspace_of_row = np.repeat(np.arange(n_airspaces), n)
+        #: Aircraft in the air: flying, or loaded and not yet flown; False once landed (goal, NMAC, truncation).
+        self.alive = np.zeros(self.n_rows, dtype=bool)
+        #: Aircraft that were in the air at the last env step (whose positions the others' distances saw).
+        self.present = np.zeros(self.n_rows, dtype=bool)
+        self.airspace_t = np.zeros(n_airspaces, dtype=np.int64)  # env steps since the airspace was loaded
+        #: The most controlled aircraft in one connected group of pairwise losses of separation, per
+        #: airspace, since it was loaded.
+        self.largest_cluster = np.zeros(n_airspaces, dtype=np.int64)
+        self.airspace_scenarios: list[AirspaceScenario | None] = [None] * n_airspaces
+        self.keep_trails = keep_trails
+        self.trails: list[list[tuple[float, float]]] = [[] for _ in range(self.n_rows)]
+        self._candidates = n + self.traffic.n_slots
+        self.distances = np.full((self.n_rows, self._candidates), FAR)
+        self._update_flying()
+
+    # ------------------------------------------------------------------ loading and landing
+    def load_airspace(self, airspace: int, scenario: AirspaceScenario) -> None:
+        """Start ``airspace`` on ``scenario``: its route traffic and every one of its aircraft. Call
+        :meth:`measure` before observing."""
+        if scenario.n_aircraft != self.n_aircraft:
+            raise ValueError(f"the scenario has {scenario.n_aircraft} aircraft, the airspace {self.n_aircraft}")
+        self.airspace_scenarios[airspace] = scenario
+        self.traffic.load(airspace, scenario.routes, scenario.intruder_position, scenario.intruder_velocity)
+        if self.traffic.n_slots + self.n_aircraft != self._candidates:  # more routes than any scenario before
+            self._candidates = self.n_aircraft + self.traffic.n_slots
+            self.distances = np.full((self.n_rows, self._candidates), FAR)
+        self.airspace_t[airspace] = 0
+        self.largest_cluster[airspace] = 0
+        for i in range(self.n_aircraft):
+            row = airspace * self.n_aircraft + i
+            flight = Flight(scenario.start[i], scenario.goal[i], float(scenario.speed[i]), float(scenario.heading[i]),
+                            scenario.noise[i])  # fmt: skip
+            self._start_flight(row, flight)
+            self._info.set_route_count(row, scenario.n_routes)
+
+    def respawn(self, row: int, flight: Flight) -> None:
+        """Start a new flight on ``row`` (its airspace and route traffic go on). Call :meth:`measure` before observing."""
+        self._start_flight(row, flight)
+
+    def _start_flight(self, row: int, flight: Flight) -> None:
+        self.x[row], self.y[row] = flight.start
+        self.speed[row], self.heading[row] = flight.speed, flight.heading
+        self.cos[row], self.sin[row] = np.cos(self.heading[row]), np.sin(self.heading[row])
+        self.goal_x[row], self.goal_y[row] = flight.goal
+        self.t[row] = 0
+        start = row * (self.settings.max_steps + 1)
+        self._speed_noise[start : start + self.settings.max_steps] = flight.noise[:, 0]
+        self._heading_noise[start : start + self.settings.max_steps] = flight.noise[:, 1]
+        self.alive[row] = True
+        if self.keep_trails:
+            self.trails[row] = [(float(self.x[row]), float(self.y[row]))]
+        self._update_flying()
+
+    def land(self, rows: np.ndarray) -> None:
+        """Take the aircraft of ``rows`` (indices or a mask) out of the air. Call :meth:`measure` before observing."""
+        self.alive[rows] = False
+        self._update_flying()
+
+    def _update_flying(self) -> None:
+        self.flying = None if self.alive.all() else self.alive.copy()
+
+    def measure(self) -> None:
+        """Distances between the aircraft in the air as they are now (after loads, landings and respawns)."""
+        self._measure(self.alive)
+        self.goal_distance = goal_distance(self.x, self.y, self.goal_x, self.goal_y, self.xp)
+
+    def airspace_alive(self) -> np.ndarray:
+        """(n_airspaces,) how many aircraft of each airspace are in the air."""
+        return self.alive.reshape(self.n_airspaces, self.n_aircraft).sum(axis=1)
+
+    # ------------------------------------------------------------------ the others
+    def _move_others(self, active: np.ndarray | None) -> np.ndarray:
+        airspaces_active = None if active is None else active.reshape(self.n_airspaces, self.n_aircraft).any(axis=1)
+        self.airspace_t += 1 if airspaces_active is None else airspaces_active
+        if self.traffic.n_slots:
+            self.traffic.advance(self.airspace_t, self._clock, airspaces_active)
+        return self._measure(self.alive if active is None else active)
+
+    def _measure(self, present: np.ndarray) -> np.ndarray:
+        """Each aircraft's distances to its candidates, with the aircraft not ``present`` out of the air."""
+        s, n = self.n_airspaces, self.n_aircraft
+        self.present = present.copy()
+        own = self.x + 1j * self.y
+        in_air = np.where(present, own, FAR).reshape(s, n)
+        grid = self.distances.reshape(s, n, self._candidates)
+        # From each aircraft's true position (an aircraft that has just landed sees the others from
+        # where it stopped: its final observation) to every aircraft in the air.
+        np.abs(own.reshape(s, n, 1) - in_air[:, None, :], out=grid[:, :, :n])
+        grid.reshape(s, n * self._candidates)[:, np.arange(n) * (self._candidates + 1)] = FAR  # oneself
+        if self.traffic.n_slots:
+            grid[:, :, n:] = distances(own.reshape(s, n), self.traffic.position[:, None, :])
+        self.intruder_distance = nearest = self.xp.row_min(self.distances)
+        self._track_clusters(grid[:, :, :n], present.reshape(s, n))
+        return nearest
+
+    def _track_clusters(self, between: np.ndarray, present: np.ndarray) -> None:
+        """Keep the largest conflict cluster of each airspace: controlled aircraft joined by pairwise
+        losses of separation, directly or through each other (connected components by repeated squaring)."""
+        linked = (between < sc.CONFLICT_DISTANCE) & present[:, :, None] & present[:, None, :]
+        busy = np.flatnonzero(linked.any(axis=(1, 2)))
+        if not len(busy):
+            return
+        reach = linked[busy] | np.eye(self.n_aircraft, dtype=bool)
+        for _ in range(max(1, int(np.ceil(np.log2(self.n_aircraft))))):
+            reach = (reach.astype(np.float32) @ reach.astype(np.float32)) > 0
+        sizes = reach.sum(axis=2).max(axis=1)
+        self.largest_cluster[busy] = np.maximum(self.largest_cluster[busy], sizes)
+
+    def _record_trail(self, active: np.ndarray | None) -> None:
+        if self.keep_trails:
+            for row in np.flatnonzero(self.alive if active is None else active).tolist():
+                self.trails[row].append((float(self.x[row]), float(self.y[row])))
+
+    # ------------------------------------------------------------------ observations
+    def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """Observations (len(rows), 4k + 8) float32 of every aircraft, or of ``rows``: the k nearest of
+        the aircraft in the air at the last env step (and the route intruders), controlled or not."""
+        index = self.rows if rows is None else np.asarray(rows)
+        s, n, k = self.n_airspaces, self.n_aircraft, self._m
+        airspace = self.airspace_of_row[index]
+        others = self.present.reshape(s, n).sum(axis=1)[airspace] - self.present[index] + self.traffic.counts[airspace]
+        alone = others == 0
+        near = self.distances if rows is None else self.distances[index]
+        slots = nearest_slots(near, np.maximum(others, 1), k, may_pad=bool((others < k).any()))
+        flat = slots + (airspace * self._candidates)[:, None]
+        velocity = velocity_features(np.stack([self.speed * self.cos, self.speed * self.sin], axis=-1))
+        positions = np.concatenate([(self.x + 1j * self.y).reshape(s, n), self.traffic.position], axis=1).reshape(-1)[flat]
+        velocities = np.concatenate([velocity.reshape(s, n), self.traffic.velocity_features], axis=1).reshape(-1)[flat]
+        if alone.any():
+            own = self.x[index[alone]] + 1j * self.y[index[alone]]
+            farthest = CORNERS[np.abs(CORNERS[None, :] - own[:, None]).argmax(axis=1)]
+            positions[alone] = farthest[:, None]
+            velocities[alone] = STILL
+        obs = np.empty((len(index), observation_size(k)), dtype=np.float32)
+        origin = self._own_position(index) if self._relative else None
+        write_others(obs[:, : 4 * k].reshape(len(index), k, 4), positions, velocities, origin, self.xp)
+        self._write_own(obs[:, 4 * k :], index)
+        return obs
+
+    def reset_info(self, row: int) -> dict[str, Any]:
+        """The info of ``row`` right after its flight started (and :meth:`measure`)."""
+        return self._info.reset_info(
+            float(self.goal_distance[row]), float(self.intruder_distance[row]),
+            int(self.traffic.counts[self.airspace_of_row[row]]),
+        )  # fmt: skip
+
+    def load(self, row: int, scenario: sc.Scenario) -> None:
+        raise TypeError("a multi-agent core loads whole airspaces: use load_airspace(airspace, scenario)")
+
+    # ------------------------------------------------------------------ per-aircraft state
+    def aircraft_positions(self, airspace: int) -> np.ndarray:
+        """(n, 2) positions of ``airspace``'s controlled aircraft in px (landed ones where they stopped)."""
+        rows = slice(airspace * self.n_aircraft, (airspace + 1) * self.n_aircraft)
+        return np.stack([self.x[rows], self.y[rows]], axis=1)
+
+    def describe(self, row: int) -> dict[str, Any]:
+        """Row ``row``'s aircraft: its state, goal, env steps and whether it is in the air."""
+        return {**self.ownship_state(row), "goal": self.goal(row), "steps": self.ownship_steps(row), "alive": bool(self.alive[row])}
