@@ -127,6 +127,41 @@ def test_terminal_observations_are_perturbed_in_the_same_batch():
     assert finished == 2 and env.stats.decisions == 20  # terminal observations are not decisions
 
 
+@pytest.mark.parametrize("indices", [[1, 3], np.array([False, True, False, True])])
+def test_an_attack_on_chosen_rows_leaves_the_others_clean(indices):
+    model = DQN("MlpPolicy", MixedBoundsEnv(), buffer_size=10)
+    recorder = KeepCleanTerminals(vec(MixedBoundsEnv, n=4))
+    env = VecAttack(recorder, model, FGSM(0.2), indices=indices)
+    inner = recorder.venv
+    obs = env.reset()
+    terminals = 0
+    for _ in range(12):
+        clean = np.stack([e._observe(e.state) for e in inner.envs])
+        moved = np.abs(obs - clean).max(axis=1)
+        assert (moved[[0, 2]] == 0).all() and (moved[[1, 3]] > 0).all()
+        obs, _, dones, infos = env.step(np.zeros(4, dtype=int))
+        assert [info["attack"]["attacked"] for info in infos] == [False, True, False, True]
+        for i, clean_terminal in recorder.clean_terminals.items():
+            changed = np.abs(infos[i]["terminal_observation"] - clean_terminal).max() > 0
+            assert changed == (i in (1, 3))
+            terminals += 1
+    assert terminals == 4
+    # Only the chosen rows' decisions and episodes count.
+    assert env.stats.decisions == 24 and env.stats.attacks == 24 and env.stats.episode_decisions == [10, 10]
+    _, attacked, _ = env.attack(obs[[0, 1]], env_indices=[2, 3])
+    assert attacked.tolist() == [False, True]
+    with pytest.raises(ValueError, match="env_indices"):
+        env.attack(obs[:2])
+
+
+def test_bad_attack_rows_are_refused():
+    model = DQN("MlpPolicy", MixedBoundsEnv(), buffer_size=10)
+    for indices, message in [([4], "0..3"), ([-1], "0..3"), (np.ones(3, dtype=bool), "one entry per row"),
+                             ([], "no row"), (np.zeros(4, dtype=bool), "no row"), ([0.5], "env indices")]:  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            VecAttack(vec(MixedBoundsEnv, n=4), model, FGSM(0.1), indices=indices)
+
+
 def test_model_actions_reuses_clean_decisions_only_for_the_batch_it_returned():
     model = SafeDQN("MlpPolicy", SplitRewardEnv(), buffer_size=10, seed=0)
     env = VecAttack(vec(SplitRewardEnv, n=4), model, FGSM(0.3), timing=Uniform(0.5), seed=1)

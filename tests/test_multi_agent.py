@@ -4,19 +4,18 @@ rewards, rendering and the checks on bad input."""
 import math
 import warnings
 
+import freeflight
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test, parallel_seed_test
-
-import freeflight
 from freeflight import scenario as sc
 from freeflight.info import INFO_KEYS
 from freeflight.multi_agent_scenario import MultiAgentSettings, draw_airspace_scenario
 from freeflight.observation import observation_bounds
+from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 
 def keep(env):
-    return {agent: 4 for agent in env.agents}
+    return dict.fromkeys(env.agents, 4)
 
 
 def test_parallel_api_test_passes():

@@ -1,17 +1,17 @@
 """FreeFlightMultiAgentVecEnv: the same trajectories as the PettingZoo env, seed for seed; continuous
 traffic as valid single-agent streams; the scenario queue and per-flight evaluation."""
 
+import freeflight
 import numpy as np
 import pytest
+from freeflight import scenario as sc
+from freeflight.info import INFO_KEYS
+from freeflight.pilots import HeuristicPilot
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from stable_baselines3 import DQN
 from stable_baselines3.common.vec_env import VecMonitor
 
-import freeflight
-from freeflight import scenario as sc
-from freeflight.info import INFO_KEYS
-from freeflight.pilots import HeuristicPilot
 from sb3_safedqn.evaluation import evaluate_safety
 
 TERMINAL_KEYS = ("terminal_observation", "TimeLimit.truncated")

@@ -208,4 +208,5 @@ class MultiAgentCore(FreeFlightCore):
 
     def describe(self, row: int) -> dict[str, Any]:
         """Row ``row``'s aircraft: its state, goal, env steps and whether it is in the air."""
-        return {**self.ownship_state(row), "goal": self.goal(row), "steps": self.ownship_steps(row), "alive": bool(self.alive[row])}
+        state = self.ownship_state(row)
+        return {**state, "goal": self.goal(row), "steps": self.ownship_steps(row), "alive": bool(self.alive[row])}

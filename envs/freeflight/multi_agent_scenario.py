@@ -147,7 +147,9 @@ def place_aircraft(scenario: AirspaceScenario, options: dict[str, Any]) -> Airsp
         if key in options:
             value = _array(options[key], key, shape)
             if np.any(value < 0) or np.any(value > sc.AIRSPACE_SIZE):
-                raise ValueError(f"options[{key!r}] must lie inside the airspace [0, {sc.AIRSPACE_SIZE:g}]^2, got {value.tolist()}")
+                raise ValueError(
+                    f"options[{key!r}] must lie inside the airspace [0, {sc.AIRSPACE_SIZE:g}]^2, got {value.tolist()}"
+                )
             setattr(scenario, attribute, value)
     if "starts" in options or "goals" in options:
         scenario.heading = np.asarray(heading_to(scenario.start, scenario.goal), dtype=np.float64).reshape(n)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -63,6 +64,11 @@ class VecAttack(VecEnvWrapper):
         model's own clean action) or ``"scores"`` (argmax of the targeted scores, as the paper
         wrote its J^g).
     :param seed: seed of the uniform timing and of PGD's random starts.
+    :param indices: the rows (sub-envs) the attack may perturb: env indices, or a boolean mask with
+        one entry per row; None (default) for every row. The other rows always see clean
+        observations, so with a VecEnv that gives each agent of a multi-agent env a row this
+        attacks chosen agents only (for instance one compromised aircraft per airspace). The
+        timing is still decided for every row; ``stats`` counts the decisions of the chosen rows.
     """
 
     def __init__(
@@ -74,6 +80,7 @@ class VecAttack(VecEnvWrapper):
         target: str = "total",
         label: str = "model",
         seed: int | None = None,
+        indices: Sequence[int] | np.ndarray | None = None,
     ) -> None:
         if not isinstance(venv, VecEnv):
             raise TypeError(
@@ -108,6 +115,8 @@ class VecAttack(VecEnvWrapper):
         self.rng = np.random.default_rng(seed)
         self.torch_generator = th.Generator(device=model.device).manual_seed(int(self.rng.integers(2**62)))
         self.stats = AttackStats()
+        #: The rows the attack may perturb (a boolean mask, one entry per row).
+        self.attackable = _row_mask(indices, self.num_envs)
         self._action_masks: np.ndarray | None = None
         self._static_bounds: tuple[th.Tensor, th.Tensor] | None = None
         self._normalizes_below = _has_normalization(venv)
@@ -131,14 +140,16 @@ class VecAttack(VecEnvWrapper):
         attacked, preference = self._pending_attacked, self._pending_preference
         for info, was_attacked, value in zip(infos, attacked.tolist(), preference.tolist(), strict=True):
             info["attack"] = {"attacked": was_attacked, "preference": value}
-        self.stats.decisions += self.num_envs
+        self.stats.decisions += int(self.attackable.sum())
         self.stats.attacks += int(attacked.sum())
         self._episode_decisions += 1
         self._episode_attacks += attacked
         done = np.flatnonzero(dones)
+        counted = done[self.attackable[done]]
+        if len(counted):
+            self.stats.episode_decisions.extend(self._episode_decisions[counted].tolist())
+            self.stats.episode_attacks.extend(self._episode_attacks[counted].tolist())
         if len(done):
-            self.stats.episode_decisions.extend(self._episode_decisions[done].tolist())
-            self.stats.episode_attacks.extend(self._episode_attacks[done].tolist())
             self._episode_decisions[done] = self._episode_attacks[done] = 0
         # A terminal observation is not acted on, so it is not a decision, but a model trained
         # under attack bootstraps from it: it gets the same treatment as any observation, in the
@@ -147,16 +158,23 @@ class VecAttack(VecEnvWrapper):
         if not with_terminal:
             return self._attack_returned(obs), rewards, dones, infos
         terminal = np.stack([infos[i]["terminal_observation"] for i in with_terminal])
-        adversarial = self._attack_returned(np.concatenate([obs, terminal.astype(obs.dtype, copy=False)]))
+        adversarial = self._attack_returned(
+            np.concatenate([obs, terminal.astype(obs.dtype, copy=False)]), np.concatenate([self.rows, with_terminal])
+        )
         for row, i in enumerate(with_terminal):
             infos[i]["terminal_observation"] = self._returned_terminal[row]
         return adversarial, rewards, dones, infos
 
-    def _attack_returned(self, obs: np.ndarray) -> np.ndarray:
+    @property
+    def rows(self) -> np.ndarray:
+        """Every row's env index, 0 .. num_envs - 1."""
+        return np.arange(self.num_envs)
+
+    def _attack_returned(self, obs: np.ndarray, env_indices: np.ndarray | None = None) -> np.ndarray:
         # The batch the model acts on next (its first num_envs rows; terminal observations may
-        # follow): keep what model_actions can reuse.
+        # follow, with the env indices they came from): keep what model_actions can reuse.
         n = self.num_envs
-        adversarial, attacked, preference, clean_actions = self._attack(obs)
+        adversarial, attacked, preference, clean_actions = self._attack(obs, self._eligible(obs, env_indices))
         self._pending_attacked, self._pending_preference = attacked[:n], preference[:n]
         self._returned_terminal = adversarial[n:]
         self._returned = (adversarial[:n], None if clean_actions is None else clean_actions[:n])
@@ -208,14 +226,39 @@ class VecAttack(VecEnvWrapper):
         """Differentiable targeted scores of a float observation batch."""
         return self.adapter.scores(self.model, obs, self.target, self._action_masks)
 
-    def attack(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Perturb a batch of observations where the timing says so.
+    def attack(
+        self, obs: np.ndarray, env_indices: Sequence[int] | np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Perturb a batch of observations where the timing says so (and only those of attackable rows).
 
+        :param obs: a batch of observations.
+        :param env_indices: the row each observation belongs to; needed only when the attack is
+            limited to some rows (``indices``) and ``obs`` is not one observation per row, in row order.
         :return: (observations the model sees, attacked mask, preference p(x) of each observation)
         """
-        return self._attack(obs)[:3]
+        obs = np.asarray(obs)
+        return self._attack(obs, self._eligible(obs, None if env_indices is None else np.asarray(env_indices)))[:3]
 
-    def _attack(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    def _eligible(self, obs: np.ndarray, env_indices: np.ndarray | None) -> np.ndarray | None:
+        """Which observations of a batch the attack may perturb (None: all of them)."""
+        if self.attackable.all():
+            return None
+        if env_indices is None:
+            if len(obs) != self.num_envs:
+                raise ValueError(
+                    f"this attack perturbs some rows only: a batch of {len(obs)} observations (not one per row, "
+                    f"{self.num_envs}) needs env_indices, the row of each observation"
+                )
+            return self.attackable
+        if env_indices.shape != (len(obs),) or not np.issubdtype(env_indices.dtype, np.integer):
+            raise ValueError(f"env_indices must be {len(obs)} ints (one per observation), got {env_indices!r}")
+        if len(env_indices) and (env_indices.min() < 0 or env_indices.max() >= self.num_envs):
+            raise ValueError(f"env_indices must lie in 0..{self.num_envs - 1}, got {env_indices.tolist()}")
+        return self.attackable[env_indices]
+
+    def _attack(
+        self, obs: np.ndarray, eligible: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
         # Also returns the model's deterministic actions on the clean observations when they are
         # known exactly as model.predict would give them (not with action masks, which predict does not see).
         obs = np.asarray(obs)
@@ -230,6 +273,8 @@ class VecAttack(VecEnvWrapper):
             )
             preference = self.timing.preference(clean_scores).cpu().numpy()
         attacked = np.asarray(self.timing.attack_mask(preference, self.rng), dtype=bool)
+        if eligible is not None:
+            attacked &= eligible
         reusable = None
         if clean_actions is not None and self._action_masks is None:
             reusable = clean_actions.cpu().numpy().reshape(len(obs), *self.action_space.shape)
@@ -280,6 +325,29 @@ class VecAttack(VecEnvWrapper):
         if n > len(masks):  # terminal observations after the envs' rows: their masks went with the reset
             return np.concatenate([masks, np.ones((n - len(masks), *masks.shape[1:]), dtype=masks.dtype)])
         return None
+
+
+def _row_mask(indices: Sequence[int] | np.ndarray | None, n: int) -> np.ndarray:
+    """The boolean mask of the rows named by ``indices`` (env indices or a mask); every row for None."""
+    mask = np.zeros(n, dtype=bool)
+    if indices is None:
+        mask[:] = True
+        return mask
+    array = np.asarray(indices)
+    if array.dtype == bool:
+        if array.shape != (n,):
+            raise ValueError(f"indices as a boolean mask must have one entry per row ({n}), got shape {array.shape}")
+        mask[:] = array
+    elif array.ndim == 1 and (np.issubdtype(array.dtype, np.integer) or len(array) == 0):
+        array = array.astype(np.int64)
+        if len(array) and (array.min() < 0 or array.max() >= n):
+            raise ValueError(f"indices must be env indices in 0..{n - 1}, got {array.tolist()}")
+        mask[array] = True
+    else:
+        raise ValueError(f"indices must be env indices (ints in 0..{n - 1}) or a boolean mask of {n} rows, got {indices!r}")
+    if not mask.any():
+        raise ValueError("indices names no row: the attack would never fire; pass None to attack every row")
+    return mask
 
 
 def _to_dtype(perturbed: np.ndarray, clean: np.ndarray) -> np.ndarray:
