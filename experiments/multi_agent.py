@@ -19,9 +19,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import sys
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
+from experiments.multi_agent_metrics import flight_metrics, paired_difference
+from experiments.records import ResultsLayout, read_json, write_json
 from experiments.runner import BACKENDS, make_backend
 from experiments.specs import ScenarioSet, TrainSpec, training_spec
 
@@ -44,6 +49,20 @@ VALIDATION_AIRSPACES = (20, 30_000)
 TEST_AIRSPACES = 1000
 TEST_BASE_SEED = 100_000
 SEEDS = (0, 1)
+#: Rows of the evaluation VecEnv (airspaces = rows // n_aircraft, played out side by side).
+EVAL_ROWS = 1000
+#: The attack on one compromised aircraft per scenario (aircraft 0): FGSM with the paper
+#: experiments' epsilon, strategically timed with beta the (1 - ATTACK_FREQUENCY) quantile of the
+#: model's clean preferences on the validation flights, aimed at SafeDQN's safety head (DQN: its Q).
+ATTACK_EPSILON = 0.03
+ATTACK_FREQUENCY = 0.25
+ATTACK_TARGETS = {"SafeDQN-X": "safety", "DQN-X": "total"}
+ATTACKED_AIRCRAFT = 0
+PROBE_STEPS = 60
+#: The two baselines that need no training, with SB3's predict: the repository's heuristic pilot,
+#: and the same pilot with no avoidance (straight at the goal at full speed).
+BASELINES = ("heuristic pilot", "straight to goal")
+TARGETS = {"nmac_per_flight": 0.01, "success_per_flight": 0.95}
 
 
 def aircraft_rows(n_envs: int, n_aircraft: int = TRAIN_AIRCRAFT, **env_kwargs: Any) -> Any:
@@ -84,23 +103,302 @@ def training_specs(timesteps: int, seeds: Sequence[int] = SEEDS, models: Sequenc
     return specs
 
 
+# ----------------------------------------------------------------------------- evaluation
+def baseline(name: str) -> Any:
+    from freeflight.pilots import HeuristicPilot
+
+    k = MULTI_AGENT_ENV["k_neighbors"]
+    return HeuristicPilot(k_neighbors=k) if name == "heuristic pilot" else HeuristicPilot(k_neighbors=k, avoid_distance=0.0)
+
+
+def evaluation_env(record: dict[str, Any] | None) -> dict[str, Any]:
+    """The evaluation env's settings (without ``n_aircraft``): a trained model's observation settings with
+    the env's default reward; for the baselines (``record`` None), absolute positions (what the pilot reads)."""
+    from experiments.settings import evaluation_env_kwargs
+
+    env = dict(MULTI_AGENT_ENV) if record is None else evaluation_env_kwargs(record["env"])
+    env.pop("n_aircraft", None)
+    if record is None:
+        env["relative_positions"] = False
+    return env
+
+
+def play_flights(
+    model: Any, env_kwargs: dict[str, Any], n_aircraft: int, n_scenarios: int, base_seed: int,
+    attack: dict[str, Any] | None = None,
+) -> tuple[Any, list[Any]]:  # fmt: skip
+    """Evaluate ``model`` on every flight of ``n_scenarios`` airspace scenarios (``base_seed`` ...), played
+    out side by side; return the per-flight records and the scenario summaries. ``attack``:
+    ``{"target", "beta"}``, on aircraft :data:`ATTACKED_AIRCRAFT` of every scenario."""
+    import freeflight
+
+    from sb3_safedqn.attacks import FGSM, StrategicallyTimed, VecAttack
+    from sb3_safedqn.evaluation import evaluate_safety
+
+    airspaces = max(1, min(n_scenarios, EVAL_ROWS // n_aircraft))
+    venv = freeflight.FreeFlightMultiAgentVecEnv(airspaces, n_aircraft, **env_kwargs)
+    env: Any = venv
+    if attack is not None:
+        rows = np.arange(airspaces) * n_aircraft + ATTACKED_AIRCRAFT
+        env = VecAttack(venv, model, FGSM(ATTACK_EPSILON), StrategicallyTimed(attack["beta"]), target=attack["target"],
+                        indices=rows)  # fmt: skip
+    plan = freeflight.multi_agent_flights(n_scenarios, n_aircraft, base_seed)
+    metrics = evaluate_safety(model, env, scenarios=plan, n_bootstrap=0)
+    summaries = [s for s in venv.completed_scenarios if any(tag is not None for tag in s.tags)]
+    return metrics.records, summaries
+
+
+def attack_beta(model: Any, record: dict[str, Any], target: str) -> float:
+    """The strategically-timed attack's beta: the (1 - :data:`ATTACK_FREQUENCY`) quantile of the model's
+    clean preferences over :data:`PROBE_STEPS` decisions of the validation scenarios."""
+    import freeflight
+
+    from sb3_safedqn.attacks import FGSM, Always, VecAttack
+
+    n_airspaces, base = VALIDATION_AIRSPACES
+    venv = freeflight.FreeFlightMultiAgentVecEnv(n_airspaces, TRAIN_AIRCRAFT, **evaluation_env(record))
+    probe = VecAttack(venv, model, FGSM(0.0), timing=Always(), target=target)
+    probe.seed(base)
+    obs, values = probe.reset(), []
+    for _ in range(PROBE_STEPS):
+        obs, _, _, infos = probe.step(model.predict(obs, deterministic=True)[0])
+        values += [float(info["attack"]["preference"]) for info in infos]
+    return float(np.quantile(values, 1 - ATTACK_FREQUENCY))
+
+
+def evaluate_all(
+    results: str, n_scenarios: int, seeds: Sequence[int], models: Sequence[str], aircraft: Sequence[int] = SCALING_AIRCRAFT,
+    attack: bool = True,
+) -> dict[str, Any]:  # fmt: skip
+    """Every trained model (each seed) and both baselines on the same paired flights, for each aircraft
+    count, clean; and the trained models with one attacked aircraft per scenario at :data:`TRAIN_AIRCRAFT`."""
+    from experiments.evaluation import load_checkpoint
+
+    layout = ResultsLayout(results)
+    entries: list[dict[str, Any]] = []
+    records: dict[tuple[str, int | None, int], Any] = {}
+    players: list[tuple[str, int | None, Any, dict[str, Any] | None]] = [
+        (name, None, baseline(name), None) for name in BASELINES
+    ]
+    for model in models:
+        for seed in seeds:
+            record = read_json(layout.run_record(run_name(model, seed)))
+            players.append((model, seed, load_checkpoint(results, record["name"], record["algorithm"]), record))
+    for name, seed, player, record in players:
+        for n in aircraft:
+            flights, summaries = play_flights(player, evaluation_env(record), n, n_scenarios, TEST_BASE_SEED)
+            records[(name, seed, n)] = flights
+            entry = {"model": name, "seed": seed, "aircraft": n, "attack": None, **flight_metrics(flights, summaries, n)}
+            entries.append(entry)
+            print(_line(entry), flush=True)
+        if attack and record is not None:
+            target = ATTACK_TARGETS[name]
+            beta = attack_beta(player, record, target)
+            spec = {"target": target, "beta": beta, "epsilon": ATTACK_EPSILON, "aircraft": ATTACKED_AIRCRAFT,
+                    "nominal_frequency": ATTACK_FREQUENCY}  # fmt: skip
+            n = TRAIN_AIRCRAFT
+            flights, summaries = play_flights(player, evaluation_env(record), n, n_scenarios, TEST_BASE_SEED, spec)
+            attacked = np.asarray(flights.seeds) % n == ATTACKED_AIRCRAFT
+            for group, mask in (("attacked aircraft", attacked), ("other aircraft", ~attacked)):
+                entry = {"model": name, "seed": seed, "aircraft": n, "attack": {**spec, "flights": group},
+                         **flight_metrics(flights, summaries, n, mask)}  # fmt: skip
+                entries.append(entry)
+                print(_line(entry), flush=True)
+    comparisons = []
+    for seed in seeds:
+        for n in aircraft:
+            if ("SafeDQN-X", seed, n) in records and ("DQN-X", seed, n) in records:
+                a, b = records[("SafeDQN-X", seed, n)], records[("DQN-X", seed, n)]
+                comparisons.append({"seed": seed, "aircraft": n, "a": "SafeDQN-X", "b": "DQN-X",
+                                    "nmac_per_flight": paired_difference(a, b, n, "collision"),
+                                    "success_per_flight": paired_difference(a, b, n, "success")})  # fmt: skip
+    return {"entries": entries, "comparisons": comparisons}
+
+
+def _line(entry: dict[str, Any]) -> str:
+    group = "" if entry["attack"] is None else f" ({entry['attack']['flights']}, attacked)"
+    seed = "" if entry["seed"] is None else f" seed {entry['seed']}"
+    return (
+        f"{entry['model']}{seed}, {entry['aircraft']} aircraft{group}: NMAC {100 * entry['nmac_per_flight']:.2f}%, "
+        f"success {100 * entry['success_per_flight']:.1f}%, conflict {100 * entry['conflict_rate']:.3f}%, "
+        f"completed/1000 steps {entry['flights_completed_per_1000_env_steps']:.2f}, largest cluster {entry['largest_cluster']}"
+    )
+
+
+# ----------------------------------------------------------------------------- the report
+def _pct(value: float | None, ci: list[float] | None = None, digits: int = 1) -> str:
+    if value is None:
+        return "-"
+    text = f"{100 * value:.{digits}f}%"
+    return text if ci is None else f"{text} [{100 * ci[0]:.{digits}f}, {100 * ci[1]:.{digits}f}]"
+
+
+def write_report(results_dir: str, data: dict[str, Any]) -> None:
+    """``results/multi_agent.json`` and ``.md``."""
+    write_json(os.path.join(results_dir, "multi_agent.json"), data)
+    budget = data["budget"]
+    lines = [
+        "# Multi-agent FreeFlight: shared SafeDQN-X and DQN-X against the baselines",
+        "",
+        f"Written by `{data['command']}`. Training: {budget['timesteps']:,} transitions per model (all aircraft "
+        f"rows together), seeds {budget['seeds']}, {TRAIN_AIRCRAFT} aircraft, no route traffic, k = 3. "
+        f"Evaluation: {budget['scenarios']} paired airspace scenarios per aircraft count (every flight of each), "
+        "the env's default reward; intervals are 95% bootstrap intervals resampling scenarios.",
+        "",
+        "| model | seed | aircraft | NMAC / flight | success / flight | max-step / flight | conflict rate | "
+        "completed / 1000 env steps | largest cluster (max, mean) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for e in data["entries"]:
+        if e["attack"] is not None:
+            continue
+        ci = e["ci"]
+        lines.append(
+            f"| {e['model']} | {'-' if e['seed'] is None else e['seed']} | {e['aircraft']} | "
+            f"{_pct(e['nmac_per_flight'], ci['nmac_per_flight'], 2)} | "
+            f"{_pct(e['success_per_flight'], ci['success_per_flight'])} | "
+            f"{_pct(e['max_step_per_flight'])} | {_pct(e['conflict_rate'], ci['conflict_rate'], 3)} | "
+            f"{e['flights_completed_per_1000_env_steps']:.2f} | {e['largest_cluster']}, {e['mean_largest_cluster']:.2f} |"
+        )
+    attacked = [e for e in data["entries"] if e["attack"] is not None]
+    if attacked:
+        lines += [
+            "",
+            f"One compromised aircraft per scenario ({TRAIN_AIRCRAFT} aircraft; aircraft {ATTACKED_AIRCRAFT}): FGSM "
+            f"epsilon {ATTACK_EPSILON}, strategically timed (beta: the {1 - ATTACK_FREQUENCY:.2f} quantile of the "
+            "model's clean preferences), on SafeDQN's safety head and DQN's Q.",
+            "",
+            "| model | seed | flights | NMAC / flight | success / flight | conflict rate | attack frequency | beta |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for e in attacked:
+            lines.append(
+                f"| {e['model']} | {e['seed']} | {e['attack']['flights']} | "
+                f"{_pct(e['nmac_per_flight'], e['ci']['nmac_per_flight'], 2)} | "
+                f"{_pct(e['success_per_flight'], e['ci']['success_per_flight'])} | {_pct(e['conflict_rate'], None, 3)} | "
+                f"{_pct(e['attack_frequency'])} | {e['attack']['beta']:.4g} |"
+            )
+    if data["comparisons"]:
+        lines += ["", "SafeDQN-X minus DQN-X on the same flights (95% interval over scenarios):", "",
+                  "| seed | aircraft | NMAC / flight | success / flight |", "|---|---|---|---|"]  # fmt: skip
+        for c in data["comparisons"]:
+            nmac, success = c["nmac_per_flight"], c["success_per_flight"]
+            lines.append(
+                f"| {c['seed']} | {c['aircraft']} | {100 * nmac['difference']:+.2f} pp "
+                f"[{100 * nmac['ci'][0]:+.2f}, {100 * nmac['ci'][1]:+.2f}] | {100 * success['difference']:+.1f} pp "
+                f"[{100 * success['ci'][0]:+.1f}, {100 * success['ci'][1]:+.1f}] |"
+            )
+    lines += ["", "Targets (issue 14, shared SafeDQN-X, 10 aircraft):", ""]
+    for line in data["targets"]:
+        lines.append(f"- {line}")
+    with open(os.path.join(results_dir, "multi_agent.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print(f"wrote {os.path.join(results_dir, 'multi_agent.json')} and multi_agent.md")
+
+
+def target_verdicts(data: dict[str, Any], budget: dict[str, Any]) -> list[str]:
+    """Each target of the issue, met or not, with the numbers."""
+    verdicts = []
+    safe = [
+        e for e in data["entries"] if e["model"] == "SafeDQN-X" and e["aircraft"] == TRAIN_AIRCRAFT and e["attack"] is None
+    ]
+    for e in safe:
+        nmac, success = e["nmac_per_flight"], e["success_per_flight"]
+        verdicts.append(
+            f"seed {e['seed']}: NMAC {_pct(nmac, e['ci']['nmac_per_flight'], 2)} per flight, target <= 1.0%: "
+            f"{'met' if nmac <= TARGETS['nmac_per_flight'] else f'missed by {100 * (nmac - 0.01):.2f} pp'}; success "
+            f"{_pct(success, e['ci']['success_per_flight'])}, target >= 95%: "
+            f"{'met' if success >= TARGETS['success_per_flight'] else f'missed by {100 * (0.95 - success):.1f} pp'}"
+        )
+    for c in data["comparisons"]:
+        if c["aircraft"] == TRAIN_AIRCRAFT:
+            high = c["nmac_per_flight"]["ci"][1]
+            verdicts.append(
+                f"seed {c['seed']}: safer than DQN-X (NMAC difference's interval below 0): {'met' if high < 0 else 'not met'} "
+                f"({100 * c['nmac_per_flight']['difference']:+.2f} pp, interval upper end {100 * high:+.2f} pp)"
+            )
+    verdicts.append(
+        f"protocol: {budget['scenarios']} scenarios (issue: 1000), {len(budget['seeds'])} seed(s) (issue: 2), aircraft "
+        f"{list(budget['aircraft'])} (issue: 5, 10, 20), training {budget['timesteps']:,} transitions per model"
+    )
+    return verdicts
+
+
+# ----------------------------------------------------------------------------- the figure
+def draw_scenario_figure(results: str, seed: int, airspace_seed: int = TEST_BASE_SEED) -> str:
+    """One 10-aircraft test scenario flown by shared SafeDQN-X, each trail coloured by the safety value V_g."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import freeflight
+    import matplotlib.pyplot as plt
+    from freeflight.rendering import draw_flights
+
+    from experiments.evaluation import load_checkpoint
+
+    layout = ResultsLayout(results)
+    record = read_json(layout.run_record(run_name("SafeDQN-X", seed)))
+    model = load_checkpoint(results, record["name"], record["algorithm"])
+    env = freeflight.parallel_env(n_aircraft=TRAIN_AIRCRAFT, **evaluation_env(record))
+    obs, _ = env.reset(seed=airspace_seed)
+    repeat = env.settings.action_repeat
+    values: list[list[float]] = [[] for _ in env.possible_agents]
+    while env.agents:
+        batch = np.stack([obs[agent] for agent in env.agents])
+        explanation = model.explain(batch)
+        for agent, value in zip(env.agents, np.atleast_1d(explanation.safety_value).tolist(), strict=True):
+            i = env.possible_agents.index(agent)
+            values[i] += [value] * (repeat if values[i] else repeat + 1)  # the start, then each env step of the decision
+        actions = dict(zip(env.agents, np.atleast_1d(explanation.action).tolist(), strict=True))
+        obs, _, _, _, _ = env.step(actions)
+    trail_values = [np.asarray(v[: len(t)]) for v, t in zip(values, env.trails, strict=True)]
+    figure, axes = plt.subplots(figsize=(6.4, 6))
+    draw_flights(axes, env, trail_values, "safety value V_g(x)")
+    axes.set_title(f"shared SafeDQN-X, {TRAIN_AIRCRAFT} aircraft, scenario {airspace_seed} (seed {seed})", fontsize=9)
+    path = os.path.join(layout.figures, "multi_agent_scenario.png")
+    os.makedirs(layout.figures, exist_ok=True)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    print(f"wrote {path}")
+    return path
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m experiments.multi_agent", description=__doc__.splitlines()[0])
     parser.add_argument("--timesteps", type=int, default=None, help="training transitions per model (the YAML's by default)")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     parser.add_argument("--stages", nargs="+", default=["train", "evaluate"], choices=["train", "evaluate"])
+    parser.add_argument("--scenarios", type=int, default=TEST_AIRSPACES, help="paired airspace scenarios per aircraft count")
+    parser.add_argument("--aircraft", type=int, nargs="+", default=list(SCALING_AIRCRAFT))
+    parser.add_argument("--no-attack", action="store_true", help="skip the attack on one aircraft per scenario")
     parser.add_argument("--backend", default="local", choices=sorted(BACKENDS))
     parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--results", default=os.path.join("results", "multi_agent"))
+    parser.add_argument("--report", default="results", help="folder of multi_agent.json and .md")
+    parser.add_argument("--figures-only", action="store_true")
     args = parser.parse_args(argv)
     from experiments.settings import load_settings
 
     timesteps = args.timesteps or load_settings("safedqn").n_timesteps
+    if args.figures_only:
+        draw_scenario_figure(args.results, args.seeds[0])
+        return
     specs = training_specs(timesteps, args.seeds, args.models)
     if "train" in args.stages:
         with make_backend(args.backend, processes=args.processes) as backend:
             backend.run(specs, args.results, "training")
+    if "evaluate" in args.stages:
+        data = evaluate_all(args.results, args.scenarios, args.seeds, args.models, args.aircraft, not args.no_attack)
+        budget = {
+            "timesteps": timesteps, "seeds": list(args.seeds), "scenarios": args.scenarios, "aircraft": list(args.aircraft),
+        }  # fmt: skip
+        argv_text = " ".join(argv if argv is not None else sys.argv[1:])
+        data = {"command": f"python -m experiments.multi_agent {argv_text}".strip(), "budget": budget, **data}
+        data["targets"] = target_verdicts(data, budget)
+        write_report(args.report, data)
+        draw_scenario_figure(args.results, args.seeds[0])
 
 
 if __name__ == "__main__":

@@ -106,8 +106,10 @@ def draw_flights(
         if state["alive"]:
             ax.add_patch(_circle((state["x"], state["y"]), sc.CONFLICT_DISTANCE, colour, fill=False, lw=0.8))
         marker = (3, 0, math.degrees(state["heading"]) - 90)
-        ax.scatter([state["x"]], [state["y"]], s=60 if state["alive"] else 25, color=colour, edgecolor="k", zorder=5,
-                   marker=marker if state["alive"] else "x")  # fmt: skip
+        if state["alive"]:
+            ax.scatter([state["x"]], [state["y"]], s=60, color=colour, edgecolor="k", zorder=5, marker=marker)
+        else:  # landed (goal, NMAC or step limit) where it stopped
+            ax.scatter([state["x"]], [state["y"]], s=25, color=colour, zorder=5, marker="x")
         ax.annotate(str(i), (trail[0, 0], trail[0, 1]), fontsize=6, ha="center", va="center", zorder=6)
     if points is not None:
         ax.figure.colorbar(points, ax=ax, fraction=0.046, pad=0.02, label=trail_label)
