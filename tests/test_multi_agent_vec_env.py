@@ -211,6 +211,18 @@ def test_evaluate_safety_counts_flights_as_the_parallel_env_plays_them():
         assert summaries[airspace].env_steps == max(durations) and summaries[airspace].largest_cluster >= 1
 
 
+def test_a_continuous_airspace_drains_into_the_queue():
+    """A pending seed starts continuous traffic; queued flights still get played once its aircraft have landed."""
+    n = 3
+    venv = freeflight.FreeFlightMultiAgentVecEnv(2, n, max_steps=60)
+    venv.seed(5)  # as an SB3 model does when it is built on the env
+    plan = freeflight.multi_agent_flights(3, n, base_seed=40)
+    metrics = evaluate_safety(HeuristicPilot(), venv, scenarios=plan, n_bootstrap=0)
+    assert metrics.records.seeds == [seed for seed, _ in plan]
+    # The drained continuous scenarios are not summarised; the queued ones are, once each.
+    assert sorted(s.airspace_seed for s in venv.completed_scenarios) == [40, 41, 42]
+
+
 def test_flights_left_out_of_the_queue_fly_untagged():
     n = 4
     venv = freeflight.FreeFlightMultiAgentVecEnv(1, n)

@@ -79,6 +79,9 @@ class FreeFlightMultiAgentVecEnv(VecEnv):
     ``f // n_aircraft`` (see :func:`freeflight.multi_agent_flights`). Consecutive flights of one airspace
     scenario with the same options are played together in one airspace; its aircraft whose flights
     were not queued fly too, tagged None. When the queue is empty an airspace goes back to its mode.
+    A continuous airspace that finds flights queued when one of its aircraft lands stops respawning
+    and starts the queue's next scenario once its last aircraft has landed: a pending seed (SB3
+    models seed their env when built) delays the queue, as in ``FreeFlightVecEnv``, but never blocks it.
 
     Seeding: ``seed(s)`` gives airspace ``j`` the seed ``s + j`` at the next ``reset``; each airspace
     keeps its own generator, seeded as Gymnasium seeds an env. ``set_options`` takes one dict for every
@@ -120,6 +123,9 @@ class FreeFlightMultiAgentVecEnv(VecEnv):
         self.completed_scenarios: list[ScenarioSummary] = []
         self._airspace_tags: list[list[Any]] = [[None] * n for _ in range(s)]
         self._playing_out = np.zeros(s, dtype=bool)
+        #: Continuous airspaces that stopped respawning because flights were queued: they start the queue's
+        #: next scenario once their last aircraft has landed (and are not summarised).
+        self._draining = np.zeros(s, dtype=bool)
         self._queue: deque[tuple[int | None, dict[str, Any] | None, Any]] = deque()
         self._actions = np.zeros(s * n, dtype=np.int64)
         self._started = False
@@ -192,6 +198,7 @@ class FreeFlightMultiAgentVecEnv(VecEnv):
             tags[aircraft] = tag
         self._airspace_tags[airspace] = tags
         self._playing_out[airspace] = group is not None or not self.respawn
+        self._draining[airspace] = False
         for i in range(n):
             self.episode_seeds[airspace * n + i] = None if seed is None else flight_seed(seed, i, n)
             self.episode_tags[airspace * n + i] = tags[i]
@@ -259,10 +266,14 @@ class FreeFlightMultiAgentVecEnv(VecEnv):
         alive = core.airspace_alive()
         for airspace in np.unique(rows // n).tolist():
             landed = rows[rows // n == airspace].tolist()
+            if not self._playing_out[airspace] and self._queue:
+                self._playing_out[airspace] = self._draining[airspace] = True
             if self._playing_out[airspace]:
                 for row in landed:
                     self.episode_tags[row] = None
-                if alive[airspace] == 0:
+                if alive[airspace] == 0 and self._draining[airspace]:
+                    self._next_airspace(airspace)
+                elif alive[airspace] == 0:
                     self.completed_scenarios.append(
                         ScenarioSummary(
                             self.airspace_seeds[airspace], tuple(self._airspace_tags[airspace]),

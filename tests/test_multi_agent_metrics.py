@@ -1,0 +1,82 @@
+"""The multi-agent metrics (experiments.multi_agent_metrics) and the attack on one aircraft per scenario."""
+
+import freeflight
+import numpy as np
+import pytest
+from freeflight.multi_agent_vec_env import ScenarioSummary
+from freeflight.pilots import HeuristicPilot
+from stable_baselines3 import DQN
+
+from experiments.multi_agent import ATTACKED_AIRCRAFT, play_flights
+from experiments.multi_agent_metrics import flight_metrics, paired_difference
+from sb3_safedqn.attacks import FGSM, Always, VecAttack
+from sb3_safedqn.evaluation import EpisodeRecords, evaluate_safety
+
+
+def records_of(seeds, collision, success, env_steps, conflict_steps, truncated=None):
+    n = len(seeds)
+    return EpisodeRecords(
+        seeds=list(seeds), collision=list(collision), success=list(success),
+        truncated=list(truncated or [not (c or s) for c, s in zip(collision, success, strict=True)]),
+        env_steps=list(env_steps), conflict_steps=list(conflict_steps), score=[0.0] * n, decisions=[10] * n,
+        attacked=[0] * n, attack_reported=[False] * n,
+    )  # fmt: skip
+
+
+def test_flight_metrics_by_hand():
+    # Two scenarios of 3 aircraft: airspace seeds 4 (flights 12-14) and 5 (flights 15-17).
+    records = records_of(
+        seeds=[12, 13, 14, 15, 16, 17],
+        collision=[True, True, False, False, False, False],
+        success=[False, False, True, True, True, False],
+        env_steps=[100, 100, 300, 200, 400, 1000],
+        conflict_steps=[10, 10, 0, 5, 0, 5],
+    )
+    summaries = [ScenarioSummary(4, (0, 1, 2), 300, 2), ScenarioSummary(5, (3, 4, 5), 1000, 1)]
+    m = flight_metrics(records, summaries, 3)
+    assert m["flights"] == 6 and m["scenarios"] == 2
+    assert m["nmac_per_flight"] == pytest.approx(2 / 6) and m["success_per_flight"] == pytest.approx(3 / 6)
+    assert m["max_step_per_flight"] == pytest.approx(1 / 6)
+    assert m["conflict_rate"] == pytest.approx(30 / 2100)
+    assert m["flights_completed_per_1000_env_steps"] == pytest.approx(1000 * 3 / 1300)
+    assert m["largest_cluster"] == 2 and m["mean_largest_cluster"] == 1.5
+    assert m["mean_steps"] == pytest.approx(300)
+    # Scenario-resampled intervals: scenario 4 has NMAC 2/3, scenario 5 none.
+    low, high = m["ci"]["nmac_per_flight"]
+    assert low == 0.0 and high == pytest.approx(2 / 3)
+    # Only the chosen flights count per flight; the scenario measures keep every flight.
+    aircraft_0 = np.array([True, False, False, True, False, False])
+    chosen = flight_metrics(records, summaries, 3, aircraft_0)
+    assert chosen["flights"] == 2 and chosen["nmac_per_flight"] == 0.5 and chosen["success_per_flight"] == 0.5
+    assert chosen["flights_completed_per_1000_env_steps"] == m["flights_completed_per_1000_env_steps"]
+    with pytest.raises(ValueError, match="summaries"):
+        flight_metrics(records, summaries[:1], 3)
+
+
+def test_paired_difference_resamples_scenarios():
+    a = records_of([0, 1, 2, 3], [False, False, False, False], [True] * 4, [1] * 4, [0] * 4)
+    b = records_of([0, 1, 2, 3], [True, True, False, False], [False, False, True, True], [1] * 4, [0] * 4)
+    d = paired_difference(a, b, 2, "collision")
+    assert d["difference"] == -0.5 and d["ci"][0] == -1.0 and d["ci"][1] == 0.0
+    with pytest.raises(ValueError, match="same flights"):
+        paired_difference(a, records_of([0, 1, 2, 4], [False] * 4, [True] * 4, [1] * 4, [0] * 4), 2)
+
+
+def test_play_flights_measures_every_scenario_of_the_plan():
+    records, summaries = play_flights(HeuristicPilot(), {"max_steps": 300}, 4, 5, 70)
+    assert records.seeds == list(range(280, 300)) and [s.airspace_seed for s in sorted(summaries, key=str)] != []
+    assert sorted(s.airspace_seed for s in summaries) == [70, 71, 72, 73, 74]
+    m = flight_metrics(records, summaries, 4)
+    assert m["flights"] == 20 and 0 <= m["nmac_per_flight"] <= 1 and m["largest_cluster"] >= 1
+
+
+def test_one_compromised_aircraft_per_scenario():
+    n = 4
+    venv = freeflight.FreeFlightMultiAgentVecEnv(3, n, max_steps=200)
+    model = DQN("MlpPolicy", venv, buffer_size=10, seed=0)
+    attack = VecAttack(venv, model, FGSM(0.05), Always(), indices=np.arange(3) * n + ATTACKED_AIRCRAFT)
+    metrics = evaluate_safety(model, attack, scenarios=freeflight.multi_agent_flights(6, n, base_seed=3), n_bootstrap=0)
+    attacked = np.asarray(metrics.records.attacked)
+    is_target = np.asarray(metrics.records.seeds) % n == ATTACKED_AIRCRAFT
+    assert (attacked[is_target] == np.asarray(metrics.records.decisions)[is_target]).all()  # always, on its row
+    assert (attacked[~is_target] == 0).all()
