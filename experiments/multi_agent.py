@@ -148,6 +148,29 @@ def play_flights(
     return metrics.records, summaries
 
 
+def cached_flights(
+    results: str, key: str, checkpoint: str | None, play: Any
+) -> tuple[Any, list[Any]]:
+    """``play()``'s records and summaries, cached in ``results/cache/multi_agent/<key>.json`` with the digest of
+    the checkpoint played (None for a baseline); remove ``cache/`` after changing the evaluation code."""
+    from freeflight.multi_agent_vec_env import ScenarioSummary
+
+    from experiments.evaluation import _digest
+    from sb3_safedqn.evaluation import EpisodeRecords
+
+    path = os.path.join(results, "cache", "multi_agent", f"{key}.json")
+    digest = None if checkpoint is None else _digest(checkpoint)
+    if os.path.exists(path):
+        cached = read_json(path)
+        if cached["checkpoint_sha256"] == digest:
+            summaries = [ScenarioSummary(**{**s, "tags": tuple(s["tags"])}) for s in cached["summaries"]]
+            return EpisodeRecords(**cached["records"]), summaries
+    records, summaries = play()
+    write_json(path, {"checkpoint_sha256": digest, "records": dataclasses.asdict(records),
+                      "summaries": [dataclasses.asdict(s) for s in summaries]})  # fmt: skip
+    return records, summaries
+
+
 def attack_beta(model: Any, record: dict[str, Any], target: str) -> float:
     """The strategically-timed attack's beta: the (1 - :data:`ATTACK_FREQUENCY`) quantile of the model's
     clean preferences over :data:`PROBE_STEPS` decisions of the validation scenarios."""
@@ -185,8 +208,14 @@ def evaluate_all(
             record = read_json(layout.run_record(run_name(model, seed)))
             players.append((model, seed, load_checkpoint(results, record["name"], record["algorithm"]), record))
     for name, seed, player, record in players:
+        checkpoint = None if record is None else layout.checkpoint(record["name"], "selected")
+        label = name.replace(" ", "-") if seed is None else f"{name}-seed{seed}"
         for n in aircraft:
-            flights, summaries = play_flights(player, evaluation_env(record), n, n_scenarios, TEST_BASE_SEED)
+            flights, summaries = cached_flights(
+                results, f"{label}.{n}.{n_scenarios}.clean", checkpoint,
+                lambda player=player, record=record, n=n: play_flights(player, evaluation_env(record), n, n_scenarios,
+                                                                       TEST_BASE_SEED),
+            )  # fmt: skip
             records[(name, seed, n)] = flights
             entry = {"model": name, "seed": seed, "aircraft": n, "attack": None, **flight_metrics(flights, summaries, n)}
             entries.append(entry)
@@ -197,7 +226,12 @@ def evaluate_all(
             spec = {"target": target, "beta": beta, "epsilon": ATTACK_EPSILON, "aircraft": ATTACKED_AIRCRAFT,
                     "nominal_frequency": ATTACK_FREQUENCY}  # fmt: skip
             n = TRAIN_AIRCRAFT
-            flights, summaries = play_flights(player, evaluation_env(record), n, n_scenarios, TEST_BASE_SEED, spec)
+            flights, summaries = cached_flights(
+                results, f"{label}.{n}.{n_scenarios}.attack-{target}-{beta:.6g}", checkpoint,
+                lambda player=player, record=record, spec=spec: play_flights(
+                    player, evaluation_env(record), TRAIN_AIRCRAFT, n_scenarios, TEST_BASE_SEED, spec
+                ),
+            )  # fmt: skip
             attacked = np.asarray(flights.seeds) % n == ATTACKED_AIRCRAFT
             for group, mask in (("attacked aircraft", attacked), ("other aircraft", ~attacked)):
                 entry = {"model": name, "seed": seed, "aircraft": n, "attack": {**spec, "flights": group},
