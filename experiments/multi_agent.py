@@ -2,16 +2,17 @@
 multi-agent FreeFlight airspace, against a heuristic pilot and a no-resolution baseline, on paired
 scenarios with 5, 10 and 20 aircraft, clean and with one compromised aircraft per scenario.
 
-    python -m experiments.multi_agent                          # train (resumable), evaluate, write the results
+    python -m experiments.multi_agent --timesteps 400000 --seeds 0 1   # what results/multi_agent.md holds
+    python -m experiments.multi_agent                          # the YAML's budget (800,000), seeds 0 and 1
     python -m experiments.multi_agent --stages train           # only train
-    python -m experiments.multi_agent --timesteps 400000       # a smaller budget (say so in the results)
+    python -m experiments.multi_agent --scenarios 100 --aircraft 10 --no-attack   # a quicker evaluation
     python -m experiments.multi_agent --figures-only           # redraw the figure from the saved models
 
 Resumable: a finished run or evaluation is skipped, an interrupted run continues from its last
 checkpoint. Training runs on the experiments' backend (``--backend local``: one job per core).
-Outputs: ``results/multi_agent.json``, ``results/multi_agent.md`` and
-``results/figures/multi_agent_scenario.png``; runs, checkpoints and the evaluation cache in
-``--results`` (``results/multi_agent``).
+Outputs: ``results/multi_agent.json`` and ``results/multi_agent.md`` (``--report``); runs,
+checkpoints, ``figures/multi_agent_scenario.png`` and the evaluation cache in ``--results``
+(``results/multi_agent``).
 """
 
 from __future__ import annotations
@@ -277,7 +278,13 @@ def write_report(results_dir: str, data: dict[str, Any]) -> None:
         f"Written by `{data['command']}`. Training: {budget['timesteps']:,} transitions per model (all aircraft "
         f"rows together), seeds {budget['seeds']}, {TRAIN_AIRCRAFT} aircraft, no route traffic, k = 3. "
         f"Evaluation: {budget['scenarios']} paired airspace scenarios per aircraft count (every flight of each), "
-        "the env's default reward; intervals are 95% bootstrap intervals resampling scenarios.",
+        "the env's default reward; intervals are 95% bootstrap intervals resampling scenarios. Trained by "
+        f"`{budget['training_command']}`; each model is its run's selected checkpoint (best validation score).",
+        "",
+        "| run | training wall-clock (s) | selected checkpoint (transitions) | its validation success / NMAC |",
+        "|---|---|---|---|",
+        *(f"| {r['run']} | {r['seconds']:.0f} | {r['selected_timesteps']:,} | "
+          f"{_pct(r['selected_success'])} / {_pct(r['selected_collision'])} |" for r in budget["runs"]),
         "",
         "| model | seed | aircraft | NMAC / flight | success / flight | max-step / flight | conflict rate | "
         "completed / 1000 env steps | largest cluster (max, mean) |",
@@ -398,6 +405,17 @@ def draw_scenario_figure(results: str, seed: int, airspace_seed: int = TEST_BASE
     return path
 
 
+def run_summary(results: str, run: str) -> dict[str, Any]:
+    """A finished run's wall-clock and its selected checkpoint's validation point."""
+    record = read_json(ResultsLayout(results).run_record(run))
+    selected = next(point for point in record["curve"] if point["timesteps"] == record["selected"]["timesteps"])
+    return {
+        "run": run, "seconds": record["seconds"], "timesteps": record["timesteps"],
+        "selected_timesteps": selected["timesteps"], "selected_success": selected["success_rate"],
+        "selected_collision": selected["collision_rate"],
+    }  # fmt: skip
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m experiments.multi_agent", description=__doc__.splitlines()[0])
     parser.add_argument("--timesteps", type=int, default=None, help="training transitions per model (the YAML's by default)")
@@ -428,6 +446,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         budget = {
             "timesteps": timesteps, "seeds": list(args.seeds), "scenarios": args.scenarios, "aircraft": list(args.aircraft),
         }  # fmt: skip
+        budget["training_command"] = (
+            f"python -m experiments.multi_agent --timesteps {timesteps} --seeds {' '.join(map(str, args.seeds))} "
+            f"--models {' '.join(args.models)} --stages train"
+        )
+        budget["runs"] = [run_summary(args.results, run_name(model, seed)) for seed in args.seeds for model in args.models]
         argv_text = " ".join(argv if argv is not None else sys.argv[1:])
         data = {"command": f"python -m experiments.multi_agent {argv_text}".strip(), "budget": budget, **data}
         data["targets"] = target_verdicts(data, budget)
