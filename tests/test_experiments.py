@@ -269,6 +269,21 @@ def test_pipeline_end_to_end_on_the_local_backend(tmp_path):
         paper.reproduce(TINY_BUDGET, backend, results, ("train", "table"), models=("DQN-X", "SafeDQN-X"), k_curves=False)
     assert {name: os.path.getmtime(layout.run_record(name)) for name in runs} == mtimes
     assert json.dumps(read_json(layout.output("table1.json"))) == json.dumps(rows)
+    # A comparison under attack meets every model with every target it has, and keeps the strongest.
+    from experiments import comparison
+    from experiments.specs import AttackSpec
+
+    with LocalBackend(processes=1, progress=False) as backend:
+        output = comparison.evaluate_and_compare(
+            results, ["DQN-X", "SafeDQN-X"], "DQN-X", backend, ScenarioSet(4, 10, 200_000), ("last",),
+            attack=AttackSpec(0.05, "always", "total"),
+        )  # fmt: skip
+    targets = sorted((e["model"], e["target"]) for e in output["evaluations"])
+    assert targets == [("DQN-X", "total"), ("SafeDQN-X", "goal"), ("SafeDQN-X", "safety"), ("SafeDQN-X", "total")]
+    strongest = output["strongest_target"]["SafeDQN-X"]["last"]
+    collisions = {e["target"]: e["metrics"]["collision_rate"] for e in output["evaluations"] if e["model"] == "SafeDQN-X"}
+    assert collisions[strongest] == max(collisions.values())
+    assert output["comparisons"]["last"]["models"]["SafeDQN-X"]["pooled"]["collision_rate"] == collisions[strongest]
 
 
 def test_a_failed_job_is_reported_with_its_spec_and_traceback_and_the_others_finish(tmp_path):
@@ -432,3 +447,24 @@ def test_the_threshold_study_shares_the_paper_studys_mean_and_dqn_runs():
     margin = by_name["SafeDQN-X-meanmargin5pct-seed0"]
     assert margin.hyperparameters == {**paper_specs["SafeDQN-X-seed0"].hyperparameters, "safety_threshold": "mean-margin:5%"}
     assert threshold_rules.rule_tag("margin:0.05") == "margin0p05"
+
+
+def test_path_length_takes_the_env_steps_apart_into_path_and_speed():
+    import freeflight
+    from freeflight.pilots import HeuristicPilot
+
+    from experiments import path_length
+
+    episodes = path_length.fly(HeuristicPilot(), {"n_routes": 10}, freeflight.paired_scenarios(3, 10, 200_000))
+    summary = path_length.summarize(episodes)
+    assert summary["episodes"] == 3 and summary["success_rate"] > 0
+    for e in (e for e in episodes if e["success"]):
+        assert e["steps"] * e["mean_speed"] == pytest.approx(e["path"])
+        # Reaching the goal circle takes at least the straight distance to it, within one env step's flight.
+        assert e["path"] >= e["straight"] - freeflight.scenario.MAX_SPEED
+        assert e["detour"] == pytest.approx(e["path"] / e["straight"])
+        assert 0 <= e["near_goal_path"] <= e["path"] and 0 <= e["turn_fraction"] <= 1
+    assert "| heuristic pilot |" in path_length.markdown(
+        {"scenarios": 3, "routes": 10, "base_seed": 200_000, "action_repeat": 5,
+         "rows": [{"source": "heuristic pilot", "model": "heuristic pilot", "seed": None, "timesteps": None, **summary}]}
+    )  # fmt: skip

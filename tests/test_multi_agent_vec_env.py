@@ -256,7 +256,12 @@ def test_seeding_options_get_attr_and_bad_input():
     with pytest.raises(ValueError, match="n_scenarios"):
         freeflight.FreeFlightMultiAgentVecEnv(0, 2)
     with pytest.raises(ValueError, match="flight seed"):
-        venv.queue_scenarios([(-1, None)])
+        venv.queue_scenarios([(0, None), (-1, None)])
+    with pytest.raises(TypeError, match="pair"):
+        venv.queue_scenarios([3])
+    with pytest.raises(TypeError, match="options"):
+        venv.queue_scenarios([(3, "n_routes=2")])
+    assert venv.queued == 0  # all or nothing
     with pytest.raises(ValueError, match="render"):
         freeflight.FreeFlightMultiAgentVecEnv(1, 2, render_mode="rgb_array")
     with pytest.raises(AttributeError, match="fixed"):

@@ -152,10 +152,18 @@ class FreeFlightMultiAgentVecEnv(VecEnv):
         tags = [None] * len(scenarios) if tags is None else list(tags)
         if len(tags) != len(scenarios):
             raise ValueError(f"got {len(tags)} tags for {len(scenarios)} flights")
-        for (seed, options), tag in zip(scenarios, tags, strict=True):
-            if seed is not None and (not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0):
+        checked = []
+        for flight, tag in zip(scenarios, tags, strict=True):
+            if isinstance(flight, str) or not isinstance(flight, Sequence) or len(flight) != 2:
+                raise TypeError(f"a flight must be a (flight seed, options) pair, got {flight!r}")
+            seed, options = flight
+            valid_seed = isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)) and seed >= 0
+            if seed is not None and not valid_seed:
                 raise ValueError(f"a flight seed must be an int >= 0 or None, got {seed!r}")
-            self._queue.append((None if seed is None else int(seed), options, tag))
+            if options is not None and not isinstance(options, dict):
+                raise TypeError(f"a flight's options must be a dict or None, got {options!r}")
+            checked.append((None if seed is None else int(seed), options, tag))
+        self._queue.extend(checked)  # all or nothing: a bad flight queues none
 
     def clear_queue(self) -> None:
         """Drop the flights still waiting in the queue."""
