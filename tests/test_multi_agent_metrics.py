@@ -7,7 +7,7 @@ from freeflight.multi_agent_vec_env import ScenarioSummary
 from freeflight.pilots import HeuristicPilot
 from stable_baselines3 import DQN
 
-from experiments.multi_agent import ATTACKED_AIRCRAFT, play_flights
+from experiments.multi_agent import ATTACKED_AIRCRAFT, GRADIENT_STEPS, aircraft_rows, play_flights, training_specs
 from experiments.multi_agent_metrics import flight_metrics, paired_difference
 from sb3_safedqn.attacks import FGSM, Always, VecAttack
 from sb3_safedqn.evaluation import EpisodeRecords, evaluate_safety
@@ -80,3 +80,17 @@ def test_one_compromised_aircraft_per_scenario():
     is_target = np.asarray(metrics.records.seeds) % n == ATTACKED_AIRCRAFT
     assert (attacked[is_target] == np.asarray(metrics.records.decisions)[is_target]).all()  # always, on its row
     assert (attacked[~is_target] == 0).all()
+
+
+def test_training_specs_share_one_model_over_every_aircraft():
+    specs = training_specs(400_000, seeds=[0], models=["SafeDQN-X", "DQN-X"])
+    safe, dqn = specs
+    assert [s.name for s in specs] == ["MA-SafeDQN-X-seed0", "MA-DQN-X-seed0"]
+    assert safe.n_envs == dqn.n_envs == 40 and safe.vec_env == "experiments.multi_agent:aircraft_rows"
+    assert safe.hyperparameters["safety_threshold"] == "mean" and "safety_threshold" not in dqn.hyperparameters
+    assert safe.hyperparameters["gradient_steps"] == GRADIENT_STEPS == 5  # one update per 8 transitions, as the YAML
+    assert safe.env_kwargs["n_aircraft"] == 10 and safe.env_kwargs["n_routes"] == 0
+    venv = aircraft_rows(40, **safe.env_kwargs)
+    assert venv.num_envs == 40 and venv.n_scenarios == 4
+    with pytest.raises(ValueError, match="multiple of n_aircraft"):
+        aircraft_rows(45, n_aircraft=10)

@@ -9,7 +9,7 @@ from freeflight.info import INFO_KEYS
 from freeflight.pilots import HeuristicPilot
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from stable_baselines3 import DQN
+from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.vec_env import VecMonitor
 
 from sb3_safedqn.evaluation import evaluate_safety
@@ -171,6 +171,14 @@ def test_sb3_trains_one_shared_model_on_every_aircraft():
     model.learn(1_500)
     assert model.replay_buffer.size() == 1_500 // 10 and model.num_timesteps == 1_500
     assert len(model.ep_info_buffer) > 0  # flights ended and were counted per row
+
+
+def test_ppo_trains_on_every_aircraft_with_the_same_rows():
+    venv = VecMonitor(freeflight.FreeFlightMultiAgentVecEnv(2, 4, max_steps=40))
+    model = PPO("MlpPolicy", venv, n_steps=16, batch_size=64, n_epochs=1, seed=0)
+    model.learn(2 * 16 * 8)
+    assert model.num_timesteps == 256 and (model.rollout_buffer.buffer_size, model.rollout_buffer.n_envs) == (16, 8)
+    assert len(model.ep_info_buffer) > 0
 
 
 def test_evaluate_safety_counts_flights_as_the_parallel_env_plays_them():
