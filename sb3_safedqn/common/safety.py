@@ -77,6 +77,16 @@ class ThresholdRule:
         self.is_margin = kind in ("margin", "mean-margin")
 
     @property
+    def kind(self) -> str:
+        """The rule's kind: ``"mean"``, ``"median"``, ``"quantile"``, ``"margin"``, ``"mean-margin"``, ``"fixed"`` or ``"callable"``."""
+        return self._kind
+
+    @property
+    def parameter(self) -> Any:
+        """The rule's parameter: q of a quantile, the number of a fixed rule, the callable (None otherwise)."""
+        return self._parameter
+
+    @property
     def margin(self) -> float | None:
         """tau of a margin rule, in the units of the safety reward (inf for a ``p%`` margin before any penalty)."""
         if self._kind not in ("margin", "mean-margin"):

@@ -187,11 +187,15 @@ class SafetyMetrics:
     attack_frequency: float | None
     ci: dict[str, tuple[float, float]]
     records: EpisodeRecords
+    #: decisions certified robust at ``evaluate_safety``'s ``certify_epsilon`` / decisions (None: not asked)
+    certified_rate: float | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready summary (without the per-episode records)."""
+        """JSON-ready summary (without the per-episode records); ``certified_rate`` only when it was measured."""
         out = {name: getattr(self, name) for name in ("episodes", *RATE_NAMES, "mean_steps", "mean_score", "attack_frequency")}
         out["ci"] = {name: list(interval) for name, interval in self.ci.items()}
+        if self.certified_rate is not None:
+            out["certified_rate"] = self.certified_rate
         return out
 
     def __str__(self) -> str:
@@ -216,4 +220,6 @@ class SafetyMetrics:
         ]
         if self.attack_frequency is not None:
             lines.append(f"attack freq.    {100 * self.attack_frequency:.2f}%")
+        if self.certified_rate is not None:
+            lines.append(f"certified       {100 * self.certified_rate:.2f}% of decisions")
         return "\n".join(lines)

@@ -18,6 +18,7 @@ the env's rows (a "dealer"):
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -25,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_safedqn._checks import check_integer
+from sb3_safedqn._checks import check_integer, check_real
 from sb3_safedqn.evaluation.protocols import CleanDecisions, Predictor, Scenario, ScenarioQueue
 from sb3_safedqn.evaluation.records import EpisodeRecords, EpisodeTally, OutcomeKeys, SafetyMetrics
 from sb3_safedqn.evaluation.statistics import summarize
@@ -50,6 +51,7 @@ def evaluate_safety(
     conflict_key: str | None = "is_conflict",
     safety_key: str | None = None,
     max_episode_steps: int | None = 100_000,
+    certify_epsilon: float | None = None,
 ) -> SafetyMetrics:
     """Run episodes and measure the safety metrics.
 
@@ -78,6 +80,11 @@ def evaluate_safety(
         conflict rate is None.
     :param max_episode_steps: decisions after which an episode that has not ended raises a
         ``RuntimeError`` (an env without a time limit would otherwise never return); None: no guard.
+    :param certify_epsilon: also certify every decision at this l-inf radius
+        (:func:`sb3_safedqn.robust.certify`, on the observations the model acted on, within the
+        bounds of the observations it sees) and report ``certified_rate``, the fraction of the
+        evaluated decisions certified. The model must be one ``certify`` covers (a DQN-like model
+        with an MLP policy). None (default): not measured.
     """
     if not isinstance(model, Predictor):
         raise TypeError(f"model must have SB3's predict(observation, ...), got {type(model).__name__}")
@@ -87,6 +94,8 @@ def evaluate_safety(
     guard = None if max_episode_steps is None else check_integer(max_episode_steps, "max_episode_steps", minimum=1)
     check_integer(n_bootstrap, "n_bootstrap", minimum=0)
     check_integer(ci_seed, "ci_seed", minimum=0)
+    if certify_epsilon is not None:
+        certify_epsilon = check_real(certify_epsilon, "certify_epsilon", low=0.0, meaning="an l-inf radius")
     plan = make_plan(n_episodes, seeds, options, scenarios)
     dealer: _Dealer
     if isinstance(env, VecEnv):
@@ -99,8 +108,43 @@ def evaluate_safety(
         def decide(obs: Any) -> Any:
             return model.predict(obs, deterministic=deterministic)[0]
 
+    counter = None
+    if certify_epsilon is not None:
+        counter = _CertifiedDecisions(model, env, dealer, certify_epsilon)
+        decide = counter.wrap(decide)
     records = play(dealer, decide, plan, keys, guard)
-    return summarize(records, n_bootstrap=n_bootstrap, ci_seed=ci_seed)
+    metrics = summarize(records, n_bootstrap=n_bootstrap, ci_seed=ci_seed)
+    return metrics if counter is None else dataclasses.replace(metrics, certified_rate=counter.rate)
+
+
+class _CertifiedDecisions:
+    """Certifies the decisions of the rows that play a scenario of the plan, and counts them."""
+
+    def __init__(self, model: Any, env: gym.Env | VecEnv, dealer: _Dealer, epsilon: float) -> None:
+        from sb3_safedqn.robust import DecisionBounds  # the robust package imports the algorithms
+
+        self.model, self.dealer, self.epsilon = model, dealer, epsilon
+        self.env = env if isinstance(env, VecEnv) else None
+        self.decision = DecisionBounds(model)
+        self.decisions = self.certified = 0
+
+    def wrap(self, decide: Callable[[Any], Any]) -> Callable[[Any], Any]:
+        from sb3_safedqn.robust import certify
+
+        def certified_decide(obs: Any) -> Any:
+            rows = [i for i, index in enumerate(self.dealer.playing) if index is not None]
+            if rows:
+                batch = np.asarray(obs)[None] if self.env is None else np.asarray(obs)[rows]
+                certified = certify(self.model, batch, self.epsilon, env=self.env, decision=self.decision)
+                self.decisions += len(batch)
+                self.certified += int(certified.sum())
+            return decide(obs)
+
+        return certified_decide
+
+    @property
+    def rate(self) -> float:
+        return self.certified / self.decisions if self.decisions else 0.0
 
 
 def make_plan(

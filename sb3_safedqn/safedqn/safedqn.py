@@ -28,6 +28,8 @@ from sb3_safedqn.common.buffers import (
 from sb3_safedqn.common.resume import ResumableOffPolicy
 from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, ThresholdSpec, safe_actions
 from sb3_safedqn.explanation import SafetyExplanation, build_explanation
+from sb3_safedqn.robust.regularizers import RobustTraining
+from sb3_safedqn.robust.training import RobustTrainingMixin, check_robust
 from sb3_safedqn.safedqn.policies import (
     GOAL,
     SAFETY,
@@ -90,7 +92,7 @@ class _NotASafeDQNPolicy(ValueError):
     """SafeDQN was given (or a file holds) a policy that is not a SafeDQNPolicy."""
 
 
-class SafeDQN(ResumableOffPolicy, DQN):
+class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
     """
     Safety-aware Deep Q-Network (SafeDQN), after Wang et al., "Explainable and Safe Reinforcement
     Learning for Autonomous Air Mobility" (IEEE T-ITS).
@@ -115,6 +117,10 @@ class SafeDQN(ResumableOffPolicy, DQN):
         picks) or ``"independent"`` (each head bootstraps from its own max, like the reference code).
     :param safe_exploration: draw the epsilon-greedy random actions from the safe set only
         (after ``learning_starts``; warm-up actions stay uniform).
+    :param robust: robust training against observation attacks: an
+        :class:`~sb3_safedqn.robust.SARegularizer` (adds the regulariser to the TD losses) or an
+        :class:`~sb3_safedqn.robust.AdversarialTraining` (TD losses on perturbed observations);
+        None (default) trains as before. See docs/robustness.md.
 
     See :class:`~stable_baselines3.dqn.DQN` for the other parameters. ``n_steps > 1`` is refused:
     n-step returns would need the two reward streams accumulated separately.
@@ -161,6 +167,7 @@ class SafeDQN(ResumableOffPolicy, DQN):
         safety_threshold: ThresholdSpec = DEFAULT_THRESHOLD,
         bootstrap: str = "joint",
         safe_exploration: bool = False,
+        robust: RobustTraining | None = None,
         _init_setup_model: bool = True,
     ) -> None:
         # An env id is made here, as SB3 would make it, so that it meets the same checks as an env object.
@@ -186,6 +193,7 @@ class SafeDQN(ResumableOffPolicy, DQN):
         self.safety_key = safety_key
         self.bootstrap = bootstrap
         self.safe_exploration = bool(safe_exploration)
+        self.robust = check_robust(robust)
         self._reset_decision_stats()
         super().__init__(
             policy,
@@ -235,6 +243,7 @@ class SafeDQN(ResumableOffPolicy, DQN):
             )
         self.replay_buffer_kwargs = {**self.replay_buffer_kwargs, "safety_key": self.safety_key}
         super()._setup_model()
+        self._setup_robust()
 
     @property
     def safety_threshold(self) -> ThresholdSpec:
@@ -291,10 +300,16 @@ class SafeDQN(ResumableOffPolicy, DQN):
         self._update_learning_rate(self.policy.optimizer)
         parameters = list(self.q_net.parameters())
         logged = []
+        bounds = self.observation_bounds() if self.robust is not None else None
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            robust = self._robust_batch(data.observations, bounds)  # type: ignore[arg-type]
+            if robust is not None:  # adversarial training trains on perturbed observations
+                data = data._replace(observations=robust.observations)
             losses = safe_td_losses(self.q_net, self.q_net_target, data, self.gamma, self.bootstrap)  # type: ignore[arg-type]
             loss = losses.goal_loss + losses.safety_loss
+            if robust is not None and robust.loss is not None:
+                loss = loss + robust.loss
             self.policy.optimizer.zero_grad()
             loss.backward()
             th.nn.utils.clip_grad_norm_(parameters, self.max_grad_norm)
@@ -307,6 +322,7 @@ class SafeDQN(ResumableOffPolicy, DQN):
         self.logger.record("train/safety_loss", safety_loss)
         self.logger.record("train/loss", goal_loss + safety_loss)
         self.logger.record("train/safety_value", safety_value)
+        self._record_robust(bounds)
 
     def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any,
                           reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:  # fmt: skip

@@ -22,8 +22,7 @@ from typing import Any
 #: A DQN subclass without a sampler of its own (in :data:`SAMPLERS`) tunes with rl-zoo3's DQN sampler.
 ALGORITHMS: dict[str, str] = {
     "safedqn": "sb3_safedqn:SafeDQN",
-    # RobustDQN registers here once it exists (a DQN subclass: it tunes with DQN's sampler):
-    # "robustdqn": "sb3_safedqn:RobustDQN",
+    "robustdqn": "sb3_safedqn:RobustDQN",  # a DQN subclass: it tunes with DQN's sampler
 }
 
 #: Optuna samplers and converters for -optimize, by algorithm: "package.module:function".

@@ -1,0 +1,77 @@
+"""certify: which decisions of a model provably survive every l-inf perturbation of a given size."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_safedqn._checks import check_real
+from sb3_safedqn.attacks.wrapper import _model_side_bounds
+from sb3_safedqn.robust.bounds import observation_box
+from sb3_safedqn.robust.decision import DecisionBounds
+
+#: Relative slack for float32 rounding: the bounds are computed in float64 over a box widened by
+#: WIDEN, and a decision counts as certified only when its violation bound is below
+#: -TOLERANCE * (1 + the largest |Q| at the observation), so that the float32 network the model
+#: acts with cannot round its way across a tie the float64 bound excluded.
+WIDEN, TOLERANCE = 1e-6, 1e-5
+
+
+def certify(
+    model: Any,
+    observations: np.ndarray,
+    epsilon: float,
+    env: VecEnv | None = None,
+    decision: DecisionBounds | None = None,
+) -> np.ndarray:
+    """Whether each observation's action is provably the same for every perturbation within ``epsilon``.
+
+    The perturbations are the l-inf ball of radius ``epsilon`` around the observation, clipped to
+    the bounds of the observations the model sees: the observation space's, or, with ``env``, those
+    mapped through its ``VecNormalize`` / ``VecFrameStack`` (as :class:`~sb3_safedqn.attacks.VecAttack`
+    clips). The action is the model's deterministic one (for a SafeDQN, the safety rule's, with the
+    threshold bounded too: docs/robustness.md). Sound: a certified decision cannot be flipped by
+    any attack in the ball, in exact arithmetic and, with the rounding slack, for the float32
+    network; not complete: an uncertified decision may still be robust.
+
+    :param model: a DQN (or RobustDQN, or another DQN subclass with an MLP ``q_net``) or a SafeDQN.
+    :param observations: a batch (batch, *obs_shape), or one observation, in the units the model sees.
+    :param epsilon: the l-inf radius, >= 0.
+    :param env: the VecEnv whose bounds (after its wrappers) clip the ball; default the model's observation space.
+    :param decision: reuse the model's :class:`~sb3_safedqn.robust.DecisionBounds` (built otherwise).
+    :return: a bool array, one entry per observation.
+    :raises ValueError: for a non-Discrete action space, an unsupported network (CNN, Dict
+        observations, a non-monotone activation) or a callable safety threshold.
+    """
+    epsilon = check_real(epsilon, "epsilon", low=0.0, meaning="an l-inf radius")
+    decision = DecisionBounds(model) if decision is None else decision
+    space = model.observation_space
+    assert isinstance(space, spaces.Box)  # DecisionBounds checked it
+    obs = np.asarray(observations)
+    single = obs.shape == space.shape
+    if single:
+        obs = obs[None]
+    if obs.shape[1:] != space.shape:
+        raise ValueError(f"observations must have shape (batch, *{space.shape}) or {space.shape}, got {obs.shape}")
+    low, high = _model_side_bounds(env) if env is not None else (space.low, space.high)
+    device = model.device
+    obs32 = th.as_tensor(obs, dtype=th.float32, device=device)
+    policy = model.policy
+    was_training = policy.training
+    policy.set_training_mode(False)
+    try:
+        with th.no_grad():
+            clean = decision.decide(obs32)
+            box = observation_box(
+                obs32.double(), epsilon, *(th.as_tensor(np.asarray(b, np.float64), device=device) for b in (low, high)),
+                widen=WIDEN,
+            )
+            violation = decision.violation_bound(box, clean, dtype=th.float64)
+            certified = violation < -TOLERANCE * (1.0 + clean.scale.double())
+    finally:
+        policy.set_training_mode(was_training)
+    return certified.cpu().numpy()

@@ -1,0 +1,182 @@
+"""Robust training objects (one parameter, ``robust=``, of SafeDQN and RobustDQN) and SA-DQN's regulariser."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import torch as th
+
+from sb3_safedqn._checks import check_integer, check_real, is_real
+from sb3_safedqn.attacks.perturbations import project
+from sb3_safedqn.robust.bounds import observation_box
+from sb3_safedqn.robust.decision import CleanDecision, DecisionBounds
+
+SOLVERS = ("pgd", "ibp")
+EpsilonSchedule = float | tuple[float, float] | None
+
+
+class RobustBatch(NamedTuple):
+    """What a robust training object returns for one replay batch."""
+
+    observations: th.Tensor  # the observations the TD loss trains on (perturbed by adversarial training)
+    loss: th.Tensor | None  # the extra loss (the regulariser), or None
+    clean: CleanDecision  # the model's decisions on the batch's clean observations
+
+
+class RobustTraining:
+    """Base class of the ``robust=`` objects: an l-inf budget ``epsilon`` with a linear ramp.
+
+    :param epsilon: the l-inf budget at the end of the ramp, in the units of the observations the
+        model sees (after ``VecNormalize``, if any), >= 0.
+    :param epsilon_schedule: how epsilon grows over training, as a function of SB3's progress
+        (``1 - progress_remaining``, the fraction of ``learn``'s total timesteps done): a pair
+        ``(start, end)`` of fractions (0 until ``start``, linear up to ``epsilon`` at ``end``), a
+        single fraction ``f`` (the ramp ``(0, f)``), or None (the full epsilon from the start).
+    """
+
+    def __init__(self, epsilon: float, epsilon_schedule: EpsilonSchedule = None) -> None:
+        self.epsilon = check_real(epsilon, "epsilon", low=0.0, meaning="an l-inf budget")
+        self.epsilon_schedule = _check_schedule(epsilon_schedule)
+
+    def epsilon_at(self, progress_remaining: float) -> float:
+        """The budget at SB3's ``_current_progress_remaining`` (1 at the start of training, 0 at the end)."""
+        if self.epsilon_schedule is None:
+            return self.epsilon
+        start, end = self.epsilon_schedule
+        done = 1.0 - float(progress_remaining)
+        if end == start:
+            return self.epsilon if done >= start else 0.0
+        return self.epsilon * min(max((done - start) / (end - start), 0.0), 1.0)
+
+    def setup(self, model: Any) -> DecisionBounds:
+        """Check that ``model`` can be trained this way; return its decision bounds.
+
+        :raises ValueError: for a non-Discrete action space, an unsupported network, a callable threshold.
+        """
+        return DecisionBounds(model)
+
+    def batch(self, decision: DecisionBounds, observations: th.Tensor, epsilon: float, low: th.Tensor,
+              high: th.Tensor) -> RobustBatch:  # fmt: skip
+        """Robust training's part in one gradient step (called inside ``train``, with gradients on)."""
+        raise NotImplementedError
+
+    def _fields(self) -> str:
+        return f"epsilon={self.epsilon}, epsilon_schedule={self.epsilon_schedule}"
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self._fields()})"
+
+    def __eq__(self, other: object) -> bool:
+        return type(other) is type(self) and repr(other) == repr(self)
+
+    def __hash__(self) -> int:
+        return hash(repr(self))
+
+
+def _check_schedule(schedule: EpsilonSchedule) -> tuple[float, float] | None:
+    if schedule is None:
+        return None
+    if is_real(schedule):
+        schedule = (0.0, schedule)  # type: ignore[assignment]
+    if not (isinstance(schedule, (tuple, list)) and len(schedule) == 2 and all(is_real(f) for f in schedule)):
+        raise ValueError(
+            f"epsilon_schedule must be None, a fraction f of training (a linear ramp over the first f) or a pair "
+            f"(start, end) of fractions, got {schedule!r}"
+        )
+    start, end = (check_real(f, "an epsilon_schedule fraction", 0.0, 1.0) for f in schedule)
+    if start > end:
+        raise ValueError(f"epsilon_schedule (start, end) needs start <= end, got {schedule!r}")
+    return start, end
+
+
+class SARegularizer(RobustTraining):
+    """SA-DQN's regulariser (Zhang et al., NeurIPS 2020), extended to SafeDQN's two heads and its threshold rule.
+
+    For each replay observation x, with a* the model's action there, the loss adds
+    ``weight * mean(max(R_B(x) + kappa, 0))``, where R_B(x) is the largest *violation* of the decision
+    over the l-inf ball B of radius epsilon around x (within the observation bounds): for a DQN
+    ``max_{x' in B, b != a*} Q(x', b) - Q(x', a*)``, SA-DQN's action margin; for a SafeDQN the
+    violation also covers a*'s margin to the safety threshold and the other actions' (see
+    :mod:`sb3_safedqn.robust.decision` and docs/robustness.md). The hinge is SA-DQN's
+    ``max(R, -kappa)`` shifted by kappa (the same gradient), so the loss is 0 once every sample's
+    decision holds with margin kappa; at epsilon 0 it is 0, as in SA-DQN.
+
+    :param epsilon: the l-inf budget (see :class:`RobustTraining`).
+    :param kappa: the hinge's margin (>= 0): violations below -kappa are not penalised.
+    :param solver: ``"pgd"`` (the inner maximum found by projected gradient ascent on R, SA-PGD) or
+        ``"ibp"`` (bounded by interval bound propagation, SA-Convex's cheaper relative; sound).
+    :param pgd_steps: PGD steps for ``solver="pgd"`` (step size 2.5 * epsilon / steps, random start).
+    :param epsilon_schedule: see :class:`RobustTraining`; default a linear ramp over the first half of training.
+    :param weight: the regulariser's coefficient in the loss (SA-DQN's kappa), >= 0.
+    """
+
+    def __init__(
+        self,
+        epsilon: float,
+        kappa: float = 0.5,
+        solver: str = "ibp",
+        pgd_steps: int = 10,
+        epsilon_schedule: EpsilonSchedule = 0.5,
+        weight: float = 0.1,
+    ) -> None:
+        super().__init__(epsilon, epsilon_schedule)
+        self.kappa = check_real(kappa, "kappa", low=0.0, meaning="the hinge margin")
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        self.solver = solver
+        self.pgd_steps = check_integer(pgd_steps, "pgd_steps", minimum=1)
+        self.weight = check_real(weight, "weight", low=0.0)
+
+    def _fields(self) -> str:
+        return (f"epsilon={self.epsilon}, kappa={self.kappa}, solver={self.solver!r}, pgd_steps={self.pgd_steps}, "
+                f"epsilon_schedule={self.epsilon_schedule}, weight={self.weight}")  # fmt: skip
+
+    def batch(self, decision: DecisionBounds, observations: th.Tensor, epsilon: float, low: th.Tensor,
+              high: th.Tensor) -> RobustBatch:  # fmt: skip
+        clean = decision.decide(observations)
+        return RobustBatch(observations, self.loss(decision, observations, clean, epsilon, low, high), clean)
+
+    def worst_violation(self, decision: DecisionBounds, observations: th.Tensor, clean: CleanDecision, epsilon: float,
+                        low: th.Tensor, high: th.Tensor) -> th.Tensor:  # fmt: skip
+        """R_B per observation: its IBP upper bound, or its value at the point PGD finds (differentiable in the weights)."""
+        if self.solver == "ibp":
+            return decision.violation_bound(observation_box(observations, epsilon, low, high), clean)
+        adversarial = violation_pgd(decision, observations, clean, epsilon, low, high, self.pgd_steps)
+        return decision.violation(adversarial, clean)
+
+    def loss(self, decision: DecisionBounds, observations: th.Tensor, clean: CleanDecision, epsilon: float,
+             low: th.Tensor, high: th.Tensor) -> th.Tensor:  # fmt: skip
+        """``weight * mean(max(R_B + kappa, 0))``; exactly 0 at epsilon 0."""
+        if epsilon < th.finfo(th.float32).tiny:
+            return observations.new_zeros(())
+        violation = self.worst_violation(decision, observations, clean, epsilon, low, high)
+        return self.weight * th.clamp(violation + self.kappa, min=0.0).mean()
+
+
+def violation_pgd(decision: DecisionBounds, observations: th.Tensor, clean: CleanDecision, epsilon: float,
+                  low: th.Tensor, high: th.Tensor, steps: int, restarts: int = 1,
+                  generator: th.Generator | None = None) -> th.Tensor:  # fmt: skip
+    """Observations in the ball (and the bounds) that ascend the decision's violation R by PGD.
+
+    Sign-gradient steps of 2.5 * epsilon / steps from a uniform random start, projected after each
+    step (as :class:`~sb3_safedqn.attacks.PGD`); with ``restarts`` > 1, the start whose end point has
+    the largest violation, per observation. Gradients are taken with respect to the observations only.
+    """
+    step_size = 2.5 * epsilon / steps
+    best, best_violation = observations.detach(), None
+    for _ in range(restarts):
+        noise = th.rand(observations.shape, generator=generator, dtype=observations.dtype, device=observations.device)
+        x = project(observations + epsilon * (2 * noise - 1), observations, epsilon, low, high).detach()
+        for _ in range(steps):
+            x.requires_grad_(True)
+            (gradient,) = th.autograd.grad(decision.violation(x, clean).sum(), x)
+            x = project(x.detach() + step_size * gradient.sign(), observations, epsilon, low, high).detach()
+        with th.no_grad():
+            value = decision.violation(x, clean)
+        if best_violation is None:
+            best, best_violation = x, value
+        else:
+            better = value > best_violation
+            best = th.where(better.view(-1, *([1] * (x.dim() - 1))), x, best)
+            best_violation = th.maximum(value, best_violation)
+    return best.detach()
