@@ -78,7 +78,7 @@ class ThresholdRule:
 
     @property
     def kind(self) -> str:
-        """The rule's kind: ``"mean"``, ``"median"``, ``"quantile"``, ``"margin"``, ``"mean-margin"``, ``"fixed"`` or ``"callable"``."""
+        """The rule's kind: "mean", "median", "quantile", "margin", "mean-margin", "fixed" or "callable"."""
         return self._kind
 
     @property

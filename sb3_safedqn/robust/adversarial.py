@@ -59,7 +59,9 @@ class AdversarialTraining(RobustTraining):
         decision = super().setup(model)
         targets = find_adapter(model).targets
         if self.target not in targets:
-            raise ValueError(f"target {self.target!r} is not available for {type(model).__name__}; its targets: {list(targets)}")
+            raise ValueError(
+                f"target {self.target!r} is not available for {type(model).__name__}; its targets: {list(targets)}"
+            )
         return decision
 
     def batch(self, decision: DecisionBounds, observations: th.Tensor, epsilon: float, low: th.Tensor,

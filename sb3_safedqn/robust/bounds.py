@@ -168,7 +168,9 @@ class NetworkBounds:
     def _pairs(weight: th.Tensor, bias: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Weights (h, n*n) and biases (n*n) of every difference ``f_a - f_j`` (row-major in a, j)."""
         h, n = weight.shape
-        return (weight.unsqueeze(2) - weight.unsqueeze(1)).reshape(h, n * n), (bias.unsqueeze(1) - bias.unsqueeze(0)).reshape(-1)
+        return (weight.unsqueeze(2) - weight.unsqueeze(1)).reshape(h, n * n), (bias.unsqueeze(1) - bias.unsqueeze(0)).reshape(
+            -1
+        )
 
     def pair_bounds(self, low: th.Tensor, high: th.Tensor, dtype: th.dtype = th.float32) -> PairBounds:
         """Bounds over the boxes ``[low, high]`` (batch, *obs_shape), differentiable in the network's weights.
@@ -230,13 +232,13 @@ class NetworkBounds:
         for name, head in (("goal", GOAL), ("safety", SAFETY)):
             index = head if self.q_net.n_trunks == 2 else 0
             bounds[name] = self._head_values(_Box(latent.mid[index], latent.rad[index]), head, dtype)
-        bounds["total"] = Interval(bounds["goal"].lower + bounds["safety"].lower, bounds["goal"].upper + bounds["safety"].upper)
+        bounds["total"] = Interval(
+            bounds["goal"].lower + bounds["safety"].lower, bounds["goal"].upper + bounds["safety"].upper
+        )
         return bounds
 
 
-def observation_box(
-    observations: th.Tensor, epsilon: float, low: th.Tensor, high: th.Tensor, widen: float = 0.0
-) -> Interval:
+def observation_box(observations: th.Tensor, epsilon: float, low: th.Tensor, high: th.Tensor, widen: float = 0.0) -> Interval:
     """The l-inf ball of radius ``epsilon`` around each observation, clipped to the bounds ``[low, high]``.
 
     Both ends are clipped into the bounds, as the attacks clip (so an observation outside the bounds

@@ -67,7 +67,9 @@ def certify(
         with th.no_grad():
             clean = decision.decide(obs32)
             box = observation_box(
-                obs32.double(), epsilon, *(th.as_tensor(np.asarray(b, np.float64), device=device) for b in (low, high)),
+                obs32.double(),
+                epsilon,
+                *(th.as_tensor(np.asarray(b, np.float64), device=device) for b in (low, high)),
                 widen=WIDEN,
             )
             violation = decision.violation_bound(box, clean, dtype=th.float64)

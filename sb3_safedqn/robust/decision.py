@@ -60,7 +60,9 @@ class DecisionBounds:
                 f"got {getattr(model, 'action_space', None)}"
             )
         if not hasattr(model, "q_net"):
-            raise ValueError(f"robust training and certification need a DQN-like model with a q_net, got {type(model).__name__}")
+            raise ValueError(
+                f"robust training and certification need a DQN-like model with a q_net, got {type(model).__name__}"
+            )
         self.model = model
         self.network = NetworkBounds(model.q_net)
         self.rule: ThresholdRule | None = model.q_net.threshold if self.network.multi_head else None

@@ -61,7 +61,9 @@ class RobustTrainingMixin:
             assert isinstance(space, spaces.Box)
             low, high = space.low, space.high
         device = self.device  # type: ignore[attr-defined]
-        return th.as_tensor(np.asarray(low, dtype=np.float32), device=device), th.as_tensor(np.asarray(high, dtype=np.float32), device=device)
+        return th.as_tensor(np.asarray(low, dtype=np.float32), device=device), th.as_tensor(
+            np.asarray(high, dtype=np.float32), device=device
+        )
 
     def _robust_batch(self, observations: th.Tensor, bounds: tuple[th.Tensor, th.Tensor] | None) -> RobustBatch | None:
         """Robust training's share of one gradient step, or None without ``robust``."""
