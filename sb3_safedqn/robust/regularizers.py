@@ -21,6 +21,8 @@ class RobustBatch(NamedTuple):
     observations: th.Tensor  # the observations the TD loss trains on (perturbed by adversarial training)
     loss: th.Tensor | None  # the extra loss (the regulariser), or None
     clean: CleanDecision  # the model's decisions on the batch's clean observations
+    #: (batch,) bool: certified by IBP at the step's epsilon, where the step computed it anyway (else None)
+    certified: th.Tensor | None = None
 
 
 class RobustTraining:
@@ -134,7 +136,11 @@ class SARegularizer(RobustTraining):
     def batch(self, decision: DecisionBounds, observations: th.Tensor, epsilon: float, low: th.Tensor,
               high: th.Tensor) -> RobustBatch:  # fmt: skip
         clean = decision.decide(observations)
-        return RobustBatch(observations, self.loss(decision, observations, clean, epsilon, low, high), clean)
+        if epsilon < th.finfo(th.float32).tiny:
+            return RobustBatch(observations, observations.new_zeros(()), clean)
+        violation = self.worst_violation(decision, observations, clean, epsilon, low, high)
+        certified = (violation < 0).detach() if self.solver == "ibp" else None  # the IBP bound is the certificate
+        return RobustBatch(observations, self._hinge(violation), clean, certified)
 
     def worst_violation(self, decision: DecisionBounds, observations: th.Tensor, clean: CleanDecision, epsilon: float,
                         low: th.Tensor, high: th.Tensor) -> th.Tensor:  # fmt: skip
@@ -149,7 +155,9 @@ class SARegularizer(RobustTraining):
         """``weight * mean(max(R_B + kappa, 0))``; exactly 0 at epsilon 0."""
         if epsilon < th.finfo(th.float32).tiny:
             return observations.new_zeros(())
-        violation = self.worst_violation(decision, observations, clean, epsilon, low, high)
+        return self._hinge(self.worst_violation(decision, observations, clean, epsilon, low, high))
+
+    def _hinge(self, violation: th.Tensor) -> th.Tensor:
         return self.weight * th.clamp(violation + self.kappa, min=0.0).mean()
 
 

@@ -41,7 +41,7 @@ class RobustTrainingMixin:
         check_robust(self.robust)
         self._robust_decision = None if self.robust is None else self.robust.setup(self)
         self._robust_logs: list[th.Tensor] = []
-        self._robust_last: tuple[th.Tensor, CleanDecision] | None = None
+        self._robust_last: tuple[th.Tensor, CleanDecision, th.Tensor | None] | None = None
 
     @property
     def robust_epsilon(self) -> float:
@@ -76,7 +76,7 @@ class RobustTrainingMixin:
         result = self.robust.batch(self._robust_decision, observations.float(), epsilon, *bounds)
         if result.loss is not None:
             self._robust_logs.append(result.loss.detach())
-        self._robust_last = (observations, result.clean)
+        self._robust_last = (observations, result.clean, result.certified)
         return result
 
     def _record_robust(self, bounds: tuple[th.Tensor, th.Tensor] | None) -> None:
@@ -88,11 +88,12 @@ class RobustTrainingMixin:
         if self._robust_logs:
             logger.record("train/robust_loss", float(th.stack(self._robust_logs).mean()))
         logger.record("train/robust_epsilon", epsilon)
-        observations, clean = self._robust_last
+        observations, clean, certified = self._robust_last
         assert bounds is not None and self._robust_decision is not None
-        with th.no_grad():
-            box = observation_box(observations.float(), epsilon, *bounds)
-            certified = self._robust_decision.violation_bound(box, clean) < 0
+        if certified is None:  # not a by-product of the step (PGD, adversarial training): one IBP pass
+            with th.no_grad():
+                box = observation_box(observations.float(), epsilon, *bounds)
+                certified = self._robust_decision.violation_bound(box, clean) < 0
         logger.record("train/certified_fraction", float(certified.float().mean()))
         self._robust_logs, self._robust_last = [], None
 
