@@ -87,7 +87,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (on a shared 2-core machine, 2 threads contend)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
-    print(f"learn() CPU microseconds per transition, median of {args.repeats} interleaved chunks of {args.chunk} ({machine()})")
+    print(
+        f"learn() CPU microseconds per transition, median of {args.repeats} interleaved chunks of {args.chunk} ({machine()})"
+    )
     for setting in SETTINGS if args.setting == "both" else [args.setting]:
         times = measure(setting, args.repeats, args.chunk)
         print(f"  {setting}: {'model':<24} {'us/transition':>14} {'x SafeDQN':>10} {'x DQN':>7}")

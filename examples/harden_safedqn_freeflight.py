@@ -52,11 +52,17 @@ def main(timesteps: int, epsilon: float, n_scenarios: int, seed: int) -> None:
     print("|---|---|---|---|---|---|")
     for name, model in models.items():
         clean = evaluate_safety(
-            model, FreeFlightVecEnv(50, **SETTINGS.eval_env_kwargs), scenarios=scenarios, certify_epsilon=epsilon, n_bootstrap=0
+            model,
+            FreeFlightVecEnv(50, **SETTINGS.eval_env_kwargs),
+            scenarios=scenarios,
+            certify_epsilon=epsilon,
+            n_bootstrap=0,
         )
         rows = [("clean", clean)]
         for target in ("goal", "safety", "total"):
-            env = VecAttack(FreeFlightVecEnv(50, **SETTINGS.eval_env_kwargs), model, PGD(epsilon, steps=20), target=target, seed=0)
+            env = VecAttack(
+                FreeFlightVecEnv(50, **SETTINGS.eval_env_kwargs), model, PGD(epsilon, steps=20), target=target, seed=0
+            )
             rows.append((f"PGD on {target}", evaluate_safety(model, env, scenarios=scenarios, n_bootstrap=0)))
         for attack, metrics in rows:
             certified = f"{100 * metrics.certified_rate:.1f}%" if metrics.certified_rate is not None else ""

@@ -13,7 +13,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from torch import nn
 
 from sb3_safedqn import RobustDQN, SafeDQN
-from sb3_safedqn.attacks import PGD
+from sb3_safedqn.attacks import PGD, VecAttack
 from sb3_safedqn.evaluation import evaluate_safety
 from sb3_safedqn.robust import (
     AdversarialTraining,
@@ -257,6 +257,18 @@ def test_robust_training_runs_with_several_envs_and_save_load_keeps_it(tmp_path,
     assert loaded.robust == robust and loaded.robust is not robust
     assert loaded.schedule_state() == model.schedule_state()
     loaded.learn(40, reset_num_timesteps=False)  # and it keeps training robustly
+
+
+def test_training_bounds_are_those_vec_attack_clips_to_under_vec_normalize():
+    venv = VecNormalize(DummyVecEnv([lambda: SplitRewardEnv(OBS_DIM, 3)] * 2))
+    model = RobustDQN("MlpPolicy", venv, robust=SARegularizer(0.05, epsilon_schedule=None), learning_starts=20, batch_size=16,
+                      policy_kwargs={"net_arch": [16]}, seed=0)  # fmt: skip
+    model.learn(100)  # VecNormalize's statistics move away from (0, 1)
+    low, high = model.observation_bounds()
+    attack_low, attack_high = VecAttack(model.get_env(), model, PGD(0.05)).bounds()
+    np.testing.assert_allclose(low.numpy(), attack_low, rtol=1e-6)
+    np.testing.assert_allclose(high.numpy(), attack_high, rtol=1e-6)
+    assert (high.numpy() > 1.5).all()  # normalised units, not the raw space's [0, 1]
 
 
 def test_robust_dqn_without_robust_trains_exactly_as_dqn():

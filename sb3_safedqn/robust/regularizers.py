@@ -108,18 +108,23 @@ class SARegularizer(RobustTraining):
     :param solver: ``"pgd"`` (the inner maximum found by projected gradient ascent on R, SA-PGD) or
         ``"ibp"`` (bounded by interval bound propagation, SA-Convex's cheaper relative; sound).
     :param pgd_steps: PGD steps for ``solver="pgd"`` (step size 2.5 * epsilon / steps, random start).
-    :param epsilon_schedule: see :class:`RobustTraining`; default a linear ramp over the first half of training.
-    :param weight: the regulariser's coefficient in the loss (SA-DQN's kappa), >= 0.
+    :param epsilon_schedule: see :class:`RobustTraining`; default a linear ramp from 25% to 90% of
+        training (SA-DQN's Atari schedule: from 1.5M to 5.5M of 6M frames).
+    :param weight: the regulariser's coefficient in the loss (SA-DQN's kappa, whose default 0.005 this is), >= 0.
+
+    SA-DQN's hinge margin (its ``hinge_c``) is 1 on Atari, whose clipped rewards give Q-values of
+    up to about 10; the default kappa of 0.1 keeps that proportion for Q-values of order 1 (a
+    guess, not tuned here).
     """
 
     def __init__(
         self,
         epsilon: float,
-        kappa: float = 0.5,
+        kappa: float = 0.1,
         solver: str = "ibp",
         pgd_steps: int = 10,
-        epsilon_schedule: EpsilonSchedule = 0.5,
-        weight: float = 0.1,
+        epsilon_schedule: EpsilonSchedule = (0.25, 0.9),
+        weight: float = 0.005,
     ) -> None:
         super().__init__(epsilon, epsilon_schedule)
         self.kappa = check_real(kappa, "kappa", low=0.0, meaning="the hinge margin")
