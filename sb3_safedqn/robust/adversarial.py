@@ -9,7 +9,6 @@ import torch as th
 
 from sb3_safedqn._checks import check_real
 from sb3_safedqn.attacks.perturbations import PGD, Perturbation
-from sb3_safedqn.attacks.scores import find_adapter
 from sb3_safedqn.robust.decision import DecisionBounds
 from sb3_safedqn.robust.regularizers import EpsilonSchedule, RobustBatch, RobustTraining
 
@@ -57,7 +56,7 @@ class AdversarialTraining(RobustTraining):
 
     def setup(self, model: Any) -> DecisionBounds:
         decision = super().setup(model)
-        targets = find_adapter(model).targets
+        targets = decision.score_adapter.targets
         if self.target not in targets:
             raise ValueError(
                 f"target {self.target!r} is not available for {type(model).__name__}; its targets: {list(targets)}"
@@ -72,7 +71,7 @@ class AdversarialTraining(RobustTraining):
         rows = th.nonzero(th.rand(len(observations), device=observations.device) < self.probability).flatten()
         if len(rows) == 0:
             return RobustBatch(observations, None, clean)
-        model, adapter = decision.model, find_adapter(decision.model)
+        model, adapter = decision.model, decision.score_adapter
         perturbation = self._scaled(epsilon)
 
         def scores_of(x: th.Tensor) -> th.Tensor:

@@ -32,6 +32,7 @@ from typing import Any, NamedTuple
 import torch as th
 from gymnasium import spaces
 
+from sb3_safedqn.attacks.scores import ScoreAdapter, find_adapter
 from sb3_safedqn.common.safety import ThresholdRule
 from sb3_safedqn.robust.bounds import Interval, NetworkBounds, PairBounds
 
@@ -64,6 +65,7 @@ class DecisionBounds:
                 f"robust training and certification need a DQN-like model with a q_net, got {type(model).__name__}"
             )
         self.model = model
+        self._score_adapter: ScoreAdapter | None = None
         self.network = NetworkBounds(model.q_net)
         self.rule: ThresholdRule | None = model.q_net.threshold if self.network.multi_head else None
         if self.rule is not None and self.rule.kind == "callable":
@@ -72,6 +74,13 @@ class DecisionBounds:
                 "and certification need one of the named rules ('mean', 'median', 'quantile:q', 'margin:tau', "
                 "'mean-margin:tau') or a fixed number"
             )
+
+    @property
+    def score_adapter(self) -> ScoreAdapter:
+        """The attacks' scores of the model (:func:`~sb3_safedqn.attacks.find_adapter`), looked up once."""
+        if self._score_adapter is None:
+            self._score_adapter = find_adapter(self.model)
+        return self._score_adapter
 
     # ------------------------------------------------------------------ point values
     def _heads(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
@@ -165,6 +174,8 @@ def margin_bounds(rule: ThresholdRule, pairs: PairBounds) -> Interval:
     safety, vs_mean, value = pairs.safety, pairs.safety_vs_mean, pairs.safety_value
     assert safety is not None and vs_mean is not None and value is not None
     kind = rule.kind
+    if kind == "callable":
+        raise ValueError(f"the safety threshold {rule.spec!r} is a callable, which interval bounds cannot bound")
     if kind == "fixed":
         return Interval(value.lower - rule.parameter, value.upper - rule.parameter)
     if rule.is_margin and rule.margin == math.inf:
