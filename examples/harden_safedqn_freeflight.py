@@ -10,6 +10,7 @@ This is a short sanity run, not the issue's experiment (which trains at the defa
 several seeds, and evaluates 1000 scenarios): see docs/robustness.md, "Results".
 
     python examples/harden_safedqn_freeflight.py [--timesteps 50000] [--epsilon 0.03] [--scenarios 100] [--seed 0]
+        [--defences sa-ibp sa-pgd adversarial] [--kappa 0.1] [--weight 0.005]
 """
 
 import argparse
@@ -24,7 +25,7 @@ from stable_baselines3.common.vec_env import VecMonitor
 from sb3_safedqn import SafeDQN
 from sb3_safedqn.attacks import PGD, VecAttack
 from sb3_safedqn.evaluation import evaluate_safety
-from sb3_safedqn.robust import SARegularizer
+from sb3_safedqn.robust import AdversarialTraining, SARegularizer
 
 # The experiments package sits at the repository root, next to examples/; it reads hyperparams/*.yml.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -41,10 +42,22 @@ def train(robust, timesteps: int, seed: int) -> tuple[SafeDQN, float]:
     return model, time.process_time() - start
 
 
-def main(timesteps: int, epsilon: float, n_scenarios: int, seed: int) -> None:
+def defences(names: list[str], epsilon: float, kappa: float, weight: float) -> dict[str, object]:
+    every = {
+        "sa-ibp": (f"SA (IBP, kappa {kappa}, weight {weight})", lambda: SARegularizer(epsilon, kappa=kappa, weight=weight)),
+        "sa-pgd": (
+            f"SA (PGD-5, kappa {kappa}, weight {weight})",
+            lambda: SARegularizer(epsilon, kappa=kappa, weight=weight, solver="pgd", pgd_steps=5),
+        ),
+        "adversarial": ("adversarial (PGD-5, half the batch)", lambda: AdversarialTraining(PGD(epsilon, steps=5))),
+    }
+    return {f"SafeDQN-X + {every[name][0]}": every[name][1]() for name in names}
+
+
+def main(timesteps: int, epsilon: float, n_scenarios: int, seed: int, names: list[str], kappa: float, weight: float) -> None:
     scenarios = freeflight.paired_scenarios(n_scenarios, n_routes=10, base_seed=20_000)
     models = {}
-    for name, robust in (("SafeDQN-X", None), ("SafeDQN-X + SA (IBP)", SARegularizer(epsilon))):
+    for name, robust in {"SafeDQN-X": None, **defences(names, epsilon, kappa, weight)}.items():
         models[name], cpu = train(robust, timesteps, seed)
         print(f"trained {name}: {timesteps:,} transitions, seed {seed}, {cpu:.0f} s CPU", flush=True)
     print(f"\n{n_scenarios} paired scenarios with 10 routes; PGD: {epsilon}, 20 steps, random start, every decision")
@@ -79,5 +92,8 @@ if __name__ == "__main__":
     parser.add_argument("--epsilon", type=float, default=0.03)
     parser.add_argument("--scenarios", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--defences", nargs="+", choices=["sa-ibp", "sa-pgd", "adversarial"], default=["sa-ibp"])
+    parser.add_argument("--kappa", type=float, default=0.1, help="SARegularizer's hinge margin")
+    parser.add_argument("--weight", type=float, default=0.005, help="SARegularizer's weight")
     args = parser.parse_args()
-    main(args.timesteps, args.epsilon, args.scenarios, args.seed)
+    main(args.timesteps, args.epsilon, args.scenarios, args.seed, args.defences, args.kappa, args.weight)
