@@ -121,7 +121,7 @@ class _CertifiedDecisions:
     """Certifies the decisions of the rows that play a scenario of the plan, and counts them."""
 
     def __init__(self, model: Any, env: gym.Env | VecEnv, dealer: _Dealer, epsilon: float) -> None:
-        from sb3_safedqn.robust import DecisionBounds  # the robust package imports the algorithms
+        from sb3_safedqn.robust import DecisionBounds  # where used: evaluation needs the robust package only here
 
         self.model, self.dealer, self.epsilon = model, dealer, epsilon
         self.env = env if isinstance(env, VecEnv) else None
