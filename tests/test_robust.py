@@ -302,6 +302,12 @@ def test_bad_parameters_raise_clear_errors():
         AdversarialTraining(PGD(0.1), probability=1.5)
     with pytest.raises(TypeError, match="robust"):
         SafeDQN("MlpPolicy", SplitRewardEnv(), robust=0.03)
+    with pytest.raises(ValueError, match="finite"):
+        certify(safe_model(), np.full((2, OBS_DIM), np.nan, np.float32), 0.1)
+    with pytest.raises(ValueError, match="shape"):
+        certify(safe_model(), np.zeros((2, OBS_DIM + 1), np.float32), 0.1)
+    with pytest.raises(ValueError, match="epsilon"):
+        certify(safe_model(), np.zeros((2, OBS_DIM), np.float32), -0.1)
     with pytest.raises(ValueError, match="certify_epsilon"):
         evaluate_safety(safe_model(), SplitRewardEnv(OBS_DIM, N_ACTIONS), seeds=[0], certify_epsilon=-1)
 

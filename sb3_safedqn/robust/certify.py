@@ -45,7 +45,8 @@ def certify(
     :param decision: reuse the model's :class:`~sb3_safedqn.robust.DecisionBounds` (built otherwise).
     :return: a bool array, one entry per observation.
     :raises ValueError: for a non-Discrete action space, an unsupported network (CNN, Dict
-        observations, a non-monotone activation) or a callable safety threshold.
+        observations, a non-monotone activation), a callable safety threshold, or observations of
+        the wrong shape or with non-finite values.
     """
     epsilon = check_real(epsilon, "epsilon", low=0.0, meaning="an l-inf radius")
     decision = DecisionBounds(model) if decision is None else decision
@@ -57,6 +58,8 @@ def certify(
         obs = obs[None]
     if obs.shape[1:] != space.shape:
         raise ValueError(f"observations must have shape (batch, *{space.shape}) or {space.shape}, got {obs.shape}")
+    if not np.issubdtype(obs.dtype, np.number) or not np.isfinite(obs).all():
+        raise ValueError("observations must be finite numbers: a NaN or infinite observation has no ball to certify")
     low, high = _model_side_bounds(env) if env is not None else (space.low, space.high)
     device = model.device
     obs32 = th.as_tensor(obs, dtype=th.float32, device=device)
