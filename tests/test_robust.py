@@ -271,6 +271,16 @@ def test_training_bounds_are_those_vec_attack_clips_to_under_vec_normalize():
     assert (high.numpy() > 1.5).all()  # normalised units, not the raw space's [0, 1]
 
 
+@pytest.mark.parametrize("name", ["sa-pgd", "adversarial"])
+def test_robust_training_is_reproducible(name):
+    def run():
+        model = SafeDQN("MlpPolicy", SplitRewardEnv(OBS_DIM, 3), robust=ROBUST[name](), learning_starts=20, batch_size=16,
+                        policy_kwargs={"net_arch": [16]}, seed=3)  # fmt: skip
+        return th.cat([p.detach().flatten() for p in model.learn(120).policy.parameters()])
+
+    assert th.equal(run(), run())
+
+
 def test_robust_dqn_without_robust_trains_exactly_as_dqn():
     common = dict(learning_starts=20, batch_size=16, policy_kwargs={"net_arch": [16]}, seed=0, train_freq=2)
     dqn = DQN("MlpPolicy", SplitRewardEnv(OBS_DIM, 3), **common).learn(150)
