@@ -10,6 +10,8 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_safedqn._checks import check_real
+
+# The attacks' own mapping of the bounds through the wrappers: certification and the attacks clip alike.
 from sb3_safedqn.attacks.wrapper import _model_side_bounds
 from sb3_safedqn.robust.bounds import observation_box
 from sb3_safedqn.robust.decision import DecisionBounds

@@ -8,6 +8,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
+# The attacks' own mapping of the bounds through the wrappers: robust training and the attacks clip alike.
 from sb3_safedqn.attacks.wrapper import _model_side_bounds
 from sb3_safedqn.robust.bounds import observation_box
 from sb3_safedqn.robust.decision import CleanDecision, DecisionBounds
