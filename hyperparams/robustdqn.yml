@@ -1,0 +1,1 @@
+safedqn.yml
