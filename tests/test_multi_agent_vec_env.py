@@ -263,7 +263,7 @@ def test_seeding_options_get_attr_and_bad_input():
         venv.step(np.full(6, 9))
     with pytest.raises(ValueError, match="n_scenarios"):
         freeflight.FreeFlightMultiAgentVecEnv(0, 2)
-    with pytest.raises(ValueError, match="flight seed"):
+    with pytest.raises(ValueError, match="a flight's seed must be an int >= 0"):
         venv.queue_scenarios([(0, None), (-1, None)])
     with pytest.raises(TypeError, match="pair"):
         venv.queue_scenarios([3])

@@ -18,6 +18,7 @@ from freeflight.multi_agent_core import MultiAgentCore
 from freeflight.multi_agent_scenario import MultiAgentSettings, draw_airspace_scenario, draw_flight, flight_seed
 from freeflight.observation import observation_bounds
 from freeflight.settings import Setting
+from freeflight.vec_env import checked_queue
 
 #: Per-row state that ``get_attr`` reads: the aircraft's, or its airspace's.
 PER_ROW_ATTRIBUTES = (
@@ -148,22 +149,7 @@ class FreeFlightMultiAgentVecEnv(VecEnv):
             scenario ``f // n_aircraft``; seed None flies the next aircraft of an unseeded airspace.
         :param tags: optional label of each flight; ``episode_tags[row]`` tells which one a row flies.
         """
-        scenarios = list(scenarios)
-        tags = [None] * len(scenarios) if tags is None else list(tags)
-        if len(tags) != len(scenarios):
-            raise ValueError(f"got {len(tags)} tags for {len(scenarios)} flights")
-        checked = []
-        for flight, tag in zip(scenarios, tags, strict=True):
-            if isinstance(flight, str) or not isinstance(flight, Sequence) or len(flight) != 2:
-                raise TypeError(f"a flight must be a (flight seed, options) pair, got {flight!r}")
-            seed, options = flight
-            valid_seed = isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)) and seed >= 0
-            if seed is not None and not valid_seed:
-                raise ValueError(f"a flight seed must be an int >= 0 or None, got {seed!r}")
-            if options is not None and not isinstance(options, dict):
-                raise TypeError(f"a flight's options must be a dict or None, got {options!r}")
-            checked.append((None if seed is None else int(seed), options, tag))
-        self._queue.extend(checked)  # all or nothing: a bad flight queues none
+        self._queue.extend(checked_queue(scenarios, tags, noun="flight"))  # all or nothing: a bad flight queues none
 
     def clear_queue(self) -> None:
         """Drop the flights still waiting in the queue."""

@@ -27,6 +27,35 @@ SHARED_ATTRIBUTES = (
 )  # fmt: skip
 
 
+def checked_queue(
+    scenarios: Iterable[tuple[int | None, dict[str, Any] | None]], tags: Iterable[Any] | None, noun: str = "scenario"
+) -> list[tuple[int | None, dict[str, Any] | None, Any]]:
+    """The ``(seed, options, tag)`` entries of a scenario queue, every one checked before any is queued.
+
+    :param scenarios: ``(seed, options)`` pairs: seed an int >= 0 or None, options a dict or None.
+    :param tags: one label per pair, or None.
+    :param noun: what a pair is called in the error messages ("scenario", "flight").
+    :raises TypeError: for something that is not such a pair, or options that are not a dict.
+    :raises ValueError: for a bad seed, or as many tags as pairs.
+    """
+    scenarios = list(scenarios)
+    tags = [None] * len(scenarios) if tags is None else list(tags)
+    if len(tags) != len(scenarios):
+        raise ValueError(f"got {len(tags)} tags for {len(scenarios)} {noun}s")
+    checked = []
+    for scenario, tag in zip(scenarios, tags, strict=True):
+        if isinstance(scenario, str) or not isinstance(scenario, Sequence) or len(scenario) != 2:
+            raise TypeError(f"a {noun} must be a (seed, options) pair, got {scenario!r}")
+        seed, options = scenario
+        valid_seed = isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)) and seed >= 0
+        if seed is not None and not valid_seed:
+            raise ValueError(f"a {noun}'s seed must be an int >= 0 or None, got {seed!r}")
+        if options is not None and not isinstance(options, dict):
+            raise TypeError(f"a {noun}'s options must be a dict or None, got {options!r}")
+        checked.append((None if seed is None else int(seed), options, tag))
+    return checked
+
+
 class FreeFlightVecEnv(VecEnv):
     """``n_envs`` FreeFlight envs with the dynamics, rewards, info protocol and auto-reset of
     :class:`~freeflight.FreeFlightEnv`, stepped together with NumPy array operations.
@@ -77,22 +106,7 @@ class FreeFlightVecEnv(VecEnv):
         :param tags: optional label of each scenario; ``episode_tags[i]`` tells which one sub-env ``i``
             is playing (None for an episode that did not come from the queue).
         """
-        scenarios = list(scenarios)
-        tags = [None] * len(scenarios) if tags is None else list(tags)
-        if len(tags) != len(scenarios):
-            raise ValueError(f"got {len(tags)} tags for {len(scenarios)} scenarios")
-        checked = []
-        for scenario, tag in zip(scenarios, tags, strict=True):
-            if isinstance(scenario, str) or not isinstance(scenario, Sequence) or len(scenario) != 2:
-                raise TypeError(f"a scenario must be a (seed, options) pair, got {scenario!r}")
-            seed, options = scenario
-            valid_seed = isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)) and seed >= 0
-            if seed is not None and not valid_seed:
-                raise ValueError(f"a scenario's seed must be an int >= 0 or None, got {seed!r}")
-            if options is not None and not isinstance(options, dict):
-                raise TypeError(f"a scenario's options must be a dict or None, got {options!r}")
-            checked.append((None if seed is None else int(seed), options, tag))
-        self._queue.extend(checked)  # all or nothing: a bad scenario queues none
+        self._queue.extend(checked_queue(scenarios, tags))  # all or nothing: a bad scenario queues none
 
     def clear_queue(self) -> None:
         """Drop the scenarios still waiting in the queue."""
