@@ -33,6 +33,7 @@ from experiments.specs import (
     training_spec,
 )
 from experiments.training import train
+from tests.callbacks import Interrupt, InterruptAfter
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ROOT / "results"
@@ -187,21 +188,6 @@ def test_paper_scale_rescoring_matches_the_env_with_that_penalty():
 
 
 # ----------------------------------------------------------------------------- training, resume, the runner
-class Interrupt(Exception):
-    pass
-
-
-class InterruptAfter(BaseCallback):
-    def __init__(self, timesteps: int) -> None:
-        super().__init__()
-        self.timesteps = timesteps
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps > self.timesteps:
-            raise Interrupt
-        return True
-
-
 class RecordStart(BaseCallback):
     def _on_training_start(self) -> None:
         self.start = (self.model.num_timesteps, self.model.replay_buffer.size(), self.model.exploration_rate)

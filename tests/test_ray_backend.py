@@ -9,13 +9,13 @@ import sys
 from pathlib import Path
 
 import pytest
-from stable_baselines3.common.callbacks import BaseCallback
 
 from experiments import paper
 from experiments.records import ResultsLayout, read_json, write_json
 from experiments.runner import JobsFailed, LocalBackend, RayBackend, execute, make_backend
 from experiments.specs import EvalSpec, ScenarioSet, TrainSpec, training_spec
 from experiments.training import train
+from tests.callbacks import Interrupt, InterruptAfter
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {"learning_starts": 64, "buffer_size": 2000, "batch_size": 16}
@@ -118,21 +118,6 @@ def test_a_failed_job_is_reported_and_retried_once_and_the_others_finish(tmp_pat
     assert "job 1 (TrainSpec SafeDQN-X-seed0) failed (attempt 2)" not in printed
     with RayBackend(progress=False, job=failing_then_working) as backend:
         assert backend.run([tiny_spec("Other-seed0")], str(tmp_path)) == [{"name": "Other-seed0"}]
-
-
-class Interrupt(Exception):
-    pass
-
-
-class InterruptAfter(BaseCallback):
-    def __init__(self, timesteps: int) -> None:
-        super().__init__()
-        self.timesteps = timesteps
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps > self.timesteps:
-            raise Interrupt("the worker was interrupted")
-        return True
 
 
 def interrupted_once(spec, results):
