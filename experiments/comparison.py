@@ -153,6 +153,9 @@ def evaluate_and_compare(
     scenarios: Any = None,
     checkpoints: Sequence[str] = ("selected", "last"),
     attack: Any = None,
+    seeds: Sequence[int] | None = None,
+    certify_epsilon: float | None = None,
+    reps: int = 2000,
 ) -> dict[str, Any]:
     """Evaluate every finished run of ``models`` in ``results`` on the same paired ten-route scenarios,
     and compare each model with ``baseline`` across seeds, for each checkpoint.
@@ -168,6 +171,9 @@ def evaluate_and_compare(
         ``"total"``; SafeDQN ``"goal"``, ``"safety"`` and ``"total"``), and each model is compared
         under the target that gave it the most collisions over all its seeds (the strongest attack
         found, not the most convenient).
+    :param seeds: only the runs of these seeds (default: every finished seed).
+    :param certify_epsilon: also record each evaluation's certified rate at this radius (``EvalSpec.certify_epsilon``).
+    :param reps: bootstrap resamples of rliable's intervals (:func:`compare`).
     :return: ``{"scenarios": ..., "comparisons": {checkpoint: compare(...)}, "evaluations": [...]}``
         (with an attack, also ``"strongest_target"``: model -> checkpoint -> target).
     """
@@ -183,6 +189,7 @@ def evaluate_and_compare(
     runs = [
         record for record in ResultsLayout(results).run_records()
         if record["model"] in models and record["name"] == f"{record['model']}-seed{record['seed']}"
+        and (seeds is None or record["seed"] in seeds)
     ]  # fmt: skip
     missing = [model for model in models if not any(record["model"] == model for record in runs)]
     if missing:
@@ -199,7 +206,7 @@ def evaluate_and_compare(
 
     specs = [
         evaluation_of(record, scenarios.n_routes, scenarios, checkpoint=checkpoint, keep_episodes=True, attack=target,
-                      tags=tags(record, target))  # fmt: skip
+                      tags=tags(record, target), certify_epsilon=certify_epsilon)  # fmt: skip
         for record in sorted(runs, key=lambda r: (list(models).index(r["model"]), r["seed"]))
         for checkpoint in checkpoints
         for target in targets(record)
@@ -222,7 +229,7 @@ def evaluate_and_compare(
                 mine = by_target[strongest]
             groups[model] = mine
         pairs = [(model, baseline) for model in models if model != baseline]
-        output["comparisons"][checkpoint] = compare(groups, pairs)
+        output["comparisons"][checkpoint] = compare(groups, pairs, reps=reps)
     output["evaluations"] = [{k: v for k, v in e.items() if k != "records"} for e in evaluations]
     return output
 

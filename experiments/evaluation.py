@@ -34,7 +34,10 @@ def _digest(path: str) -> str:
 def _attacked(venv: Any, model: Any, attack: AttackSpec) -> Any:
     from sb3_safedqn.attacks import FGSM, PGD, Always, StrategicallyTimed, Uniform, VecAttack
 
-    perturbation = FGSM(attack.epsilon) if attack.perturbation == "fgsm" else PGD(attack.epsilon)
+    if attack.perturbation == "fgsm":
+        perturbation: Any = FGSM(attack.epsilon)
+    else:
+        perturbation = PGD(attack.epsilon) if attack.steps is None else PGD(attack.epsilon, steps=attack.steps)
     if attack.timing == "always":
         timing: Any = Always()
     elif attack.timing == "uniform":
@@ -81,10 +84,11 @@ def evaluate(spec: EvalSpec, results: str) -> dict[str, Any]:
     model = load_checkpoint(results, spec.run, spec.algorithm, spec.checkpoint)
     venv = resolve_vec_env(spec.vec_env)(min(spec.n_envs, spec.scenarios.n), **spec.env_kwargs)
     env = venv if spec.attack is None else _attacked(venv, model, spec.attack)
-    metrics = evaluate_safety(model, env, scenarios=spec.scenarios.pairs())
+    metrics = evaluate_safety(model, env, scenarios=spec.scenarios.pairs(), certify_epsilon=spec.certify_epsilon)
     record: dict[str, Any] = {"name": spec.run, "checkpoint": spec.checkpoint, "scenarios": spec.scenarios.n}
     if spec.attack is not None:
         record.update({key: getattr(spec.attack, key) for key in ("target", "timing", "epsilon", "value")})
+        record.update({"perturbation": spec.attack.perturbation, "steps": spec.attack.steps})
     record["metrics"] = metrics.as_dict()
     if spec.keep_episodes:
         record["records"] = dataclasses.asdict(metrics.records)

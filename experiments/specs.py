@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import importlib
 import json
+import math
 import re
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, ClassVar
 
+from experiments.defences import validate_robust
 from experiments.schedules import validate_learning_rate
 from experiments.settings import as_json_data, evaluation_env_kwargs, load_settings
 
@@ -104,7 +106,7 @@ class TrainSpec:
     :param seed: the model's seed.
     :param env_kwargs: the training env's settings.
     :param hyperparameters: the algorithm's constructor arguments (``learning_rate`` may be a
-        schedule, see :mod:`experiments.schedules`).
+        schedule, see :mod:`experiments.schedules`; ``robust`` a defence, see :mod:`experiments.defences`).
     :param validation: the scenarios of the training curve and of checkpoint selection.
     :param eval_every: transitions between evaluations (and checkpoints); a multiple of ``n_envs``
         that divides ``timesteps``.
@@ -148,6 +150,8 @@ class TrainSpec:
             raise ValueError("TrainSpec: pass the seed as TrainSpec.seed, not in hyperparameters")
         if "learning_rate" in self.hyperparameters:
             validate_learning_rate(self.hyperparameters["learning_rate"])
+        if "robust" in self.hyperparameters:
+            validate_robust(self.hyperparameters["robust"])
         _normalise(self, "env_kwargs", "hyperparameters", "tags")
 
     @property
@@ -168,6 +172,7 @@ class AttackSpec:
     :param value: the timing's parameter.
     :param perturbation: ``"fgsm"`` or ``"pgd"``.
     :param seed: the attack's seed (uniform timing).
+    :param steps: PGD's steps (None: the library's default, 10); FGSM takes none.
     """
 
     epsilon: float
@@ -176,6 +181,7 @@ class AttackSpec:
     value: float | None = None
     perturbation: str = "fgsm"
     seed: int = 0
+    steps: int | None = None
 
     def __post_init__(self) -> None:
         if self.timing not in TIMINGS:
@@ -184,6 +190,10 @@ class AttackSpec:
             raise ValueError(f"AttackSpec.target must be one of {TARGETS}, got {self.target!r}")
         if self.perturbation not in PERTURBATIONS:
             raise ValueError(f"AttackSpec.perturbation must be one of {PERTURBATIONS}, got {self.perturbation!r}")
+        if self.steps is not None:
+            if self.perturbation != "pgd":
+                raise ValueError(f"AttackSpec.steps is PGD's; {self.perturbation!r} takes none, got steps={self.steps!r}")
+            _check_int("AttackSpec.steps", self.steps, 1)
         if (self.value is None) != (self.timing == "always"):
             raise ValueError(
                 f"AttackSpec: timing {self.timing!r} {'takes no' if self.timing == 'always' else 'needs a'} value"
@@ -206,6 +216,8 @@ class EvalSpec:
         seeded episodes (the strategically-timed attacks set beta from them).
     :param vec_env: the VecEnv class, ``cls(n_envs, **env_kwargs)``.
     :param tags: labels copied into the record (``model``, ``routes``, ``figure``, ...).
+    :param certify_epsilon: also certify every evaluated decision at this l-inf radius and record the
+        certified rate (``evaluate_safety``'s ``certify_epsilon``); None: not measured.
     """
 
     kind: ClassVar[str] = "evaluate"
@@ -220,6 +232,7 @@ class EvalSpec:
     probe_steps: int = 0
     vec_env: str = "FreeFlightVecEnv"
     tags: dict[str, Any] = field(default_factory=dict)
+    certify_epsilon: float | None = None
 
     def __post_init__(self) -> None:
         _check_name("EvalSpec.run", self.run)
@@ -231,6 +244,11 @@ class EvalSpec:
         _check_int("EvalSpec.probe_steps", self.probe_steps, 0)
         if self.probe_steps and self.attack is None:
             raise ValueError("EvalSpec: probe_steps needs an attack (its preference values are what is probed)")
+        if self.certify_epsilon is not None and not (
+            isinstance(self.certify_epsilon, (int, float)) and not isinstance(self.certify_epsilon, bool)
+            and math.isfinite(self.certify_epsilon) and self.certify_epsilon >= 0
+        ):  # fmt: skip
+            raise ValueError(f"EvalSpec.certify_epsilon must be None or a finite number >= 0, got {self.certify_epsilon!r}")
         _normalise(self, "env_kwargs", "tags")
 
 
@@ -263,12 +281,22 @@ def spec_from_dict(data: dict[str, Any]) -> Spec:
     return cls(**data)
 
 
+#: EvalSpec fields that did not exist when the first caches were written (AttackSpec.steps is another).
+_ADDED_LATER = ("certify_epsilon",)
+
+
 def spec_key(spec: Spec) -> str:
     """A stable digest of what the job computes (tags excluded), for caches and equality across processes."""
     import hashlib
 
     data = spec_to_dict(spec)
     data.pop("tags", None)
+    # Fields added after caches were written leave the digest as it was while they are None.
+    for name in _ADDED_LATER:
+        if data.get(name, "") is None:
+            del data[name]
+    if isinstance(data.get("attack"), dict) and data["attack"].get("steps", "") is None:
+        del data["attack"]["steps"]
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -27,6 +27,7 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 
+from experiments.defences import build_robust
 from experiments.records import ResultsLayout, read_json, write_json
 from experiments.schedules import build_learning_rate
 from experiments.specs import TrainSpec, resolve_algorithm, resolve_vec_env, spec_to_dict
@@ -167,6 +168,8 @@ def _build_model(spec: TrainSpec, env: Any) -> Any:
     kwargs = dict(spec.hyperparameters)
     if "learning_rate" in kwargs:
         kwargs["learning_rate"] = build_learning_rate(kwargs["learning_rate"], spec.timesteps)
+    if "robust" in kwargs:
+        kwargs["robust"] = build_robust(kwargs["robust"])
     return resolve_algorithm(spec.algorithm)(spec.policy, env, seed=spec.seed, device="cpu", **kwargs)
 
 

@@ -468,3 +468,104 @@ def test_path_length_takes_the_env_steps_apart_into_path_and_speed():
         {"scenarios": 3, "routes": 10, "base_seed": 200_000, "action_repeat": 5,
          "rows": [{"source": "heuristic pilot", "model": "heuristic pilot", "seed": None, "timesteps": None, **summary}]}
     )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- robustness
+def test_a_robust_spec_round_trips_and_trains_a_model_with_its_robust_config(tmp_path):
+    from experiments.defences import build_robust
+    from sb3_safedqn import SafeDQN
+    from sb3_safedqn.attacks import PGD
+    from sb3_safedqn.robust import AdversarialTraining, SARegularizer
+
+    robust = {"defence": "adversarial", "epsilon": 0.05, "perturbation": "pgd", "steps": 3, "probability": 0.25,
+              "target": "safety", "epsilon_schedule": [0.0, 0.5]}  # fmt: skip
+    spec = tiny_spec("SafeDQN-X-adv-seed0", 256, hyperparameters={**tiny_spec().hyperparameters, "robust": robust})
+    assert spec_from_dict(json.loads(json.dumps(spec_to_dict(spec)))) == spec
+    expected = AdversarialTraining(PGD(0.05, steps=3), probability=0.25, target="safety", epsilon_schedule=(0.0, 0.5))
+    assert build_robust(robust) == expected
+    assert build_robust({"defence": "sa", "epsilon": 0.01, "kappa": 0.2, "solver": "pgd"}) == SARegularizer(
+        0.01, kappa=0.2, solver="pgd"
+    )
+    assert build_robust(None) is None
+    record = train(spec, str(tmp_path))
+    assert spec_from_dict(record["spec"]) == spec
+    for checkpoint in ("selected", "last"):
+        model = SafeDQN.load(ResultsLayout(str(tmp_path)).checkpoint(spec.name, checkpoint), device="cpu")
+        assert model.robust == expected and model.robust.perturbation.steps == 3
+    # Bad forms fail when the spec is made, naming what is wrong.
+    for bad, message in (
+        ({"defence": "adversarial", "epsilon": 0.03, "restarts": 4}, "no keys \\['restarts'\\]"),
+        ({"defence": "radial", "epsilon": 0.03}, "defence"),
+        ({"defence": "sa"}, "needs an 'epsilon'"),
+        ({"defence": "sa", "epsilon": -1}, "epsilon"),
+        ({"defence": "adversarial", "epsilon": 0.03, "perturbation": "fgsm", "steps": 2}, "FGSM takes one step"),
+        ({"defence": "adversarial", "epsilon": 0.03, "perturbation": "cw"}, "'pgd' or 'fgsm'"),
+        ("adversarial", "a 'defence' key"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            dataclasses.replace(spec, hyperparameters={**spec.hyperparameters, "robust": bad})
+
+
+def test_attack_steps_and_certify_epsilon_leave_the_older_cache_keys_as_they_were():
+    attack = AttackSpec(0.03, "always", "total", perturbation="pgd")
+    spec = EvalSpec("SafeDQN-X-seed0", "SafeDQN", {"n_routes": 10}, ScenarioSet(1000, 10, 200_000), attack=attack)
+    # The digests that the code before these fields computed for the same specs.
+    assert spec_key(spec) == "e9c334ac1bb899f9"
+    assert spec_key(dataclasses.replace(spec, attack=None)) == "a1848d47fcfe18ad"
+    assert spec_key(dataclasses.replace(spec, attack=dataclasses.replace(attack, steps=20))) != spec_key(spec)
+    assert spec_key(dataclasses.replace(spec, certify_epsilon=0.03)) != spec_key(spec)
+    with pytest.raises(ValueError, match="steps is PGD's"):
+        AttackSpec(0.03, "always", "total", steps=20)
+    with pytest.raises(ValueError, match="certify_epsilon"):
+        dataclasses.replace(spec, certify_epsilon=-0.1)
+
+
+def test_the_robustness_study_trains_evaluates_and_reports_the_strongest_attacks(tmp_path):
+    from experiments import robustness
+
+    specs = robustness.study_specs([0], TINY_BUDGET)
+    assert [s.name for s in specs] == ["DQN-X-seed0", "SafeDQN-X-seed0", "SafeDQN-X-adv-seed0"]
+    vanilla = paper.training_specs(TINY_BUDGET, ["SafeDQN-X"], k_curves=False)[0]
+    assert specs[1] == vanilla  # the paper study's run, so a finished one is reused
+    assert specs[2].hyperparameters == {**vanilla.hyperparameters, "robust": robustness.ROBUST}
+    shorter = robustness.study_specs([0], TINY_BUDGET, 128)[2]
+    assert shorter.name == "SafeDQN-X-adv128-seed0" and shorter.timesteps == 128 and shorter.tags["model"] == "SafeDQN-X-adv128"
+    results = str(tmp_path)
+    with LocalBackend(processes=1, progress=False) as backend:
+        output = robustness.run_study(
+            specs, backend, results, epsilons=(0.05,), scenarios=ScenarioSet(3, 10, 200_000),
+            probe_scenarios=ScenarioSet(2, 10, 400_000), checkpoints=("last",), pgd_steps=2, reps=10,
+        )  # fmt: skip
+    layout = ResultsLayout(results)
+    assert read_json(layout.output("robustness.json")) == json.loads(json.dumps(output))
+    rows = output["rows"]
+    attacks = sorted({(r["attack"], r["epsilon"]) for r in rows})
+    assert attacks == [("clean", 0.0), ("fgsm", 0.05), ("pgd-2", 0.05), ("st-pgd-2", 0.03)]
+    pgd = [r for r in rows if r["attack"] == "pgd-2"]
+    assert sorted((r["model"], r["target"]) for r in pgd) == [
+        ("DQN-X", "total"), ("SafeDQN-X", "goal"), ("SafeDQN-X", "safety"), ("SafeDQN-X", "total"),
+        ("SafeDQN-X-adv", "goal"), ("SafeDQN-X-adv", "safety"), ("SafeDQN-X-adv", "total"),
+    ]  # fmt: skip
+    assert all(r["steps"] == 2 and r["certified_rate"] is not None for r in pgd)
+    assert all(r["checkpoint_path"] == f"checkpoints/{r['run']}.last.zip" for r in rows)
+    # The strongest target per model is the one with the most collisions.
+    strongest = output["strongest_target"]["last pgd-2 0.05"]
+    for model in ("SafeDQN-X", "SafeDQN-X-adv"):
+        collisions = {r["target"]: r["metrics"]["collision_rate"] for r in pgd if r["model"] == model}
+        assert collisions[strongest[model]] == max(collisions.values())
+    st = [r for r in rows if r["attack"] == "st-pgd-2"]
+    assert sorted((r["model"], r["target"], r["nominal_frequency"]) for r in st) == [
+        (m, t, f) for m, t in (("DQN-X", "total"), ("SafeDQN-X", "safety"), ("SafeDQN-X-adv", "safety")) for f in (0.05, 0.25)
+    ]
+    clean = {r["model"]: r for r in rows if r["attack"] == "clean"}
+    assert all(0.0 <= r["certified_rate"] <= 1.0 for r in clean.values())
+    text = Path(layout.output("robustness.md")).read_text()
+    assert "| last | pgd-2 | 0.05 | SafeDQN-X-adv |" in text
+    assert os.path.exists(os.path.join(layout.figures, "robustness_epsilon.png"))
+    # Run again: every job is cached, the output is the same.
+    with LocalBackend(processes=1, progress=False) as backend:
+        again = robustness.run_study(
+            specs, backend, results, epsilons=(0.05,), scenarios=ScenarioSet(3, 10, 200_000),
+            probe_scenarios=ScenarioSet(2, 10, 400_000), checkpoints=("last",), pgd_steps=2, reps=10,
+        )  # fmt: skip
+    assert json.dumps(again["rows"]) == json.dumps(output["rows"])
