@@ -46,7 +46,8 @@ def build_robust(data: dict[str, Any] | None) -> Any:
     allowed = _ADVERSARIAL_KEYS if defence == "adversarial" else _SA_KEYS
     unknown = sorted(set(options) - set(allowed))
     if unknown:
-        raise ValueError(f"robust defence {defence!r} has no keys {unknown}; its keys: ['defence', 'epsilon', *{list(allowed)}]")
+        keys = ["defence", "epsilon", *allowed]
+        raise ValueError(f"robust defence {defence!r} has no keys {unknown}; its keys: {keys}")
     if "epsilon_schedule" in options:
         options["epsilon_schedule"] = _schedule(options["epsilon_schedule"])
 

@@ -186,7 +186,8 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
 
     def compare_kwargs(checkpoint: str, mine: Sequence[str]) -> dict[str, Any]:
         return {"models": mine, "baseline": "SafeDQN-X" if "SafeDQN-X" in mine else mine[0], "backend": backend,
-                "scenarios": scenarios, "checkpoints": (checkpoint,), "seeds": seeds, "certify_epsilon": CERTIFY_EPSILON, "reps": reps}
+                "scenarios": scenarios, "checkpoints": (checkpoint,), "seeds": seeds,
+                "certify_epsilon": CERTIFY_EPSILON, "reps": reps}
 
     def save() -> None:
         write_json(layout.output("robustness.json"), output)
@@ -219,9 +220,8 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
                     groups = {m: [e for e in strategic if e["model"] == m and e["nominal_frequency"] == frequency]
                               for m in mine}  # fmt: skip
                     pairs = [(m, "SafeDQN-X") for m in mine if m != "SafeDQN-X" and "SafeDQN-X" in mine]
-                    output["comparisons"][f"{checkpoint} st-pgd-{pgd_steps} {ST_EPSILON:g} f{frequency:g}"] = comparison.compare(
-                        groups, pairs, reps=reps
-                    )
+                    key = f"{checkpoint} st-pgd-{pgd_steps} {ST_EPSILON:g} f{frequency:g}"
+                    output["comparisons"][key] = comparison.compare(groups, pairs, reps=reps)
                 save()
     figure_epsilon(output, layout)
     save()
@@ -384,7 +384,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     with make_backend(args.backend, processes=args.processes) as backend:
         output = run_study(specs, backend, args.results, stages, args.epsilons)
     if output is not None:
-        print(open(ResultsLayout(args.results).output("robustness.md")).read())
+        with open(ResultsLayout(args.results).output("robustness.md")) as f:
+            print(f.read())
     else:
         print("trained:", ", ".join(spec.name for spec in specs))
 

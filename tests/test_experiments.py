@@ -529,7 +529,7 @@ def test_the_robustness_study_trains_evaluates_and_reports_the_strongest_attacks
     assert specs[1] == vanilla  # the paper study's run, so a finished one is reused
     assert specs[2].hyperparameters == {**vanilla.hyperparameters, "robust": robustness.ROBUST}
     shorter = robustness.study_specs([0], TINY_BUDGET, 128)[2]
-    assert shorter.name == "SafeDQN-X-adv128-seed0" and shorter.timesteps == 128 and shorter.tags["model"] == "SafeDQN-X-adv128"
+    assert (shorter.name, shorter.timesteps, shorter.tags["model"]) == ("SafeDQN-X-adv128-seed0", 128, "SafeDQN-X-adv128")
     results = str(tmp_path)
     with LocalBackend(processes=1, progress=False) as backend:
         output = robustness.run_study(
