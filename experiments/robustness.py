@@ -20,6 +20,7 @@ ten-route scenarios:
 
     python -m experiments.robustness [--seeds 0 1] [--budget default|smoke] [--timesteps N]
                                      [--results results] [--processes 2] [--stages train,evaluate]
+                                     [--epsilons 0.01 0.03 0.05 0.1] [--checkpoints selected last]
 
 Outputs in ``--results``: robustness.json, robustness.md and figures/robustness_epsilon.png.
 """
@@ -371,6 +372,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--timesteps", type=int, default=None,
                         help="SafeDQN-X-adv's budget, when not the budget's (its runs are then SafeDQN-X-adv<k>k)")
     parser.add_argument("--epsilons", type=float, nargs="+", default=list(EPSILONS))
+    parser.add_argument("--checkpoints", nargs="+", choices=list(CHECKPOINTS), default=list(CHECKPOINTS))
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples of rliable's cross-seed intervals")
     parser.add_argument("--results", default="results")
     parser.add_argument("--backend", choices=sorted(BACKENDS), default="local")
     parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
@@ -382,7 +385,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.error(f"unknown stages {unknown}; expected train, evaluate")
     specs = study_specs(args.seeds, args.budget, args.timesteps)
     with make_backend(args.backend, processes=args.processes) as backend:
-        output = run_study(specs, backend, args.results, stages, args.epsilons)
+        output = run_study(specs, backend, args.results, stages, args.epsilons, checkpoints=args.checkpoints, reps=args.reps)
     if output is not None:
         with open(ResultsLayout(args.results).output("robustness.md")) as f:
             print(f.read())
