@@ -178,7 +178,6 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
     layout = ResultsLayout(results)
     seeds = sorted({spec.seed for spec in specs})
     models = list(dict.fromkeys(spec.tags["model"] for spec in specs))
-    robust = [m for m in models if m not in BASELINES]
     output: dict[str, Any] = {
         "robust": ROBUST, "scenarios": dataclasses.asdict(scenarios), "seeds": seeds, "models": models,
         "timesteps": {m: sorted({s.timesteps for s in specs if s.tags["model"] == m}) for m in models},
@@ -191,41 +190,52 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
                 "certify_epsilon": CERTIFY_EPSILON, "reps": reps}
 
     def save() -> None:
+        figure_epsilon(output, layout)
         write_json(layout.output("robustness.json"), output)
         write_markdown(output, layout.output("robustness.md"))
 
     # The order puts the targets first: clean, then epsilon 0.03, then the strategically-timed attacks.
-    ordered = sorted(epsilons, key=lambda e: (e != 0.03, e))
-    for checkpoint in checkpoints:
-        mine = _checkpoint_models(layout, models, seeds, checkpoint)
-        if not any(m in robust for m in mine):
-            continue
+    # Phases in the order of the targets, each over every checkpoint (selected first) before the
+    # next: clean; epsilon 0.03; the strategically-timed attacks; the other epsilons. The outputs are
+    # written after each block, so a study stopped early leaves the most important measurements.
+    evaluated = {c: _checkpoint_models(layout, models, seeds, c) for c in checkpoints}
+    evaluated = {c: mine for c, mine in evaluated.items() if mine}
+    skipped = sorted({m for m in models if not any(m in mine for mine in evaluated.values())})
+    if skipped:
+        print(f"not evaluated (no finished run on every seed): {skipped}", flush=True)
+    output["skipped"] = skipped
+
+    def every_decision(checkpoint: str, mine: list[str], epsilon: float) -> None:
+        for perturbation, steps in (("pgd", pgd_steps), ("fgsm", None)):
+            attack = AttackSpec(epsilon, "always", "total", perturbation=perturbation, steps=steps)
+            attacked = comparison.evaluate_and_compare(results, attack=attack, **compare_kwargs(checkpoint, mine))
+            label = f"{perturbation}-{steps}" if steps else perturbation
+            output["rows"] += _rows(attacked["evaluations"], layout, label)
+            key = f"{checkpoint} {label} {epsilon:g}"
+            output["comparisons"][key] = attacked["comparisons"][checkpoint]
+            output["strongest_target"][key] = {m: t[checkpoint] for m, t in attacked["strongest_target"].items()}
+            save()
+
+    for checkpoint, mine in evaluated.items():
         clean = comparison.evaluate_and_compare(results, **compare_kwargs(checkpoint, mine))
         output["rows"] += _rows(clean["evaluations"], layout, "clean")
         output["comparisons"][f"{checkpoint} clean"] = clean["comparisons"][checkpoint]
         save()
-        for i, epsilon in enumerate(ordered):
-            for perturbation, steps in (("pgd", pgd_steps), ("fgsm", None)):
-                attack = AttackSpec(epsilon, "always", "total", perturbation=perturbation, steps=steps)
-                attacked = comparison.evaluate_and_compare(results, attack=attack, **compare_kwargs(checkpoint, mine))
-                label = f"{perturbation}-{steps}" if steps else perturbation
-                output["rows"] += _rows(attacked["evaluations"], layout, label)
-                key = f"{checkpoint} {label} {epsilon:g}"
-                output["comparisons"][key] = attacked["comparisons"][checkpoint]
-                output["strongest_target"][key] = {m: t[checkpoint] for m, t in attacked["strongest_target"].items()}
-                save()
-            if i == 0:  # after epsilon 0.03
-                strategic = _strategic(backend, results, mine, seeds, checkpoint, scenarios, probe_scenarios, pgd_steps)
-                output["rows"] += _rows(strategic, layout, f"st-pgd-{pgd_steps}")
-                for frequency in ST_FREQUENCIES:
-                    groups = {m: [e for e in strategic if e["model"] == m and e["nominal_frequency"] == frequency]
-                              for m in mine}  # fmt: skip
-                    pairs = [(m, "SafeDQN-X") for m in mine if m != "SafeDQN-X" and "SafeDQN-X" in mine]
-                    key = f"{checkpoint} st-pgd-{pgd_steps} {ST_EPSILON:g} f{frequency:g}"
-                    output["comparisons"][key] = comparison.compare(groups, pairs, reps=reps)
-                save()
-    figure_epsilon(output, layout)
-    save()
+    first, *others = sorted(epsilons, key=lambda e: (e != ST_EPSILON, e))
+    for checkpoint, mine in evaluated.items():
+        every_decision(checkpoint, mine, first)
+    for checkpoint, mine in evaluated.items():
+        strategic = _strategic(backend, results, mine, seeds, checkpoint, scenarios, probe_scenarios, pgd_steps)
+        output["rows"] += _rows(strategic, layout, f"st-pgd-{pgd_steps}")
+        for frequency in ST_FREQUENCIES:
+            groups = {m: [e for e in strategic if e["model"] == m and e["nominal_frequency"] == frequency] for m in mine}
+            pairs = [(m, "SafeDQN-X") for m in mine if m != "SafeDQN-X" and "SafeDQN-X" in mine]
+            key = f"{checkpoint} st-pgd-{pgd_steps} {ST_EPSILON:g} f{frequency:g}"
+            output["comparisons"][key] = comparison.compare(groups, pairs, reps=reps)
+        save()
+    for epsilon in others:
+        for checkpoint, mine in evaluated.items():
+            every_decision(checkpoint, mine, epsilon)
     return output
 
 
@@ -256,23 +266,25 @@ def figure_epsilon(output: dict[str, Any], layout: ResultsLayout) -> str | None:
         return None
     checkpoint = "selected" if "selected" in evaluated else evaluated[0]
     found = _strongest_rows(output, checkpoint)
+    lines = []
+    for model in output["models"]:
+        for attack in sorted({a for (_, a, _) in found if a != "clean"}, key=lambda a: a != "fgsm"):
+            points = [(eps, data["pooled"]) for (m, a, eps), data in found.items()
+                      if m == model and a in (attack, "clean") and data.get("pooled")]  # fmt: skip
+            points.sort(key=lambda item: item[0])
+            if len(points) >= 2:
+                lines.append((model, attack, points))
+    if not lines:
+        return None
     with plt.style.context("default"):
         fig, ax = plt.subplots(figsize=(6.4, 4.2))
-        for model in output["models"]:
-            attacks = sorted({a for (_, a, _) in found if a != "clean"}, key=lambda a: a != "fgsm")
-            for attack in attacks:
-                style = "--" if attack == "fgsm" else "-"
-                points = sorted(((eps, data) for (m, a, eps), data in found.items() if m == model and a in (attack, "clean")),
-                                key=lambda item: item[0])  # fmt: skip
-                points = [(eps, data["pooled"]) for eps, data in points if data.get("pooled")]
-                if len(points) < 2:
-                    continue
-                x = [eps for eps, _ in points]
-                y = [100 * p["collision_rate"] for _, p in points]
-                low = [100 * (p["collision_rate"] - p["ci"]["collision_rate"][0]) for _, p in points]
-                high = [100 * (p["ci"]["collision_rate"][1] - p["collision_rate"]) for _, p in points]
-                ax.errorbar(x, y, yerr=[low, high], linestyle=style, marker="o", capsize=3,
-                            label=f"{model}, {attack.upper()}")  # fmt: skip
+        for model, attack, points in lines:
+            x = [eps for eps, _ in points]
+            y = [100 * p["collision_rate"] for _, p in points]
+            low = [100 * (p["collision_rate"] - p["ci"]["collision_rate"][0]) for _, p in points]
+            high = [100 * (p["ci"]["collision_rate"][1] - p["collision_rate"]) for _, p in points]
+            ax.errorbar(x, y, yerr=[low, high], linestyle="--" if attack == "fgsm" else "-", marker="o", capsize=3,
+                        label=f"{model}, {attack.upper()}")  # fmt: skip
         ax.set_xlabel("epsilon (l-inf, every decision; 0 = clean)")
         ax.set_ylabel("collision rate (%)")
         ax.set_title(f"Strongest target per model, {checkpoint} checkpoint, {output['scenarios']['n']} paired 10-route "
