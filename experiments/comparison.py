@@ -49,6 +49,7 @@ def compare(
     groups: Mapping[str, Sequence[Mapping[str, Any]]],
     comparisons: Sequence[tuple[str, str]] = (),
     reps: int = 2000,
+    n_envs: int | None = None,
 ) -> dict[str, Any]:
     """Per-seed metrics, pooled metrics, IQMs and probabilities of improvement for several models.
 
@@ -156,6 +157,7 @@ def evaluate_and_compare(
     seeds: Sequence[int] | None = None,
     certify_epsilon: float | None = None,
     reps: int = 2000,
+    n_envs: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate every finished run of ``models`` in ``results`` on the same paired ten-route scenarios,
     and compare each model with ``baseline`` across seeds, for each checkpoint.
@@ -174,6 +176,7 @@ def evaluate_and_compare(
     :param seeds: only the runs of these seeds (default: every finished seed).
     :param certify_epsilon: also record each evaluation's certified rate at this radius (``EvalSpec.certify_epsilon``).
     :param reps: bootstrap resamples of rliable's intervals (:func:`compare`).
+    :param n_envs: envs of each evaluation (default: ``EvalSpec``'s).
     :return: ``{"scenarios": ..., "comparisons": {checkpoint: compare(...)}, "evaluations": [...]}``
         (with an attack, also ``"strongest_target"``: model -> checkpoint -> target).
     """
@@ -206,7 +209,8 @@ def evaluate_and_compare(
 
     specs = [
         evaluation_of(record, scenarios.n_routes, scenarios, checkpoint=checkpoint, keep_episodes=True, attack=target,
-                      tags=tags(record, target), certify_epsilon=certify_epsilon)  # fmt: skip
+                      tags=tags(record, target), certify_epsilon=certify_epsilon,
+                      **({} if n_envs is None else {"n_envs": n_envs}))  # fmt: skip
         for record in sorted(runs, key=lambda r: (list(models).index(r["model"]), r["seed"]))
         for checkpoint in checkpoints
         for target in targets(record)

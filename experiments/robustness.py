@@ -56,6 +56,9 @@ PGD_STEPS = 20
 ST_EPSILON = 0.03
 ST_FREQUENCIES = (0.05, 0.25)
 CERTIFY_EPSILON = 0.03
+#: Envs of each evaluation: 500 play 1000 scenarios about 1.8 times as fast as EvalSpec's 100 under PGD-20
+#: (measured on SafeDQN-X), the attack's gradients batched over more decisions.
+EVAL_N_ENVS = 500
 CHECKPOINTS = ("selected", "last")
 
 
@@ -143,7 +146,7 @@ def _strategic(backend: Backend, results: str, models: Sequence[str], seeds: Seq
             specs.append(
                 evaluation_of(
                     runs[probe["name"]], scenarios.n_routes, scenarios, checkpoint=checkpoint, attack=attack,
-                    keep_episodes=True, certify_epsilon=CERTIFY_EPSILON,
+                    keep_episodes=True, certify_epsilon=CERTIFY_EPSILON, n_envs=EVAL_N_ENVS,
                     tags={"model": probe["model"], "seed": probe["seed"], "target": probe["target"],
                           "nominal_frequency": frequency},
                 )  # fmt: skip
@@ -187,7 +190,7 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
     def compare_kwargs(checkpoint: str, mine: Sequence[str]) -> dict[str, Any]:
         return {"models": mine, "baseline": "SafeDQN-X" if "SafeDQN-X" in mine else mine[0], "backend": backend,
                 "scenarios": scenarios, "checkpoints": (checkpoint,), "seeds": seeds,
-                "certify_epsilon": CERTIFY_EPSILON, "reps": reps}
+                "certify_epsilon": CERTIFY_EPSILON, "reps": reps, "n_envs": EVAL_N_ENVS}
 
     def save() -> None:
         figure_epsilon(output, layout)
