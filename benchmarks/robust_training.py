@@ -7,6 +7,8 @@ the same network ([128, 64, 32]), optimizer (Adam, fused kernel) and hyperparame
 * ``SafeDQN + SA (IBP)``: ``robust=SARegularizer(0.03)`` (the default solver);
 * ``SafeDQN + SA (PGD-10)``: ``robust=SARegularizer(0.03, solver="pgd", pgd_steps=10)``;
 * ``SafeDQN + adversarial``: ``robust=AdversarialTraining(PGD(0.03, steps=10))``;
+* ``SafeDQN + adversarial (PGD-5)``: ``robust=AdversarialTraining(PGD(0.03, steps=5))``, the
+  configuration of ``experiments.robustness``;
 * ``DQN`` and ``RobustDQN + SA (IBP)``, for plain-DQN users.
 
 Two settings, as in ``safedqn_learn.py``: "one-env" (``FreeFlight-v0``, batch 64, ``train_freq`` 4,
@@ -54,6 +56,7 @@ def build(setting: str) -> dict[str, DQN]:
         "SafeDQN + SA (IBP)": SARegularizer(EPSILON, epsilon_schedule=None),
         "SafeDQN + SA (PGD-10)": SARegularizer(EPSILON, solver="pgd", pgd_steps=10, epsilon_schedule=None),
         "SafeDQN + adversarial": AdversarialTraining(PGD(EPSILON, steps=10)),
+        "SafeDQN + adversarial (PGD-5)": AdversarialTraining(PGD(EPSILON, steps=5)),
     }
     models: dict[str, DQN] = {"SafeDQN": SafeDQN("MlpPolicy", make_env(setting), **common)}
     for name, training in robust.items():
@@ -92,10 +95,10 @@ def main() -> None:
     )
     for setting in SETTINGS if args.setting == "both" else [args.setting]:
         times = measure(setting, args.repeats, args.chunk)
-        print(f"  {setting}: {'model':<24} {'us/transition':>14} {'x SafeDQN':>10} {'x DQN':>7}")
+        print(f"  {setting}: {'model':<29} {'us/transition':>14} {'x SafeDQN':>10} {'x DQN':>7}")
         for name, value in times.items():
             print(
-                f"  {'':<{len(setting) + 1}} {name:<24} {value:>14,.0f} {value / times['SafeDQN']:>10.2f} "
+                f"  {'':<{len(setting) + 1}} {name:<29} {value:>14,.0f} {value / times['SafeDQN']:>10.2f} "
                 f"{value / times['DQN']:>7.2f}",
                 flush=True,
             )
