@@ -197,10 +197,10 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
         write_json(layout.output("robustness.json"), output)
         write_markdown(output, layout.output("robustness.md"))
 
-    # The order puts the targets first: clean, then epsilon 0.03, then the strategically-timed attacks.
     # Phases in the order of the targets, each over every checkpoint (selected first) before the
-    # next: clean; epsilon 0.03; the strategically-timed attacks; the other epsilons. The outputs are
-    # written after each block, so a study stopped early leaves the most important measurements.
+    # next: clean; epsilon 0.03; the strategically-timed attacks; then the other epsilons, one checkpoint
+    # at a time. The outputs are written after each block, so a study stopped early leaves the most
+    # important measurements.
     evaluated = {c: _checkpoint_models(layout, models, seeds, c) for c in checkpoints}
     evaluated = {c: mine for c, mine in evaluated.items() if mine}
     skipped = sorted({m for m in models if not any(m in mine for mine in evaluated.values())})
@@ -236,8 +236,8 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
             key = f"{checkpoint} st-pgd-{pgd_steps} {ST_EPSILON:g} f{frequency:g}"
             output["comparisons"][key] = comparison.compare(groups, pairs, reps=reps)
         save()
-    for epsilon in others:
-        for checkpoint, mine in evaluated.items():
+    for checkpoint, mine in evaluated.items():
+        for epsilon in others:
             every_decision(checkpoint, mine, epsilon)
     return output
 
