@@ -324,6 +324,7 @@ def write_markdown(output: dict[str, Any], path: str) -> None:
         f"fraction of evaluated decisions certified by IBP at epsilon {output['certify_epsilon']} (under an attack, "
         "the attacked observations). Regenerate with `python -m experiments.robustness`.",
         "",
+        *([f"Not evaluated (no finished run on every seed): {output['skipped']}.", ""] if output.get("skipped") else []),
         "## Summary (pooled rates over seeds [95% CI over episodes])",
         "",
         "| checkpoint | attack | epsilon | model | strongest target | collisions | success | max-step | certified |",
