@@ -18,6 +18,7 @@ gradient steps, the paper pipeline's training settings). After a warm-up past ``
 between the models, and the medians of process CPU time per transition are compared.
 
     python benchmarks/robust_training.py [--repeats 5] [--chunk 2000] [--setting one-env|experiments|both] [--threads 1]
+                                         [--models "SafeDQN + adversarial (PGD-5)" ...]
 """
 
 from __future__ import annotations
@@ -68,9 +69,11 @@ def build(setting: str) -> dict[str, DQN]:
     return models
 
 
-def measure(setting: str, repeats: int, chunk: int) -> dict[str, float]:
-    """Median microseconds of process CPU time per transition, per model."""
+def measure(setting: str, repeats: int, chunk: int, only: list[str] | None = None) -> dict[str, float]:
+    """Median microseconds of process CPU time per transition, per model (``only``: these models, SafeDQN and DQN)."""
     models = build(setting)
+    if only:
+        models = {name: model for name, model in models.items() if name in (*only, "SafeDQN", "DQN")}
     for model in models.values():
         model.learn(SETTINGS[setting]["learning_starts"] + 500)  # past learning_starts: every measured chunk trains
     cpu: dict[str, list[float]] = {name: [] for name in models}
@@ -88,13 +91,14 @@ def main() -> None:
     parser.add_argument("--chunk", type=int, default=2000, help="env steps per measured learn() chunk")
     parser.add_argument("--setting", choices=[*SETTINGS, "both"], default="both")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (on a shared 2-core machine, 2 threads contend)")
+    parser.add_argument("--models", nargs="+", default=None, help="only these models (SafeDQN and DQN are always measured)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     print(
         f"learn() CPU microseconds per transition, median of {args.repeats} interleaved chunks of {args.chunk} ({machine()})"
     )
     for setting in SETTINGS if args.setting == "both" else [args.setting]:
-        times = measure(setting, args.repeats, args.chunk)
+        times = measure(setting, args.repeats, args.chunk, args.models)
         print(f"  {setting}: {'model':<29} {'us/transition':>14} {'x SafeDQN':>10} {'x DQN':>7}")
         for name, value in times.items():
             print(
