@@ -49,7 +49,6 @@ def compare(
     groups: Mapping[str, Sequence[Mapping[str, Any]]],
     comparisons: Sequence[tuple[str, str]] = (),
     reps: int = 2000,
-    n_envs: int | None = None,
 ) -> dict[str, Any]:
     """Per-seed metrics, pooled metrics, IQMs and probabilities of improvement for several models.
 
