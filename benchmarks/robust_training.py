@@ -7,6 +7,8 @@ the same network ([128, 64, 32]), optimizer (Adam, fused kernel) and hyperparame
 * ``SafeDQN + SA (IBP)``: ``robust=SARegularizer(0.03)`` (the default solver);
 * ``SafeDQN + SA (PGD-10)``: ``robust=SARegularizer(0.03, solver="pgd", pgd_steps=10)``;
 * ``SafeDQN + adversarial``: ``robust=AdversarialTraining(PGD(0.03, steps=10))``;
+* ``SafeDQN + adversarial (PGD-5)``: ``robust=AdversarialTraining(PGD(0.03, steps=5))``, the
+  configuration of ``experiments.robustness``;
 * ``DQN`` and ``RobustDQN + SA (IBP)``, for plain-DQN users.
 
 Two settings, as in ``safedqn_learn.py``: "one-env" (``FreeFlight-v0``, batch 64, ``train_freq`` 4,
@@ -16,6 +18,7 @@ gradient steps, the paper pipeline's training settings). After a warm-up past ``
 between the models, and the medians of process CPU time per transition are compared.
 
     python benchmarks/robust_training.py [--repeats 5] [--chunk 2000] [--setting one-env|experiments|both] [--threads 1]
+                                         [--models "SafeDQN + adversarial (PGD-5)" ...]
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ def build(setting: str) -> dict[str, DQN]:
         "SafeDQN + SA (IBP)": SARegularizer(EPSILON, epsilon_schedule=None),
         "SafeDQN + SA (PGD-10)": SARegularizer(EPSILON, solver="pgd", pgd_steps=10, epsilon_schedule=None),
         "SafeDQN + adversarial": AdversarialTraining(PGD(EPSILON, steps=10)),
+        "SafeDQN + adversarial (PGD-5)": AdversarialTraining(PGD(EPSILON, steps=5)),
     }
     models: dict[str, DQN] = {"SafeDQN": SafeDQN("MlpPolicy", make_env(setting), **common)}
     for name, training in robust.items():
@@ -65,9 +69,11 @@ def build(setting: str) -> dict[str, DQN]:
     return models
 
 
-def measure(setting: str, repeats: int, chunk: int) -> dict[str, float]:
-    """Median microseconds of process CPU time per transition, per model."""
+def measure(setting: str, repeats: int, chunk: int, only: list[str] | None = None) -> dict[str, float]:
+    """Median microseconds of process CPU time per transition, per model (``only``: these models, SafeDQN and DQN)."""
     models = build(setting)
+    if only:
+        models = {name: model for name, model in models.items() if name in (*only, "SafeDQN", "DQN")}
     for model in models.values():
         model.learn(SETTINGS[setting]["learning_starts"] + 500)  # past learning_starts: every measured chunk trains
     cpu: dict[str, list[float]] = {name: [] for name in models}
@@ -85,17 +91,18 @@ def main() -> None:
     parser.add_argument("--chunk", type=int, default=2000, help="env steps per measured learn() chunk")
     parser.add_argument("--setting", choices=[*SETTINGS, "both"], default="both")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (on a shared 2-core machine, 2 threads contend)")
+    parser.add_argument("--models", nargs="+", default=None, help="only these models (SafeDQN and DQN are always measured)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     print(
         f"learn() CPU microseconds per transition, median of {args.repeats} interleaved chunks of {args.chunk} ({machine()})"
     )
     for setting in SETTINGS if args.setting == "both" else [args.setting]:
-        times = measure(setting, args.repeats, args.chunk)
-        print(f"  {setting}: {'model':<24} {'us/transition':>14} {'x SafeDQN':>10} {'x DQN':>7}")
+        times = measure(setting, args.repeats, args.chunk, args.models)
+        print(f"  {setting}: {'model':<29} {'us/transition':>14} {'x SafeDQN':>10} {'x DQN':>7}")
         for name, value in times.items():
             print(
-                f"  {'':<{len(setting) + 1}} {name:<24} {value:>14,.0f} {value / times['SafeDQN']:>10.2f} "
+                f"  {'':<{len(setting) + 1}} {name:<29} {value:>14,.0f} {value / times['SafeDQN']:>10.2f} "
                 f"{value / times['DQN']:>7.2f}",
                 flush=True,
             )
