@@ -240,6 +240,14 @@ def figure_heatmaps(results: str) -> str | None:
     return _save(fig, results, "heatmaps.png")
 
 
+def figure_robustness(results: str) -> str | None:
+    """The robustness study's collisions against epsilon (``robustness.json``; :mod:`experiments.robustness`)."""
+    from experiments.robustness import figure_epsilon
+
+    data = _read(results, "robustness.json")
+    return figure_epsilon(data, ResultsLayout(results)) if data else None
+
+
 #: Every figure, in drawing order.
 FIGURES: tuple[Callable[[str], Any], ...] = (
     figure_routes,
@@ -248,6 +256,7 @@ FIGURES: tuple[Callable[[str], Any], ...] = (
     figure_attack_frequency,
     figure_strategic,
     figure_heatmaps,
+    figure_robustness,
 )
 
 
