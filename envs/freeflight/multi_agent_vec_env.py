@@ -18,7 +18,7 @@ from freeflight.multi_agent_core import MultiAgentCore
 from freeflight.multi_agent_scenario import MultiAgentSettings, draw_airspace_scenario, draw_flight, flight_seed
 from freeflight.observation import observation_bounds
 from freeflight.settings import Setting
-from freeflight.vec_env import checked_queue
+from freeflight.vec_env import checked_actions, checked_queue
 
 #: Per-row state that ``get_attr`` reads: the aircraft's, or its airspace's.
 PER_ROW_ATTRIBUTES = (
@@ -221,19 +221,7 @@ class FreeFlightMultiAgentVecEnv(VecEnv):
     def step_async(self, actions: np.ndarray) -> None:
         if not self._started:
             raise RuntimeError("call reset() before step(): the airspaces have no scenario yet")
-        actions = np.asarray(actions)
-        if actions.shape not in ((self.num_envs,), (self.num_envs, 1)) or not np.issubdtype(actions.dtype, np.integer):
-            raise ValueError(
-                f"actions must be {self.num_envs} ints in Discrete({sc.N_ACTIONS}) (one per aircraft), "
-                f"got shape {actions.shape} and dtype {actions.dtype}"
-            )
-        actions = actions.reshape(self.num_envs)
-        bad = (actions < 0) | (actions >= sc.N_ACTIONS)
-        if bad.any():
-            raise ValueError(
-                f"actions must lie in Discrete({sc.N_ACTIONS}) (0..{sc.N_ACTIONS - 1}); got {actions[bad].tolist()}"
-            )
-        self._actions = actions
+        self._actions = checked_actions(actions, self.num_envs, " (one per aircraft)")
 
     def step_wait(self) -> VecEnvStepReturn:
         core = self._core

@@ -27,6 +27,26 @@ SHARED_ATTRIBUTES = (
 )  # fmt: skip
 
 
+def checked_actions(actions: np.ndarray, n_rows: int, rows: str = "") -> np.ndarray:
+    """``actions`` as ``n_rows`` ints in ``Discrete(N_ACTIONS)``, or a ValueError saying what they are.
+
+    :param actions: shape (n_rows,) or (n_rows, 1), an integer dtype.
+    :param n_rows: the VecEnv's rows.
+    :param rows: what a row is, for the message (" (one per aircraft)").
+    """
+    actions = np.asarray(actions)
+    if actions.shape not in ((n_rows,), (n_rows, 1)) or not np.issubdtype(actions.dtype, np.integer):
+        raise ValueError(
+            f"actions must be {n_rows} ints in Discrete({sc.N_ACTIONS}){rows}, "
+            f"got shape {actions.shape} and dtype {actions.dtype}"
+        )
+    actions = actions.reshape(n_rows)
+    bad = (actions < 0) | (actions >= sc.N_ACTIONS)
+    if bad.any():
+        raise ValueError(f"actions must lie in Discrete({sc.N_ACTIONS}) (0..{sc.N_ACTIONS - 1}); got {actions[bad].tolist()}")
+    return actions
+
+
 def checked_queue(
     scenarios: Iterable[tuple[int | None, dict[str, Any] | None]], tags: Iterable[Any] | None, noun: str = "scenario"
 ) -> list[tuple[int | None, dict[str, Any] | None, Any]]:
@@ -145,19 +165,7 @@ class FreeFlightVecEnv(VecEnv):
     def step_async(self, actions: np.ndarray) -> None:
         if not self._started:
             raise RuntimeError("call reset() before step(): the sub-envs have no scenario yet")
-        actions = np.asarray(actions)
-        if actions.shape not in ((self.num_envs,), (self.num_envs, 1)) or not np.issubdtype(actions.dtype, np.integer):
-            raise ValueError(
-                f"actions must be {self.num_envs} ints in Discrete({sc.N_ACTIONS}), "
-                f"got shape {actions.shape} and dtype {actions.dtype}"
-            )
-        actions = actions.reshape(self.num_envs)
-        bad = (actions < 0) | (actions >= sc.N_ACTIONS)
-        if bad.any():
-            raise ValueError(
-                f"actions must lie in Discrete({sc.N_ACTIONS}) (0..{sc.N_ACTIONS - 1}); got {actions[bad].tolist()}"
-            )
-        self._actions = actions
+        self._actions = checked_actions(actions, self.num_envs)
 
     def step_wait(self) -> VecEnvStepReturn:
         core = self._core
