@@ -157,6 +157,8 @@ def evaluate_and_compare(
     certify_epsilon: float | None = None,
     reps: int = 2000,
     n_envs: int | None = None,
+    run_stems: Mapping[str, str] | None = None,
+    pairs: Sequence[tuple[str, str]] | None = None,
 ) -> dict[str, Any]:
     """Evaluate every finished run of ``models`` in ``results`` on the same paired ten-route scenarios,
     and compare each model with ``baseline`` across seeds, for each checkpoint.
@@ -176,6 +178,9 @@ def evaluate_and_compare(
     :param certify_epsilon: also record each evaluation's certified rate at this radius (``EvalSpec.certify_epsilon``).
     :param reps: bootstrap resamples of rliable's intervals (:func:`compare`).
     :param n_envs: envs of each evaluation (default: ``EvalSpec``'s).
+    :param run_stems: model -> the stem of its runs' names (``<stem>-seed<n>``), for a model whose runs
+        another study named (default: the model's own name, and its runs' ``model`` field).
+    :param pairs: the (model, baseline) pairs compared (default: every model against ``baseline``).
     :return: ``{"scenarios": ..., "comparisons": {checkpoint: compare(...)}, "evaluations": [...]}``
         (with an attack, also ``"strongest_target"``: model -> checkpoint -> target).
     """
@@ -187,12 +192,19 @@ def evaluate_and_compare(
     if baseline not in models:
         raise ValueError(f"baseline {baseline!r} is not among the models {list(models)}")
     scenarios = scenarios or ScenarioSet(1000, 10, 200_000)
-    # Only the paper study's run names (<model>-seed<n>): not the k-curves or a study's variants of a model.
-    runs = [
-        record for record in ResultsLayout(results).run_records()
-        if record["model"] in models and record["name"] == f"{record['model']}-seed{record['seed']}"
-        and (seeds is None or record["seed"] in seeds)
-    ]  # fmt: skip
+    # Only the runs named <stem>-seed<n>: not the k-curves or a study's variants of a model.
+    stems = {(run_stems or {}).get(model, model): model for model in models}
+    runs = []
+    for record in ResultsLayout(results).run_records():
+        stem = record["name"].rsplit("-seed", 1)[0]
+        model = stems.get(stem)
+        if model is None or record["name"] != f"{stem}-seed{record['seed']}":
+            continue
+        if seeds is not None and record["seed"] not in seeds:
+            continue
+        # A model's own runs carry its name; another study's runs (an alias) carry that study's.
+        if model != stem or record["model"] == model:
+            runs.append({**record, "model": model})
     missing = [model for model in models if not any(record["model"] == model for record in runs)]
     if missing:
         raise ValueError(f"no finished run of {missing} in {results}/runs")
@@ -231,8 +243,8 @@ def evaluate_and_compare(
                 output["strongest_target"].setdefault(model, {})[checkpoint] = strongest
                 mine = by_target[strongest]
             groups[model] = mine
-        pairs = [(model, baseline) for model in models if model != baseline]
-        output["comparisons"][checkpoint] = compare(groups, pairs, reps=reps)
+        compared = pairs if pairs is not None else [(model, baseline) for model in models if model != baseline]
+        output["comparisons"][checkpoint] = compare(groups, compared, reps=reps)
     output["evaluations"] = [{k: v for k, v in e.items() if k != "records"} for e in evaluations]
     return output
 

@@ -37,7 +37,8 @@ def _attacked(venv: Any, model: Any, attack: AttackSpec) -> Any:
     if attack.perturbation == "fgsm":
         perturbation: Any = FGSM(attack.epsilon)
     else:
-        perturbation = PGD(attack.epsilon) if attack.steps is None else PGD(attack.epsilon, steps=attack.steps)
+        options = {name: getattr(attack, name) for name in ("steps", "restarts") if getattr(attack, name) is not None}
+        perturbation = PGD(attack.epsilon, **options)
     if attack.timing == "always":
         timing: Any = Always()
     elif attack.timing == "uniform":
@@ -89,6 +90,8 @@ def evaluate(spec: EvalSpec, results: str) -> dict[str, Any]:
     if spec.attack is not None:
         record.update({key: getattr(spec.attack, key) for key in ("target", "timing", "epsilon", "value")})
         record.update({"perturbation": spec.attack.perturbation, "steps": spec.attack.steps})
+        if spec.attack.restarts is not None:
+            record["restarts"] = spec.attack.restarts
     record["metrics"] = metrics.as_dict()
     if spec.keep_episodes:
         record["records"] = dataclasses.asdict(metrics.records)

@@ -242,7 +242,7 @@ def figure_heatmaps(results: str) -> str | None:
 
 def figure_robustness(results: str) -> str | None:
     """The robustness study's collisions against epsilon (``robustness.json``; :mod:`experiments.robustness`)."""
-    from experiments.robustness import figure_epsilon
+    from experiments.robustness_report import figure_epsilon
 
     data = _read(results, "robustness.json")
     return figure_epsilon(data, ResultsLayout(results)) if data else None

@@ -21,6 +21,7 @@ import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from dataclasses import replace as dataclass_replace
 from typing import Any
 
 import numpy as np
@@ -310,6 +311,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     )  # fmt: skip
     parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated, from {','.join(STAGES)}")
     parser.add_argument(
+        "--models", nargs="+", choices=list(MODELS), default=None,
+        help="train only these models (with --stages train: a subset's table would replace the full one)",
+    )  # fmt: skip
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, help="train only these seeds (with --stages train)")
+    parser.add_argument(
         "--checkpoint", choices=("selected", "last"), default="selected",
         help="evaluate the best-validation checkpoint (the paper's protocol) or the last; 'last' writes table1.last.json etc.",
     )  # fmt: skip
@@ -320,6 +326,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     unknown = sorted(set(stages) - set(STAGES))
     if unknown:
         parser.error(f"unknown stages {unknown}; choose from {STAGES}")
+    subset = args.models is not None or args.seeds is not None
+    if subset and stages != ["train"]:
+        parser.error("--models and --seeds pick runs to train: use them with --stages train")
     if args.figures_only:
         figures.draw_all(args.results)
         return
@@ -328,9 +337,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         rows = read_json(layout.output("table1.json"))
         write_table_markdown(layout, rows, budgets()[rows[0]["budget"]], layout.run_records())
         return
+    budget = budgets()[args.budget]
+    if args.seeds is not None:
+        budget = dataclass_replace(budget, seeds=tuple(args.seeds))
     started = time.time()
     with make_backend(args.backend, **backend_options(parser, args)) as backend:
-        reproduce(budgets()[args.budget], backend, args.results, stages, checkpoint=args.checkpoint)
+        reproduce(budget, backend, args.results, stages, models=args.models or tuple(MODELS), checkpoint=args.checkpoint)
     print(
         f"done in {(time.time() - started) / 60:.1f} min (the jobs: {backend.job_cpu_seconds / 3600:.2f} CPU-hours); "
         f"see {args.results}/table1.md and {args.results}/figures/"

@@ -19,7 +19,7 @@ from experiments.schedules import validate_learning_rate
 from experiments.settings import as_json_data, evaluation_env_kwargs, load_settings
 
 #: Algorithms by name; any other class is named ``"package.module:Class"``.
-ALGORITHMS = {"DQN": "stable_baselines3:DQN", "SafeDQN": "sb3_safedqn:SafeDQN"}
+ALGORITHMS = {"DQN": "stable_baselines3:DQN", "SafeDQN": "sb3_safedqn:SafeDQN", "RobustDQN": "sb3_safedqn:RobustDQN"}
 #: VecEnv classes by name, called as ``cls(n_envs, **env_kwargs)``; any other is ``"package.module:Class"``.
 VEC_ENVS = {"FreeFlightVecEnv": "freeflight:FreeFlightVecEnv"}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -173,6 +173,7 @@ class AttackSpec:
     :param perturbation: ``"fgsm"`` or ``"pgd"``.
     :param seed: the attack's seed (uniform timing).
     :param steps: PGD's steps (None: the library's default, 10); FGSM takes none.
+    :param restarts: PGD's random restarts (None: one start); FGSM takes none.
     """
 
     epsilon: float
@@ -182,6 +183,7 @@ class AttackSpec:
     perturbation: str = "fgsm"
     seed: int = 0
     steps: int | None = None
+    restarts: int | None = None
 
     def __post_init__(self) -> None:
         if self.timing not in TIMINGS:
@@ -194,6 +196,12 @@ class AttackSpec:
             if self.perturbation != "pgd":
                 raise ValueError(f"AttackSpec.steps is PGD's; {self.perturbation!r} takes none, got steps={self.steps!r}")
             _check_int("AttackSpec.steps", self.steps, 1)
+        if self.restarts is not None:
+            if self.perturbation != "pgd":
+                raise ValueError(
+                    f"AttackSpec.restarts is PGD's; {self.perturbation!r} takes none, got restarts={self.restarts!r}"
+                )
+            _check_int("AttackSpec.restarts", self.restarts, 1)
         if (self.value is None) != (self.timing == "always"):
             raise ValueError(
                 f"AttackSpec: timing {self.timing!r} {'takes no' if self.timing == 'always' else 'needs a'} value"
@@ -281,7 +289,7 @@ def spec_from_dict(data: dict[str, Any]) -> Spec:
     return cls(**data)
 
 
-#: EvalSpec fields that did not exist when the first caches were written (AttackSpec.steps is another).
+#: EvalSpec fields that did not exist when the first caches were written (AttackSpec.steps and restarts are others).
 _ADDED_LATER = ("certify_epsilon",)
 
 
@@ -295,8 +303,9 @@ def spec_key(spec: Spec) -> str:
     for name in _ADDED_LATER:
         if data.get(name, "") is None:
             del data[name]
-    if isinstance(data.get("attack"), dict) and data["attack"].get("steps", "") is None:
-        del data["attack"]["steps"]
+    for name in ("steps", "restarts"):
+        if isinstance(data.get("attack"), dict) and data["attack"].get(name, "") is None:
+            del data["attack"][name]
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 

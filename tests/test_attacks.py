@@ -573,3 +573,30 @@ def test_perturbations_stay_within_epsilon_and_the_bounds(space, epsilon, steps,
     assert (np.abs(adversarial - clean) <= epsilon + tolerance).all()
     assert (adversarial >= space.low).all() and (adversarial <= space.high).all()
     assert no_param_grads(model)
+
+
+def test_pgd_restarts_keep_the_worst_end_point_per_observation():
+    th.manual_seed(0)
+    net = th.nn.Sequential(th.nn.Linear(4, 16), th.nn.Tanh(), th.nn.Linear(16, 3))
+    clean = th.rand(64, 4)
+    labels = net(clean).argmax(dim=1)
+    low, high = th.zeros(4), th.ones(4)
+
+    def loss(x: th.Tensor) -> th.Tensor:
+        with th.no_grad():
+            return th.nn.functional.cross_entropy(net(x), labels, reduction="none")
+
+    single = PGD(0.1, steps=3).perturb(net, clean, labels, low, high, th.Generator().manual_seed(1))
+    restarted = PGD(0.1, steps=3, restarts=5).perturb(net, clean, labels, low, high, th.Generator().manual_seed(1))
+    # The first restart is the single run (the same generator), so no observation's loss goes down,
+    # and some go up: the restarts found worse points for them.
+    assert th.all(loss(restarted) >= loss(single))
+    assert th.any(loss(restarted) > loss(single) + 1e-6)
+    assert th.all((restarted - clean).abs() <= 0.1 + 1e-6) and th.all((restarted >= 0) & (restarted <= 1))
+    # restarts=1 is the plain PGD, bit for bit.
+    again = PGD(0.1, steps=3, restarts=1).perturb(net, clean, labels, low, high, th.Generator().manual_seed(1))
+    assert th.equal(again, single)
+    with pytest.raises(ValueError, match="needs random_start=True"):
+        PGD(0.1, restarts=2, random_start=False)
+    with pytest.raises(ValueError, match="restarts"):
+        PGD(0.1, restarts=0)

@@ -270,6 +270,16 @@ def test_pipeline_end_to_end_on_the_local_backend(tmp_path):
     collisions = {e["target"]: e["metrics"]["collision_rate"] for e in output["evaluations"] if e["model"] == "SafeDQN-X"}
     assert collisions[strongest] == max(collisions.values())
     assert output["comparisons"]["last"]["models"]["SafeDQN-X"]["pooled"]["collision_rate"] == collisions[strongest]
+    # A model whose runs another study named: its evaluations carry the model's label (and are the cached ones).
+    with LocalBackend(processes=1, progress=False) as backend:
+        aliased = comparison.evaluate_and_compare(
+            results, ["DQN-X", "Renamed"], "DQN-X", backend, ScenarioSet(4, 10, 200_000), ("last",),
+            run_stems={"Renamed": "SafeDQN-X"}, pairs=[("Renamed", "DQN-X")],
+        )  # fmt: skip
+    assert sorted({(e["model"], e["name"]) for e in aliased["evaluations"]}) == [
+        ("DQN-X", "DQN-X-seed0"), ("Renamed", "SafeDQN-X-seed0")
+    ]
+    assert {(i["model"], i["baseline"]) for i in aliased["comparisons"]["last"]["improvements"]} == {("Renamed", "DQN-X")}
 
 
 def test_a_failed_job_is_reported_with_its_spec_and_traceback_and_the_others_finish(tmp_path):
@@ -500,58 +510,101 @@ def test_attack_steps_and_certify_epsilon_leave_the_older_cache_keys_as_they_wer
     assert spec_key(dataclasses.replace(spec, attack=None)) == "a1848d47fcfe18ad"
     assert spec_key(dataclasses.replace(spec, attack=dataclasses.replace(attack, steps=20))) != spec_key(spec)
     assert spec_key(dataclasses.replace(spec, certify_epsilon=0.03)) != spec_key(spec)
+    assert spec_key(dataclasses.replace(spec, attack=dataclasses.replace(attack, restarts=3))) != spec_key(spec)
     with pytest.raises(ValueError, match="steps is PGD's"):
         AttackSpec(0.03, "always", "total", steps=20)
+    with pytest.raises(ValueError, match="restarts is PGD's"):
+        AttackSpec(0.03, "always", "total", restarts=2)
+    with pytest.raises(ValueError, match="AttackSpec.restarts"):
+        AttackSpec(0.03, "always", "total", perturbation="pgd", restarts=0)
     with pytest.raises(ValueError, match="certify_epsilon"):
         dataclasses.replace(spec, certify_epsilon=-0.1)
+
+
+def test_the_robustness_study_reuses_the_vanilla_runs_of_the_paper_and_threshold_rules_studies():
+    from experiments import robustness, threshold_rules
+
+    specs = robustness.study_specs([0], TINY_BUDGET)
+    assert [(s.name, s.algorithm, s.tags["model"]) for s in specs] == [
+        ("DQN-X-seed0", "DQN", "DQN-X"), ("SafeDQN-X-seed0", "SafeDQN", "SafeDQN-X"),
+        ("SafeDQN-X-meanmargin5pct-seed0", "SafeDQN", "SafeDQN-X-margin"),
+        ("SafeDQN-X-adv-seed0", "SafeDQN", "SafeDQN-X-adv"), ("SafeDQN-X-margin-adv-seed0", "SafeDQN", "SafeDQN-X-margin-adv"),
+        ("DQN-X-adv-seed0", "RobustDQN", "DQN-X-adv"),
+    ]  # fmt: skip
+    dqn, safedqn = paper.training_specs(TINY_BUDGET, ["DQN-X", "SafeDQN-X"], k_curves=False)
+    # The same specs as the other studies' runs (tags aside), so finished ones are reused.
+    assert specs[0] == dqn and specs[1] == safedqn
+    # At the default budget, SafeDQN-X-margin is the threshold-rules study's run.
+    default = {s.name: s for s in robustness.study_specs([0])}
+    margin = {s.name: s for s in threshold_rules.study_specs([0], [robustness.MARGIN_RULE])}
+    assert spec_key(default["SafeDQN-X-meanmargin5pct-seed0"]) == spec_key(margin["SafeDQN-X-meanmargin5pct-seed0"])
+    assert specs[2].hyperparameters == {**safedqn.hyperparameters, "safety_threshold": "mean-margin:5%"}
+    assert specs[4].hyperparameters == {**specs[2].hyperparameters, "robust": robustness.ROBUST}
+    assert specs[5].hyperparameters == {**dqn.hyperparameters, "robust": robustness.ROBUST}
+    assert robustness._pairs([s.tags["model"] for s in specs]) == [
+        ("DQN-X", "SafeDQN-X"), ("SafeDQN-X-margin", "SafeDQN-X"), ("SafeDQN-X-adv", "SafeDQN-X"),
+        ("SafeDQN-X-margin-adv", "SafeDQN-X"), ("DQN-X-adv", "SafeDQN-X"),
+        ("SafeDQN-X-margin-adv", "SafeDQN-X-margin"), ("DQN-X-adv", "DQN-X"),
+    ]  # fmt: skip
+    shorter = robustness.study_specs([0], TINY_BUDGET, 128, ["DQN-X-adv"])
+    assert [(s.name, s.timesteps, s.tags["model"], s.algorithm) for s in shorter] == [
+        ("DQN-X-seed0", 256, "DQN-X", "DQN"), ("SafeDQN-X-seed0", 256, "SafeDQN-X", "SafeDQN"),
+        ("DQN-X-adv128-seed0", 128, "DQN-X-adv128", "RobustDQN"),
+    ]  # fmt: skip
+    assert robustness.study_run_name("SafeDQN-X-margin", 1) == "SafeDQN-X-meanmargin5pct-seed1"
+    with pytest.raises(ValueError, match="unknown robust models \\['SafeDQN-X'\\]"):
+        robustness.study_specs([0], TINY_BUDGET, models=["SafeDQN-X"])
 
 
 def test_the_robustness_study_trains_evaluates_and_reports_the_strongest_attacks(tmp_path):
     from experiments import robustness
 
-    specs = robustness.study_specs([0], TINY_BUDGET)
-    assert [s.name for s in specs] == ["DQN-X-seed0", "SafeDQN-X-seed0", "SafeDQN-X-adv-seed0"]
-    vanilla = paper.training_specs(TINY_BUDGET, ["SafeDQN-X"], k_curves=False)[0]
-    assert specs[1] == vanilla  # the paper study's run, so a finished one is reused
-    assert specs[2].hyperparameters == {**vanilla.hyperparameters, "robust": robustness.ROBUST}
-    shorter = robustness.study_specs([0], TINY_BUDGET, 128)[2]
-    assert (shorter.name, shorter.timesteps, shorter.tags["model"]) == ("SafeDQN-X-adv128-seed0", 128, "SafeDQN-X-adv128")
+    specs = robustness.study_specs([0], TINY_BUDGET, models=["DQN-X-adv"])
+    assert [s.name for s in specs] == ["DQN-X-seed0", "SafeDQN-X-seed0", "DQN-X-adv-seed0"]
     results = str(tmp_path)
     with LocalBackend(processes=1, progress=False) as backend:
         output = robustness.run_study(
             specs, backend, results, epsilons=(0.05,), scenarios=ScenarioSet(3, 10, 200_000),
-            probe_scenarios=ScenarioSet(2, 10, 400_000), checkpoints=("last",), pgd_steps=2, reps=10,
+            probe_scenarios=ScenarioSet(2, 10, 400_000), checkpoints=("last",), pgd_steps=2, pgd_restarts=2, reps=10,
         )  # fmt: skip
     layout = ResultsLayout(results)
     assert read_json(layout.output("robustness.json")) == json.loads(json.dumps(output))
     rows = output["rows"]
     attacks = sorted({(r["attack"], r["epsilon"]) for r in rows})
-    assert attacks == [("clean", 0.0), ("fgsm", 0.05), ("pgd-2", 0.05), ("st-pgd-2", 0.03)]
+    assert attacks == [("clean", 0.0), ("fgsm", 0.05), ("pgd-2", 0.05), ("pgd-2x2", 0.03), ("st-pgd-2", 0.03)]
+    assert all(r["restarts"] == 2 for r in rows if r["attack"] == "pgd-2x2")
     pgd = [r for r in rows if r["attack"] == "pgd-2"]
     assert sorted((r["model"], r["target"]) for r in pgd) == [
-        ("DQN-X", "total"), ("SafeDQN-X", "goal"), ("SafeDQN-X", "safety"), ("SafeDQN-X", "total"),
-        ("SafeDQN-X-adv", "goal"), ("SafeDQN-X-adv", "safety"), ("SafeDQN-X-adv", "total"),
+        ("DQN-X", "total"), ("DQN-X-adv", "total"), ("SafeDQN-X", "goal"), ("SafeDQN-X", "safety"), ("SafeDQN-X", "total"),
     ]  # fmt: skip
     assert all(r["steps"] == 2 and r["certified_rate"] is not None for r in pgd)
     assert all(r["checkpoint_path"] == f"checkpoints/{r['run']}.last.zip" for r in rows)
     # The strongest target per model is the one with the most collisions.
     strongest = output["strongest_target"]["last pgd-2 0.05"]
-    for model in ("SafeDQN-X", "SafeDQN-X-adv"):
-        collisions = {r["target"]: r["metrics"]["collision_rate"] for r in pgd if r["model"] == model}
-        assert collisions[strongest[model]] == max(collisions.values())
+    collisions = {r["target"]: r["metrics"]["collision_rate"] for r in pgd if r["model"] == "SafeDQN-X"}
+    assert collisions[strongest["SafeDQN-X"]] == max(collisions.values()) and strongest["DQN-X-adv"] == "total"
+    # The robust model is compared with SafeDQN-X and with the vanilla model it defends.
+    improvements = output["comparisons"]["last pgd-2 0.05"]["improvements"]
+    assert sorted({(i["model"], i["baseline"]) for i in improvements}) == [
+        ("DQN-X", "SafeDQN-X"), ("DQN-X-adv", "DQN-X"), ("DQN-X-adv", "SafeDQN-X")
+    ]
+    assert output["algorithms"]["DQN-X-adv"] == "RobustDQN"
     st = [r for r in rows if r["attack"] == "st-pgd-2"]
     assert sorted((r["model"], r["target"], r["nominal_frequency"]) for r in st) == [
-        (m, t, f) for m, t in (("DQN-X", "total"), ("SafeDQN-X", "safety"), ("SafeDQN-X-adv", "safety")) for f in (0.05, 0.25)
+        (m, t, f) for m, t in (("DQN-X", "total"), ("DQN-X-adv", "total"), ("SafeDQN-X", "safety")) for f in (0.05, 0.25)
     ]
     clean = {r["model"]: r for r in rows if r["attack"] == "clean"}
     assert all(0.0 <= r["certified_rate"] <= 1.0 for r in clean.values())
     text = Path(layout.output("robustness.md")).read_text()
-    assert "| last | pgd-2 | 0.05 | SafeDQN-X-adv |" in text
+    assert "| last | pgd-2 | 0.05 | DQN-X-adv | total |" in text
+    # The issue's targets, for the robust model beside the vanilla model it defends (at the restarts' epsilon).
+    assert "## Issue 10's targets (last checkpoints" in text and "| DQN-X-adv | met? | DQN-X (vanilla) |" in text
+    assert "| collisions under the strongest every-decision attack at epsilon 0.03 | <= 3.0% |" in text
     assert os.path.exists(os.path.join(layout.figures, "robustness_epsilon.png"))
     # Run again: every job is cached, the output is the same.
     with LocalBackend(processes=1, progress=False) as backend:
         again = robustness.run_study(
             specs, backend, results, epsilons=(0.05,), scenarios=ScenarioSet(3, 10, 200_000),
-            probe_scenarios=ScenarioSet(2, 10, 400_000), checkpoints=("last",), pgd_steps=2, reps=10,
+            probe_scenarios=ScenarioSet(2, 10, 400_000), checkpoints=("last",), pgd_steps=2, pgd_restarts=2, reps=10,
         )  # fmt: skip
     assert json.dumps(again["rows"]) == json.dumps(output["rows"])

@@ -88,6 +88,9 @@ class PGD(Perturbation):
     :param step_size: size of each step; default ``2.5 * epsilon / steps`` (Madry et al.).
     :param random_start: start from a uniform point of the epsilon-ball.
     :param targeted: see :class:`Perturbation`.
+    :param restarts: independent random starts (>= 1; more than one needs ``random_start``). Per
+        observation the end point with the best loss is kept: the largest cross-entropy to the clean
+        action (untargeted) or the smallest to the target action (targeted), Madry et al.'s restarts.
     """
 
     def __init__(
@@ -97,14 +100,18 @@ class PGD(Perturbation):
         step_size: float | None = None,
         random_start: bool = True,
         targeted: bool = False,
+        restarts: int = 1,
     ) -> None:
         super().__init__(epsilon, targeted)
         self.steps = check_integer(steps, "steps", minimum=1)
+        self.restarts = check_integer(restarts, "restarts", minimum=1)
         if step_size is None:
             self.step_size = 2.5 * self.epsilon / self.steps
         else:
             self.step_size = check_real(step_size, "step_size", 0.0, low_open=True)
         self.random_start = check_bool(random_start, "random_start")
+        if self.restarts > 1 and not self.random_start:
+            raise ValueError(f"PGD restarts={self.restarts} needs random_start=True: without it every restart is the same")
 
     def perturb(
         self,
@@ -115,6 +122,25 @@ class PGD(Perturbation):
         high: th.Tensor,
         generator: th.Generator,
     ) -> th.Tensor:
+        if self.restarts == 1 or self.epsilon == 0:
+            return self._run(scores_of, clean, labels, low, high, generator)
+        best, best_loss = clean, None
+        for _ in range(self.restarts):
+            x = self._run(scores_of, clean, labels, low, high, generator)
+            with th.no_grad():
+                loss = F.cross_entropy(scores_of(x), labels, reduction="none")
+                loss = -loss if self.targeted else loss
+            if best_loss is None:
+                best, best_loss = x, loss
+            else:
+                better = loss > best_loss
+                best = th.where(better.view(-1, *([1] * (x.dim() - 1))), x, best)
+                best_loss = th.maximum(loss, best_loss)
+        return best
+
+    def _run(self, scores_of: ScoresOf, clean: th.Tensor, labels: th.Tensor, low: th.Tensor, high: th.Tensor,
+             generator: th.Generator) -> th.Tensor:  # fmt: skip
+        """One PGD run from one (random) start."""
         x = clean
         if self.random_start and self.epsilon > 0:
             noise = th.rand(clean.shape, generator=generator, dtype=clean.dtype, device=clean.device) * 2 - 1
@@ -124,4 +150,5 @@ class PGD(Perturbation):
         return x.detach()
 
     def __repr__(self) -> str:
-        return f"PGD(epsilon={self.epsilon}, steps={self.steps}, step_size={self.step_size}, random_start={self.random_start})"
+        return (f"PGD(epsilon={self.epsilon}, steps={self.steps}, step_size={self.step_size}, "
+                f"random_start={self.random_start}, restarts={self.restarts})")  # fmt: skip
