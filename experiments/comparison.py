@@ -254,8 +254,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     import argparse
     import os
 
+    from experiments.cli import add_backend_arguments, backend_from_arguments
     from experiments.records import ResultsLayout, write_json
-    from experiments.runner import BACKENDS, make_backend
 
     parser = argparse.ArgumentParser(
         prog="python -m experiments.comparison",
@@ -268,8 +268,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--routes", type=int, default=10, help="routes of the 1000 paired scenarios (default: 10)")
     parser.add_argument("--attack-epsilon", type=float, default=None, help="evaluate under an attack on every decision")
     parser.add_argument("--perturbation", choices=["fgsm", "pgd"], default="fgsm")
-    parser.add_argument("--backend", choices=sorted(BACKENDS), default="local")
-    parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
+    add_backend_arguments(parser)
     args = parser.parse_args(argv)
     from experiments.figures import figure_learning_curves
     from experiments.specs import AttackSpec, ScenarioSet
@@ -282,7 +281,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if curves:
         os.makedirs(ResultsLayout(args.results).figures, exist_ok=True)
         figure_learning_curves(args.results, tuple(args.models), f"{args.name}_curves.png")
-    with make_backend(args.backend, processes=args.processes) as backend:
+    with backend_from_arguments(parser, args) as backend:
         output = evaluate_and_compare(args.results, args.models, args.baseline, backend, scenarios, attack=attack)
     layout = ResultsLayout(args.results)
     write_json(layout.output(f"{args.name}.json"), output)

@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from experiments.cli import add_backend_arguments, backend_from_arguments
 from experiments.multi_agent_metrics import flight_metrics, paired_difference
 from experiments.records import ResultsLayout, read_json, write_json
-from experiments.runner import BACKENDS, make_backend
 from experiments.specs import ScenarioSet, TrainSpec, training_spec
 
 #: Controlled aircraft per airspace in training, and the scaling evaluation's counts.
@@ -425,8 +425,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--scenarios", type=int, default=TEST_AIRSPACES, help="paired airspace scenarios per aircraft count")
     parser.add_argument("--aircraft", type=int, nargs="+", default=list(SCALING_AIRCRAFT))
     parser.add_argument("--no-attack", action="store_true", help="skip the attack on one aircraft per scenario")
-    parser.add_argument("--backend", default="local", choices=sorted(BACKENDS))
-    parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
+    add_backend_arguments(parser)
     parser.add_argument("--results", default=os.path.join("results", "multi_agent"))
     parser.add_argument("--report", default="results", help="folder of multi_agent.json and .md")
     parser.add_argument("--figures-only", action="store_true")
@@ -439,7 +438,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     specs = training_specs(timesteps, args.seeds, args.models)
     if "train" in args.stages:
-        with make_backend(args.backend, processes=args.processes) as backend:
+        with backend_from_arguments(parser, args) as backend:
             backend.run(specs, args.results, "training")
     if "evaluate" in args.stages:
         data = evaluate_all(args.results, args.scenarios, args.seeds, args.models, args.aircraft, not args.no_attack)

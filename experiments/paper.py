@@ -27,8 +27,9 @@ from typing import Any
 import numpy as np
 
 from experiments import aggregate, attack_plan, figures
+from experiments.cli import add_backend_arguments, backend_from_arguments
 from experiments.records import ResultsLayout, read_json, write_json
-from experiments.runner import BACKENDS, STORAGES, Backend, make_backend, working_dir_runtime_env
+from experiments.runner import Backend
 from experiments.settings import load_settings
 from experiments.specs import EvalSpec, ScenarioSet, TrainSpec, evaluation_of, training_spec
 
@@ -274,41 +275,11 @@ def reproduce(
 STAGES = ("train", "table", "routes", "attacks", "figures")
 
 
-def backend_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, Any]:
-    """The chosen backend's options from the command line; an option of the other backend is an error."""
-    if args.backend == "local":
-        given = [flag for flag, value in (("--address", args.address), ("--working-dir", args.working_dir)) if value]
-        if given or args.storage != "shared":
-            parser.error(f"{', '.join(given) or '--storage'} is for --backend ray")
-        return {"processes": (os.cpu_count() or 1) if args.processes is None else args.processes}
-    if args.address is not None and args.processes is not None:
-        parser.error("--processes sets the CPUs of a local Ray; a cluster (--address) has its own")
-    runtime_env = None if args.working_dir is None else working_dir_runtime_env(args.working_dir)
-    return {"address": args.address, "num_cpus": args.processes, "storage": args.storage, "runtime_env": runtime_env}
-
-
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m experiments.paper", description=__doc__.splitlines()[0])
     parser.add_argument("--budget", choices=sorted(budgets()), default="default")
     parser.add_argument("--results", default="results", help="results folder (default: results)")
-    parser.add_argument("--backend", choices=sorted(BACKENDS), default="local", help="how jobs run (default: local)")
-    parser.add_argument(
-        "--processes", type=int, default=None,
-        help="worker processes of the local backend, or CPUs of a local Ray that --backend ray starts (default: all cores)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--address", default=None,
-        help="ray backend: the cluster to join, 'auto' or 'ray://host:port' (default: start a local Ray)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--storage", choices=STORAGES, default="shared",
-        help="ray backend: workers write to --results, the same path on every node (shared), or send their files "
-        "back to this driver through Ray's object store (driver)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--working-dir", default=None,
-        help="ray backend: send this checkout (the repository's root) to the workers, for nodes that lack it",
-    )  # fmt: skip
+    add_backend_arguments(parser)
     parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated, from {','.join(STAGES)}")
     parser.add_argument(
         "--models", nargs="+", choices=list(MODELS), default=None,
@@ -341,7 +312,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.seeds is not None:
         budget = dataclass_replace(budget, seeds=tuple(args.seeds))
     started = time.time()
-    with make_backend(args.backend, **backend_options(parser, args)) as backend:
+    with backend_from_arguments(parser, args) as backend:
         reproduce(budget, backend, args.results, stages, models=args.models or tuple(MODELS), checkpoint=args.checkpoint)
     print(
         f"done in {(time.time() - started) / 60:.1f} min (the jobs: {backend.job_cpu_seconds / 3600:.2f} CPU-hours); "

@@ -49,10 +49,11 @@ import numpy as np
 
 from experiments import comparison
 from experiments.attack_plan import PROBE_STEPS
+from experiments.cli import add_backend_arguments, backend_from_arguments
 from experiments.paper import Budget, budgets, run_name, training_specs
 from experiments.records import ResultsLayout, record_algorithm, write_json
 from experiments.robustness_report import figure_epsilon, st_target_of, write_markdown
-from experiments.runner import BACKENDS, Backend, make_backend
+from experiments.runner import Backend
 from experiments.specs import AttackSpec, EvalSpec, ScenarioSet, TrainSpec, evaluation_of
 from experiments.threshold_rules import rule_run_name
 from sb3_safedqn.common.safety import DEFAULT_THRESHOLD
@@ -356,8 +357,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                         help=f"random restarts of the extra PGD attack at epsilon {ST_EPSILON} (1: none)")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples of rliable's cross-seed intervals")
     parser.add_argument("--results", default="results")
-    parser.add_argument("--backend", choices=sorted(BACKENDS), default="local")
-    parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
+    add_backend_arguments(parser)
     parser.add_argument("--stages", default="train,evaluate", help="comma-separated: train, evaluate")
     args = parser.parse_args(argv)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
@@ -365,7 +365,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if unknown:
         parser.error(f"unknown stages {unknown}; expected train, evaluate")
     specs = study_specs(args.seeds, args.budget, args.timesteps, args.models)
-    with make_backend(args.backend, processes=args.processes) as backend:
+    with backend_from_arguments(parser, args) as backend:
         output = run_study(specs, backend, args.results, stages, args.epsilons, checkpoints=args.checkpoints,
                            pgd_restarts=args.pgd_restarts, reps=args.reps)
     if output is not None:

@@ -25,9 +25,10 @@ from collections.abc import Sequence
 from typing import Any
 
 from experiments import comparison
+from experiments.cli import add_backend_arguments, backend_from_arguments
 from experiments.paper import MODELS, budgets, run_name, training_specs
 from experiments.records import ResultsLayout, write_json
-from experiments.runner import BACKENDS, Backend, make_backend
+from experiments.runner import Backend
 from experiments.specs import ScenarioSet, TrainSpec, evaluation_of
 
 PAPER_RULE = "mean"
@@ -135,10 +136,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--rules", nargs="+", default=list(RULES))
     parser.add_argument("--results", default="results")
-    parser.add_argument("--backend", choices=sorted(BACKENDS), default="local")
-    parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
+    add_backend_arguments(parser)
     args = parser.parse_args(argv)
-    with make_backend(args.backend, processes=args.processes) as backend:
+    with backend_from_arguments(parser, args) as backend:
         output = run_study(study_specs(args.seeds, args.rules), backend, args.results)
     for name, result in output["comparisons"].items():
         print(comparison.markdown_table(result, name))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments import paper
+from experiments import cli, paper
 from experiments.records import ResultsLayout, read_json, write_json
 from experiments.runner import JobsFailed, LocalBackend, RayBackend, execute, make_backend
 from experiments.specs import EvalSpec, ScenarioSet, TrainSpec, training_spec
@@ -164,7 +164,7 @@ def test_bad_options_are_refused_with_clear_errors():
         working_dir_runtime_env(str(ROOT / "tests"))
 
 
-def test_the_command_line_selects_the_backend_and_refuses_options_of_the_other():
+def test_the_command_line_selects_the_backend_and_refuses_options_of_the_other(capsys):
     with pytest.raises(SystemExit):
         paper.main(["--backend", "local", "--address", "auto"])
     with pytest.raises(SystemExit):
@@ -174,7 +174,19 @@ def test_the_command_line_selects_the_backend_and_refuses_options_of_the_other()
     import argparse
 
     args = argparse.Namespace(backend="ray", address=None, processes=2, storage="driver", working_dir=str(ROOT))
-    options = paper.backend_options(argparse.ArgumentParser(), args)
+    options = cli.backend_options(argparse.ArgumentParser(), args)
     assert options["num_cpus"] == 2 and options["storage"] == "driver"
     assert options["runtime_env"]["working_dir"] == str(ROOT)
     assert options["runtime_env"]["py_modules"] == [str(ROOT / "envs" / "freeflight")]
+    # Every study's command line takes the same options, with the same checks.
+    from experiments import comparison, multi_agent, robustness, threshold_rules
+
+    for main, required in ((comparison.main, ["--models", "DQN-X", "--baseline", "DQN-X"]), (multi_agent.main, []),
+                           (robustness.main, []), (threshold_rules.main, [])):  # fmt: skip
+        capsys.readouterr()
+        with pytest.raises(SystemExit):
+            main([*required, "--backend", "local", "--address", "auto"])
+        assert "--address is for --backend ray" in capsys.readouterr().err
+    # Subsets of the paper's runs are for training: a subset's table would replace the full one.
+    with pytest.raises(SystemExit):
+        paper.main(["--models", "DQN-X", "--stages", "train,table"])
