@@ -293,10 +293,10 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
         write_json(layout.output("robustness.json"), output)
         write_markdown(output, layout.output("robustness.md"))
 
-    # Phases in the order of the targets, each over every checkpoint (selected first) before the
-    # next: clean; epsilon 0.03; the strategically-timed attacks; then the other epsilons, one checkpoint
-    # at a time. The outputs are written after each block, so a study stopped early leaves the most
-    # important measurements.
+    # One checkpoint at a time (selected first), its phases in the order of the targets: clean;
+    # epsilon 0.03; PGD with restarts there; the strategically-timed attacks; then the other epsilons.
+    # The outputs are written after each block, so a study stopped early leaves the most important
+    # measurements.
     evaluated = {c: _checkpoint_models(layout, models, seeds, c) for c in checkpoints}
     evaluated = {c: mine for c, mine in evaluated.items() if mine}
     skipped = sorted({m for m in models if not any(m in mine for mine in evaluated.values())})
@@ -318,18 +318,15 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
             output["strongest_target"][key] = {m: t[checkpoint] for m, t in attacked["strongest_target"].items()}
             save()
 
+    first, *others = sorted(epsilons, key=lambda e: (e != ST_EPSILON, e))
     for checkpoint, mine in evaluated.items():
         clean = comparison.evaluate_and_compare(results, **compare_kwargs(checkpoint, mine))
         output["rows"] += _rows(clean["evaluations"], layout, "clean")
         output["comparisons"][f"{checkpoint} clean"] = clean["comparisons"][checkpoint]
         save()
-    first, *others = sorted(epsilons, key=lambda e: (e != ST_EPSILON, e))
-    for checkpoint, mine in evaluated.items():
         every_decision(checkpoint, mine, first)
-    if pgd_restarts > 1:
-        for checkpoint, mine in evaluated.items():
+        if pgd_restarts > 1:
             every_decision(checkpoint, mine, ST_EPSILON, restarts=pgd_restarts)
-    for checkpoint, mine in evaluated.items():
         strategic = _strategic(backend, results, mine, seeds, checkpoint, scenarios, probe_scenarios, pgd_steps)
         output["rows"] += _rows(strategic, layout, f"st-pgd-{pgd_steps}")
         for frequency in ST_FREQUENCIES:
@@ -337,7 +334,6 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
             key = f"{checkpoint} st-pgd-{pgd_steps} {ST_EPSILON:g} f{frequency:g}"
             output["comparisons"][key] = comparison.compare(groups, _pairs(mine), reps=reps)
         save()
-    for checkpoint, mine in evaluated.items():
         for epsilon in others:
             every_decision(checkpoint, mine, epsilon)
     return output
