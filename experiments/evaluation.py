@@ -45,7 +45,8 @@ def _attacked(venv: Any, model: Any, attack: AttackSpec) -> Any:
         timing = Uniform(attack.value)
     else:
         timing = StrategicallyTimed(attack.value)
-    return VecAttack(venv, model, perturbation, timing=timing, target=attack.target, seed=attack.seed)
+    label = {} if attack.label is None else {"label": attack.label}
+    return VecAttack(venv, model, perturbation, timing=timing, target=attack.target, seed=attack.seed, **label)
 
 
 def _probe_preferences(spec: EvalSpec, model: Any) -> list[float]:
@@ -90,8 +91,9 @@ def evaluate(spec: EvalSpec, results: str) -> dict[str, Any]:
     if spec.attack is not None:
         record.update({key: getattr(spec.attack, key) for key in ("target", "timing", "epsilon", "value")})
         record.update({"perturbation": spec.attack.perturbation, "steps": spec.attack.steps})
-        if spec.attack.restarts is not None:
-            record["restarts"] = spec.attack.restarts
+        for name in ("restarts", "label"):
+            if getattr(spec.attack, name) is not None:
+                record[name] = getattr(spec.attack, name)
     record["metrics"] = metrics.as_dict()
     if spec.keep_episodes:
         record["records"] = dataclasses.asdict(metrics.records)

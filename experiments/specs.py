@@ -174,6 +174,8 @@ class AttackSpec:
     :param seed: the attack's seed (uniform timing).
     :param steps: PGD's steps (None: the library's default, 10); FGSM takes none.
     :param restarts: PGD's random restarts (None: one start); FGSM takes none.
+    :param label: the action the untargeted loss pushes away from, :class:`~sb3_safedqn.attacks.VecAttack`'s
+        ``label`` (None: its default, the model's clean action; ``"safety"``: the paper's goal-attack label).
     """
 
     epsilon: float
@@ -184,6 +186,7 @@ class AttackSpec:
     seed: int = 0
     steps: int | None = None
     restarts: int | None = None
+    label: str | None = None
 
     def __post_init__(self) -> None:
         if self.timing not in TIMINGS:
@@ -202,6 +205,11 @@ class AttackSpec:
                     f"AttackSpec.restarts is PGD's; {self.perturbation!r} takes none, got restarts={self.restarts!r}"
                 )
             _check_int("AttackSpec.restarts", self.restarts, 1)
+        if self.label is not None:
+            from sb3_safedqn.attacks.wrapper import TARGET_LABELS
+
+            if self.label not in TARGET_LABELS:
+                raise ValueError(f"AttackSpec.label must be None or one of {TARGET_LABELS}, got {self.label!r}")
         if (self.value is None) != (self.timing == "always"):
             raise ValueError(
                 f"AttackSpec: timing {self.timing!r} {'takes no' if self.timing == 'always' else 'needs a'} value"
@@ -289,7 +297,7 @@ def spec_from_dict(data: dict[str, Any]) -> Spec:
     return cls(**data)
 
 
-#: EvalSpec fields that did not exist when the first caches were written (AttackSpec.steps and restarts are others).
+#: EvalSpec fields that did not exist when the first caches were written (AttackSpec.steps, restarts and label are others).
 _ADDED_LATER = ("certify_epsilon",)
 
 
@@ -303,7 +311,7 @@ def spec_key(spec: Spec) -> str:
     for name in _ADDED_LATER:
         if data.get(name, "") is None:
             del data[name]
-    for name in ("steps", "restarts"):
+    for name in ("steps", "restarts", "label"):
         if isinstance(data.get("attack"), dict) and data["attack"].get(name, "") is None:
             del data["attack"][name]
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]

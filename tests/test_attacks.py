@@ -600,3 +600,24 @@ def test_pgd_restarts_keep_the_worst_end_point_per_observation():
         PGD(0.1, restarts=2, random_start=False)
     with pytest.raises(ValueError, match="restarts"):
         PGD(0.1, restarts=0)
+
+
+def test_the_safety_label_pushes_away_from_the_safest_action_whatever_the_target():
+    model = hand_built_safedqn()
+    rng = np.random.default_rng(0)
+    clean = rng.uniform(0, 1, size=(32, 2)).astype(np.float32)
+    explained = model.explain(clean)
+    obs = th.as_tensor(clean)
+    rows = np.arange(len(clean))
+    labels = {}
+    for label in ("model", "scores", "safety"):
+        attack = VecAttack(vec(lambda: SplitRewardEnv(obs_dim=2)), model, FGSM(0.1), target="goal", label=label)
+        with th.no_grad():
+            scores = attack.adapter.scores(model, obs, "goal", None)
+        labels[label] = attack._labels(obs, scores, None, rows).numpy()
+    np.testing.assert_array_equal(labels["model"], model.predict(clean, deterministic=True)[0])
+    np.testing.assert_array_equal(labels["scores"], np.asarray(explained.q_goal).argmax(axis=1))
+    np.testing.assert_array_equal(labels["safety"], np.asarray(explained.q_safety).argmax(axis=1))
+    assert (labels["safety"] != labels["scores"]).any()  # the labels differ on this batch: the test can tell them apart
+    with pytest.raises(ValueError, match="label 'safety' needs a model with a safety head"):
+        VecAttack(DummyVecEnv([SignEnv]), sign_dqn(), FGSM(0.1), label="safety")

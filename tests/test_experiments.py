@@ -517,6 +517,9 @@ def test_attack_steps_and_certify_epsilon_leave_the_older_cache_keys_as_they_wer
         AttackSpec(0.03, "always", "total", restarts=2)
     with pytest.raises(ValueError, match="AttackSpec.restarts"):
         AttackSpec(0.03, "always", "total", perturbation="pgd", restarts=0)
+    assert spec_key(dataclasses.replace(spec, attack=dataclasses.replace(attack, label="safety"))) != spec_key(spec)
+    with pytest.raises(ValueError, match="AttackSpec.label must be None or one of"):
+        AttackSpec(0.03, "always", "goal", label="argmax")
     with pytest.raises(ValueError, match="certify_epsilon"):
         dataclasses.replace(spec, certify_epsilon=-0.1)
 

@@ -18,7 +18,7 @@ from sb3_safedqn.attacks.perturbations import Perturbation
 from sb3_safedqn.attacks.scores import ScoreAdapter, find_adapter
 from sb3_safedqn.attacks.timing import Always, Timing
 
-TARGET_LABELS = ("model", "scores")
+TARGET_LABELS = ("model", "scores", "safety")
 
 
 @dataclass
@@ -65,8 +65,9 @@ class VecAttack(VecEnvWrapper):
     :param timing: :class:`~sb3_safedqn.attacks.Always` (default), ``Uniform`` or ``StrategicallyTimed``.
     :param target: ``"total"`` for every model; ``"goal"`` or ``"safety"`` for SafeDQN's heads.
     :param label: the action the untargeted loss pushes away from: ``"model"`` (default, the
-        model's own clean action) or ``"scores"`` (argmax of the targeted scores, as the paper
-        wrote its J^g).
+        model's own clean action), ``"scores"`` (argmax of the targeted scores, as the paper
+        wrote its J^g) or ``"safety"`` (argmax of the clean safety scores whatever the target, the
+        label of the paper's goal-oriented attack; a model with a safety head only).
     :param seed: seed of the uniform timing and of PGD's random starts.
     :param indices: the rows (sub-envs) the attack may perturb: env indices, or a boolean mask with
         one entry per row; None (default) for every row. The other rows always see clean
@@ -110,6 +111,8 @@ class VecAttack(VecEnvWrapper):
         timing.check_actions(int(model.action_space.n))
         if label not in TARGET_LABELS:
             raise ValueError(f"label must be one of {TARGET_LABELS}, got {label!r}")
+        if label == "safety" and "safety" not in self.adapter.targets:
+            raise ValueError(f"label 'safety' needs a model with a safety head such as SafeDQN, got {type(model).__name__}")
         if model.action_space != venv.action_space:
             raise ValueError(f"the model acts in {model.action_space}, the env takes {venv.action_space}")
         if model.observation_space.shape != self.observation_space.shape:
@@ -320,6 +323,10 @@ class VecAttack(VecEnvWrapper):
             return clean_scores[index].masked_fill(clean_scores[index] <= -1e7, float("inf")).argmin(dim=-1)
         if self.label == "scores":
             return clean_scores[index].argmax(dim=-1)
+        if self.label == "safety":
+            masks = self._action_masks[rows] if self._action_masks is not None else None
+            with th.no_grad():
+                return self.adapter.scores(self.model, clean[index], "safety", masks).argmax(dim=-1)
         if clean_actions is not None:
             return clean_actions[index].reshape(-1).long()
         masks = self._action_masks[rows] if self._action_masks is not None else None
