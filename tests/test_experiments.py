@@ -611,3 +611,28 @@ def test_the_robustness_study_trains_evaluates_and_reports_the_strongest_attacks
             probe_scenarios=ScenarioSet(2, 10, 400_000), checkpoints=("last",), pgd_steps=2, pgd_restarts=2, reps=10,
         )  # fmt: skip
     assert json.dumps(again["rows"]) == json.dumps(output["rows"])
+
+
+# ----------------------------------------------------------------------------- attack labels
+def test_the_attack_label_study_runs_the_goal_attack_both_ways(tmp_path):
+    from experiments import attack_labels
+
+    results = str(tmp_path)
+    specs = [tiny_spec(f"SafeDQN-X-seed{seed}", 256, seed=seed) for seed in (0, 1)]
+    with LocalBackend(processes=1, progress=False) as backend:
+        backend.run(specs, results)
+        output = attack_labels.run_study(
+            backend, results, [0, 1], ScenarioSet(3, 10, 400_000), models=["SafeDQN-X"], epsilons=(0.0, 0.1), reps=10
+        )
+    layout = ResultsLayout(results)
+    assert read_json(layout.output("attack_labels.json")) == json.loads(json.dumps(output))
+    assert [(c["model"], c["epsilon"]) for c in output["cells"]] == [("SafeDQN-X", 0.0), ("SafeDQN-X", 0.1)]
+    clean, attacked = (c["comparison"] for c in output["cells"])
+    ours, paper_label = attack_labels.LABELS
+    # Without a perturbation the label changes nothing; with one, the labels are compared across seeds.
+    assert clean["models"][ours]["pooled"] == clean["models"][paper_label]["pooled"] and not clean["improvements"]
+    assert {(i["model"], i["baseline"]) for i in attacked["improvements"]} == {(paper_label, ours)}
+    cached = attack_labels.study_specs(results, [0], ScenarioSet(3, 10, 400_000), ["SafeDQN-X"], (0.1,))
+    assert [s.attack.label for s in cached] == [None, "safety"]
+    assert f"| SafeDQN-X | 0.1 | {paper_label} |" in Path(layout.output("attack_labels.md")).read_text()
+    assert os.path.exists(os.path.join(layout.figures, "attack_labels.png"))
