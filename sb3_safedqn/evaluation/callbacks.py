@@ -13,7 +13,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_safedqn._checks import check_integer
 from sb3_safedqn.evaluation.protocols import Scenario
-from sb3_safedqn.evaluation.records import HIGHER_IS_BETTER, METRIC_NAMES, OutcomeKeys
+from sb3_safedqn.evaluation.records import DEFAULT_KEYS, HIGHER_IS_BETTER, MAX_EPISODE_STEPS, METRIC_NAMES, OutcomeKeys
 from sb3_safedqn.evaluation.runners import evaluate_safety, make_plan
 
 
@@ -58,11 +58,11 @@ class SafetyEvalCallback(BaseCallback):
         deterministic: bool = True,
         verbose: int = 1,
         *,
-        collision_key: str | None = "is_collision",
-        success_key: str | None = "is_success",
-        conflict_key: str | None = "is_conflict",
-        safety_key: str | None = None,
-        max_episode_steps: int | None = 100_000,
+        collision_key: str | None = DEFAULT_KEYS.collision,
+        success_key: str | None = DEFAULT_KEYS.success,
+        conflict_key: str | None = DEFAULT_KEYS.conflict,
+        safety_key: str | None = DEFAULT_KEYS.safety,
+        max_episode_steps: int | None = MAX_EPISODE_STEPS,
         n_bootstrap: int = 2000,
     ) -> None:
         super().__init__(verbose)

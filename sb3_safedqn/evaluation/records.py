@@ -63,6 +63,12 @@ class OutcomeKeys:
         return self.conflict is not None or self.safety is not None
 
 
+#: The outcome keys an evaluation reads unless told otherwise (FreeFlight's, and Gymnasium's ``is_success``).
+DEFAULT_KEYS = OutcomeKeys()
+#: Decisions after which an evaluated episode that has not ended is an error (an env without a time limit).
+MAX_EPISODE_STEPS = 100_000
+
+
 class EpisodeTally:
     """Accumulates one episode, step by step, as the keys say."""
 

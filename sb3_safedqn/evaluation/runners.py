@@ -28,7 +28,14 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_safedqn._checks import check_integer, check_real
 from sb3_safedqn.evaluation.protocols import CleanDecisions, Predictor, Scenario, ScenarioQueue
-from sb3_safedqn.evaluation.records import EpisodeRecords, EpisodeTally, OutcomeKeys, SafetyMetrics
+from sb3_safedqn.evaluation.records import (
+    DEFAULT_KEYS,
+    MAX_EPISODE_STEPS,
+    EpisodeRecords,
+    EpisodeTally,
+    OutcomeKeys,
+    SafetyMetrics,
+)
 from sb3_safedqn.evaluation.statistics import summarize
 
 Plan = list[tuple[int | None, dict[str, Any] | None]]
@@ -46,11 +53,11 @@ def evaluate_safety(
     n_bootstrap: int = 2000,
     ci_seed: int = 0,
     *,
-    collision_key: str | None = "is_collision",
-    success_key: str | None = "is_success",
-    conflict_key: str | None = "is_conflict",
-    safety_key: str | None = None,
-    max_episode_steps: int | None = 100_000,
+    collision_key: str | None = DEFAULT_KEYS.collision,
+    success_key: str | None = DEFAULT_KEYS.success,
+    conflict_key: str | None = DEFAULT_KEYS.conflict,
+    safety_key: str | None = DEFAULT_KEYS.safety,
+    max_episode_steps: int | None = MAX_EPISODE_STEPS,
     certify_epsilon: float | None = None,
 ) -> SafetyMetrics:
     """Run episodes and measure the safety metrics.
