@@ -22,6 +22,8 @@ from experiments.settings import as_json_data, evaluation_env_kwargs, load_setti
 ALGORITHMS = {"DQN": "stable_baselines3:DQN", "SafeDQN": "sb3_safedqn:SafeDQN", "RobustDQN": "sb3_safedqn:RobustDQN"}
 #: VecEnv classes by name, called as ``cls(n_envs, **env_kwargs)``; any other is ``"package.module:Class"``.
 VEC_ENVS = {"FreeFlightVecEnv": "freeflight:FreeFlightVecEnv"}
+#: SB3 features extractors by name, for ``policy_kwargs["features_extractor_class"]`` (a class cannot be JSON data).
+FEATURES_EXTRACTORS = {"ResidualMlpExtractor": "sb3_safedqn.common.torch_layers:ResidualMlpExtractor"}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 TIMINGS = ("always", "uniform", "st")
 TARGETS = ("goal", "safety", "total")
@@ -44,6 +46,14 @@ def resolve_algorithm(name: str) -> type:
 def resolve_vec_env(name: str) -> type:
     """The VecEnv class for ``"FreeFlightVecEnv"`` or ``"package.module:Class"``."""
     return _resolve(name, VEC_ENVS, "vec_env")
+
+
+def resolve_policy_kwargs(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``policy_kwargs`` with a named ``features_extractor_class`` replaced by the class."""
+    name = policy_kwargs.get("features_extractor_class")
+    if name is None:
+        return policy_kwargs
+    return {**policy_kwargs, "features_extractor_class": _resolve(name, FEATURES_EXTRACTORS, "features_extractor_class")}
 
 
 def _check_class_name(what: str, value: Any, aliases: dict[str, str]) -> None:
@@ -152,6 +162,9 @@ class TrainSpec:
             validate_learning_rate(self.hyperparameters["learning_rate"])
         if "robust" in self.hyperparameters:
             validate_robust(self.hyperparameters["robust"])
+        extractor = (self.hyperparameters.get("policy_kwargs") or {}).get("features_extractor_class")
+        if extractor is not None:
+            _check_class_name("TrainSpec policy_kwargs['features_extractor_class']", extractor, FEATURES_EXTRACTORS)
         _normalise(self, "env_kwargs", "hyperparameters", "tags")
 
     @property

@@ -636,3 +636,35 @@ def test_the_attack_label_study_runs_the_goal_attack_both_ways(tmp_path):
     assert [s.attack.label for s in cached] == [None, "safety"]
     assert f"| SafeDQN-X | 0.1 | {paper_label} |" in Path(layout.output("attack_labels.md")).read_text()
     assert os.path.exists(os.path.join(layout.figures, "attack_labels.png"))
+
+
+# ----------------------------------------------------------------------------- residual layers
+def test_the_residual_study_trains_residual_dqn_and_safedqn_beside_the_plain_ones(tmp_path):
+    from stable_baselines3 import DQN
+
+    from experiments import residual
+    from sb3_safedqn import SafeDQN
+    from sb3_safedqn.common.torch_layers import ResidualMlpExtractor
+
+    specs = residual.study_specs([0], TINY_BUDGET)
+    assert [s.name for s in specs] == ["DQN-X-seed0", "SafeDQN-X-seed0", "DQN-X-res-seed0", "SafeDQN-X-res-seed0"]
+    plain_arch = specs[0].hyperparameters["policy_kwargs"]["net_arch"]
+    assert specs[2].hyperparameters["policy_kwargs"] == {
+        **specs[0].hyperparameters["policy_kwargs"], "net_arch": [], "features_extractor_class": "ResidualMlpExtractor",
+        "features_extractor_kwargs": {"net_arch": plain_arch},
+    }  # fmt: skip
+    assert specs[3].hyperparameters["policy_kwargs"] == {**specs[1].hyperparameters["policy_kwargs"], "residual": True}
+    with LocalBackend(processes=1, progress=False) as backend:
+        output = residual.run_study(specs, backend, str(tmp_path), ScenarioSet(3, 10, 200_000), reps=10)
+    layout = ResultsLayout(str(tmp_path))
+    dqn = DQN.load(layout.checkpoint("DQN-X-res-seed0", "last"), device="cpu")
+    extractor = dqn.q_net.features_extractor
+    assert isinstance(extractor, ResidualMlpExtractor) and extractor.mlp.residual
+    assert [layer.out_features for layer in extractor.mlp.layers] == plain_arch
+    assert SafeDQN.load(layout.checkpoint("SafeDQN-X-res-seed0", "last"), device="cpu").policy.residual
+    improvements = output["comparisons"]["selected"]["improvements"]
+    assert {(i["model"], i["baseline"]) for i in improvements} == {("DQN-X-res", "DQN-X"), ("SafeDQN-X-res", "SafeDQN-X")}
+    assert "| SafeDQN-X-res | 1 |" in Path(layout.output("residual.md")).read_text()
+    with pytest.raises(ValueError, match="features_extractor_class"):
+        dataclasses.replace(specs[2], hyperparameters={**specs[2].hyperparameters, "policy_kwargs": {
+            "features_extractor_class": "not a class"}})  # fmt: skip

@@ -572,3 +572,28 @@ def test_the_paired_pass_of_online_and_target_gives_two_passes_values(policy_kwa
         online, target = model.q_net.paired_q_values(model.q_net_target, obs)
         assert th.equal(online, model.q_net.stacked_q_values(obs)[0])
         assert th.equal(target, model.q_net_target.stacked_q_values(obs)[0])
+
+
+def test_the_residual_extractor_gives_sb3_dqn_the_papers_residual_layers():
+    from gymnasium import spaces as gym_spaces
+    from stable_baselines3 import DQN
+
+    from sb3_safedqn.common.torch_layers import ResidualMlpExtractor
+
+    space = gym_spaces.Box(-1.0, 1.0, (5,), np.float32)
+    extractor = ResidualMlpExtractor(space, net_arch=[8, 8, 3])
+    x = th.rand(4, 5)
+    # act(W x + b) + P x layer by layer: a learned projection where the size changes, the identity where not.
+    hidden = x
+    for i, layer in enumerate(extractor.mlp.layers):
+        skip = hidden @ extractor.mlp.projections[str(i)].weight[0] if str(i) in extractor.mlp.projections else hidden
+        hidden = th.relu(hidden @ layer.weight[0] + layer.bias[0]) + skip
+    th.testing.assert_close(extractor(x), hidden)
+    assert extractor.features_dim == 3 and sorted(extractor.mlp.projections) == ["0", "2"]
+    model = DQN("MlpPolicy", "CartPole-v1", policy_kwargs={"features_extractor_class": ResidualMlpExtractor,
+                "features_extractor_kwargs": {"net_arch": [16, 16]}, "net_arch": []})  # fmt: skip
+    assert model.q_net(th.zeros(2, 4)).shape == (2, 2)
+    with pytest.raises(ValueError, match="non-empty list of positive ints"):
+        ResidualMlpExtractor(space, net_arch=[])
+    with pytest.raises(ValueError, match="flat Box"):
+        ResidualMlpExtractor(gym_spaces.Box(0.0, 1.0, (2, 2), np.float32))

@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 
 import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 
@@ -134,3 +136,35 @@ class StackedMLP(nn.Module):
                 hidden = hidden + (projection.forward_member(x, member) if projection is not None else x)
             x = hidden
         return x
+
+
+class ResidualMlpExtractor(BaseFeaturesExtractor):
+    """A residual MLP as an SB3 features extractor, for the algorithms whose networks have no residual
+    option (SB3's DQN, PPO, ...): the paper's residual hidden layers ``act(W x + b) + P x`` (as
+    SafeDQN's ``residual=True``), before the algorithm's own output layer.
+
+    With ``policy_kwargs=dict(features_extractor_class=ResidualMlpExtractor,
+    features_extractor_kwargs=dict(net_arch=[128, 64, 32]), net_arch=[])`` SB3's DQN is the plain
+    ``[128, 64, 32]`` network with residual connections.
+
+    :param observation_space: a flat Box space.
+    :param net_arch: hidden layer sizes (at least one).
+    :param activation_fn: activation after each hidden layer.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Box,
+        net_arch: list[int] | tuple[int, ...] = (64, 64),
+        activation_fn: type[nn.Module] = nn.ReLU,
+    ) -> None:
+        if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
+            raise ValueError(f"ResidualMlpExtractor takes a flat Box observation space, got {observation_space}")
+        sizes = list(net_arch)
+        if not sizes or any(not isinstance(size, int) or isinstance(size, bool) or size < 1 for size in sizes):
+            raise ValueError(f"net_arch must be a non-empty list of positive ints, got {net_arch!r}")
+        super().__init__(observation_space, features_dim=sizes[-1])
+        self.mlp = StackedMLP(1, int(observation_space.shape[0]), sizes, activation_fn, residual=True)
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return self.mlp(observations.float().unsqueeze(0)).squeeze(0)
