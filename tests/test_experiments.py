@@ -668,3 +668,37 @@ def test_the_residual_study_trains_residual_dqn_and_safedqn_beside_the_plain_one
     with pytest.raises(ValueError, match="features_extractor_class"):
         dataclasses.replace(specs[2], hyperparameters={**specs[2].hyperparameters, "policy_kwargs": {
             "features_extractor_class": "not a class"}})  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- analysis
+def test_the_analysis_marks_each_claim_from_the_probability_of_improvement_across_seeds(tmp_path):
+    from experiments import analysis
+
+    def model(collisions, conflicts=(0.002, 0.002, 0.002)):
+        per_seed = {"collision_rate": list(collisions), "conflict_rate": list(conflicts),
+                    "success_rate": [0.9] * len(collisions), "max_step_rate": [0.05] * len(collisions)}  # fmt: skip
+        pooled = {name: sum(values) / len(values) for name, values in per_seed.items()}
+        pooled["ci"] = {"collision_rate": [pooled["collision_rate"] - 0.005, pooled["collision_rate"] + 0.005]}
+        return {"per_seed": per_seed, "pooled": pooled}
+
+    write_json(str(tmp_path / "threshold_rules.json"), {"comparisons": {
+        # SafeDQN-X collides less on every seed; SafeDQN-10 more on every seed; conflicts overlap.
+        "X selected": {"models": {"DQN-X": model((0.03, 0.02, 0.025), (0.002, 0.003, 0.001)),
+                                  "SafeDQN-X mean": model((0.01, 0.012, 0.015), (0.0025, 0.0015, 0.002))}},
+        "10 selected": {"models": {"DQN-10": model((0.10, 0.11, 0.12)), "SafeDQN-10 mean": model((0.15, 0.16, 0.17))}},
+        "X last": {"models": {"DQN-X": model((0.03,), (0.002,)), "SafeDQN-X mean": model((0.01,), (0.002,))}},
+    }})  # fmt: skip
+    claims = analysis.collect(str(tmp_path), reps=200)
+    marks = {claim: analysis.mark(evidence) for claim, evidence in claims.items()}
+    assert marks == {
+        "SafeDQN-X is safer than DQN-X (fewer collisions)": "reproduced",  # the one-seed evidence is not counted
+        "SafeDQN-10 is safer than DQN-10 (fewer collisions)": "not reproduced",
+        "SafeDQN-X has fewer conflicts than DQN-X": "inconclusive",
+        "the local state beats the global one (DQN-X collides less than DQN-10)": "reproduced",
+        "the local state beats the global one (SafeDQN-X collides less than SafeDQN-10)": "reproduced",
+    }
+    one_seed = [e for e in claims["SafeDQN-X is safer than DQN-X (fewer collisions)"] if e.seeds == 1]
+    assert len(one_seed) == 1 and one_seed[0].verdict == "one seed: not tested"
+    text = Path(analysis.write_analysis(str(tmp_path), reps=200)).read_text()
+    assert "| SafeDQN-10 is safer than DQN-10 (fewer collisions) | **not reproduced** |" in text
+    assert "selected checkpoints, 3 seeds (`threshold_rules.json`) | 1.2% [0.73%, 1.7%] | met |" in text

@@ -1,0 +1,210 @@
+"""results/analysis.md, regenerated from the studies' data: every statistical claim of the paper,
+marked from the numbers across seeds (issue 15).
+
+Each claim is tested on every piece of evidence that has it: the threshold-rule study's mean-rule
+runs (default budget, 3 seeds, 1000 ten-route scenarios; ``threshold_rules.json``) and the paper
+budget's X runs (3 seeds; ``paper/paper_budget_x.json``), each at the selected and at the last
+checkpoint. A piece of evidence *supports* a claim when rliable's probability that the claimed
+model is better is significant at 95% (its stratified-bootstrap interval lies above 0.5),
+*contradicts* it when the interval lies below 0.5, and is *inconclusive* otherwise. A claim is
+"reproduced" when every piece supports it, "not reproduced" when none does and one contradicts it,
+and "inconclusive" otherwise. The claims without a statistic across seeds (k = 3 converges fastest,
+the heat maps, the attack figures' shapes) are judged by hand in docs/reproduction.md.
+
+    python -m experiments.analysis [--results results]
+
+Output: ``--results``/analysis.md, which ``python -m experiments.paper`` appends to table1.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from experiments.records import ResultsLayout, read_json
+
+#: The paper's SafeDQN-X10 collision rate (Table 1), the target of issue 15.
+PAPER_SAFEDQN_X10_COLLISIONS = 0.020
+RATES = ("collision_rate", "conflict_rate", "success_rate", "max_step_rate")
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """One comparison in one study's data: ``better`` against ``worse`` on ``metric``."""
+
+    source: str
+    setting: str
+    better: str
+    worse: str
+    metric: str
+    better_value: float
+    worse_value: float
+    probability: float
+    ci: tuple[float, float]
+    seeds: int
+
+    @property
+    def verdict(self) -> str:
+        if self.seeds < 2:
+            return "one seed: not tested"
+        if self.ci[0] > 0.5:
+            return "supports"
+        if self.ci[1] < 0.5:
+            return "contradicts"
+        return "inconclusive"
+
+
+def _sources(results: str) -> dict[str, tuple[str, dict[str, Any]]]:
+    """The comparisons of each study: name -> (budget label, {checkpoint or family key: comparison})."""
+    layout = ResultsLayout(results)
+    found: dict[str, tuple[str, dict[str, Any]]] = {}
+    rules = layout.output("threshold_rules.json")
+    if os.path.exists(rules):
+        found["threshold_rules.json"] = ("default budget (800k)", read_json(rules)["comparisons"])
+    paper = os.path.join(results, "paper", "paper_budget_x.json")
+    if os.path.exists(paper):
+        found["paper/paper_budget_x.json"] = ("paper budget (1.6M)", read_json(paper)["comparisons"])
+    return found
+
+
+def _per_seed(comparison: Mapping[str, Any], model: str) -> dict[str, list[float]]:
+    return {metric: list(comparison["models"][model]["per_seed"][metric]) for metric in RATES}
+
+
+def _pooled(comparison: Mapping[str, Any], model: str, metric: str) -> float:
+    pooled = comparison["models"][model].get("pooled")
+    if pooled is not None:
+        return float(pooled[metric])
+    values = comparison["models"][model]["per_seed"][metric]
+    return float(sum(values) / len(values))
+
+
+def _evidence(source: str, setting: str, groups: Mapping[str, Mapping[str, Any]], better: str, worse: str,
+              metric: str, reps: int) -> Evidence:  # fmt: skip
+    """rliable's probability that ``better`` improves on ``worse`` over the seeds of the two groups."""
+    from sb3_safedqn.evaluation import cross_seed_statistics
+
+    per_seed = {better: _per_seed(groups[better], better), worse: _per_seed(groups[worse], worse)}
+    seeds = min(len(values[metric]) for values in per_seed.values())
+    values = (_pooled(groups[better], better, metric), _pooled(groups[worse], worse, metric))
+    setting = f"{setting}, {seeds} seed{'s' if seeds != 1 else ''}"
+    if seeds < 2:
+        return Evidence(source, setting, better, worse, metric, *values, float("nan"), (float("nan"),) * 2, seeds)
+    statistics = cross_seed_statistics(per_seed, [metric], comparisons=[(better, worse)], reps=reps)
+    (item,) = [i for i in statistics.improvements if i.metric == metric]
+    probability = (float(item.probability.value), (float(item.probability.low), float(item.probability.high)))
+    return Evidence(source, setting, better, worse, metric, *values, *probability, seeds)
+
+
+def collect(results: str, reps: int = 2000) -> dict[str, list[Evidence]]:
+    """Every statistical claim's evidence in the studies' data under ``results``."""
+    claims: dict[str, list[Evidence]] = {
+        "SafeDQN-X is safer than DQN-X (fewer collisions)": [],
+        "SafeDQN-10 is safer than DQN-10 (fewer collisions)": [],
+        "SafeDQN-X has fewer conflicts than DQN-X": [],
+        "the local state beats the global one (DQN-X collides less than DQN-10)": [],
+        "the local state beats the global one (SafeDQN-X collides less than SafeDQN-10)": [],
+    }
+    x, ten, conflicts, local_dqn, local_safe = claims
+    for source, (budget, comparisons) in _sources(results).items():
+        for key, comparison in comparisons.items():
+            parts = key.split()
+            checkpoint = parts[-1]
+            setting = f"{budget}, {checkpoint} checkpoints"
+            models = comparison["models"]
+            safe_x = "SafeDQN-X mean" if "SafeDQN-X mean" in models else "SafeDQN-X"
+            if parts[0] in ("X", "selected", "last") and safe_x in models and "DQN-X" in models:
+                groups = {safe_x: comparison, "DQN-X": comparison}
+                claims[x].append(_evidence(source, setting, groups, safe_x, "DQN-X", "collision_rate", reps))
+                claims[conflicts].append(_evidence(source, setting, groups, safe_x, "DQN-X", "conflict_rate", reps))
+            if parts[0] == "10" and "SafeDQN-10 mean" in models and "DQN-10" in models:
+                groups = {"SafeDQN-10 mean": comparison, "DQN-10": comparison}
+                claims[ten].append(_evidence(source, setting, groups, "SafeDQN-10 mean", "DQN-10", "collision_rate", reps))
+                other = comparisons.get(f"X {checkpoint}")
+                if other is not None and "DQN-X" in other["models"] and "SafeDQN-X mean" in other["models"]:
+                    pair = {"DQN-X": other, "DQN-10": comparison}
+                    claims[local_dqn].append(_evidence(source, setting, pair, "DQN-X", "DQN-10", "collision_rate", reps))
+                    pair = {"SafeDQN-X mean": other, "SafeDQN-10 mean": comparison}
+                    claims[local_safe].append(
+                        _evidence(source, setting, pair, "SafeDQN-X mean", "SafeDQN-10 mean", "collision_rate", reps)
+                    )
+    return claims
+
+
+def mark(evidence: Sequence[Evidence]) -> str:
+    """The claim's mark from its tested evidence (one-seed evidence is shown, not counted)."""
+    verdicts = {e.verdict for e in evidence if e.seeds >= 2}
+    if not verdicts:
+        return "not measured"
+    if verdicts == {"supports"}:
+        return "reproduced"
+    if "supports" not in verdicts and "contradicts" in verdicts:
+        return "not reproduced"
+    return "inconclusive"
+
+
+def _rate(value: float) -> str:
+    return f"{100 * value:.2f}%" if value < 0.01 else f"{100 * value:.1f}%"
+
+
+def target_rows(results: str) -> list[str]:
+    """SafeDQN-X10's pooled collision rate in each study against the paper's 2.0%."""
+    rows = []
+    for source, (budget, comparisons) in _sources(results).items():
+        for key, comparison in comparisons.items():
+            model = next((m for m in ("SafeDQN-X mean", "SafeDQN-X") if m in comparison["models"]), None)
+            if model is None:
+                continue
+            pooled = comparison["models"][model].get("pooled") or {}
+            if not pooled:
+                continue
+            ci = pooled["ci"]["collision_rate"]
+            met = "met" if pooled["collision_rate"] <= PAPER_SAFEDQN_X10_COLLISIONS else "missed"
+            seeds = len(comparison["models"][model]["per_seed"]["collision_rate"])
+            rows.append(f"| {budget}, {key.split()[-1]} checkpoints, {seeds} seed{'s' if seeds != 1 else ''} (`{source}`) | "
+                        f"{_rate(pooled['collision_rate'])} [{_rate(ci[0])}, {_rate(ci[1])}] | {met} |")  # fmt: skip
+    return rows
+
+
+def write_analysis(results: str, reps: int = 2000) -> str:
+    """Write ``results``/analysis.md and return its path."""
+    claims = collect(results, reps)
+    lines = [
+        "## What reproduced, and what did not", "",
+        "Generated by `python -m experiments.analysis` from the studies' data (rules in its docstring): a claim is "
+        "*reproduced* when rliable's probability of improvement across seeds is significant at 95% in its favour on "
+        "every piece of evidence, *not reproduced* when it is significant against it somewhere and nowhere for it, and "
+        "*inconclusive* otherwise. Rates pool the episodes of every seed; P is the probability that the claimed model "
+        "is better, with its stratified-bootstrap 95% interval. The claims without a cross-seed statistic are judged "
+        "by hand in docs/reproduction.md, and Table 1 above is the default budget's, 2 seeds.", "",
+        f"**SafeDQN-X10 collides in at most the paper's {_rate(PAPER_SAFEDQN_X10_COLLISIONS)}** (issue 15's target):", "",
+        "| evidence | SafeDQN-X10 collisions [95% CI] | target |", "|---|---|---|", *target_rows(results), "",
+        "| claim | mark | evidence: claimed model against the other, P [95% CI] |", "|---|---|---|",
+    ]  # fmt: skip
+    for claim, evidence in claims.items():
+        cells = "<br>".join(
+            f"{e.setting}: {_rate(e.better_value)} against {_rate(e.worse_value)} {e.metric.replace('_rate', '')}"
+            + (f", P = {e.probability:.2f} [{e.ci[0]:.2f}, {e.ci[1]:.2f}]" if e.seeds >= 2 else "") + f" ({e.verdict})"
+            for e in evidence
+        )
+        lines.append(f"| {claim} | **{mark(evidence)}** | {cells or 'no data'} |")
+    path = ResultsLayout(results).output("analysis.md")
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m experiments.analysis", description=__doc__.splitlines()[0])
+    parser.add_argument("--results", default="results")
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples of rliable's intervals")
+    args = parser.parse_args(argv)
+    with open(write_analysis(args.results, args.reps)) as f:
+        print(f.read())
+
+
+if __name__ == "__main__":
+    main()
