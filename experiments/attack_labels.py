@@ -6,8 +6,8 @@ them away from the model's own clean action (``label="model"``, the library's de
 runs the paper's goal-attack figure (FGSM on every decision, epsilon 0 to 0.1, as
 :mod:`experiments.attack_plan`) both ways, on SafeDQN-X and SafeDQN-10 of the default budget, on the
 same paired ten-route scenarios as the attack figures (the default budget's 200) and every seed
-given, and compares the two labels across seeds
-(the stronger attack has more collisions and more max-step episodes).
+given, and compares the two labels across seeds (the stronger attack has more collisions and more
+max-step episodes).
 
     python -m experiments.attack_labels [--seeds 0 1 2] [--results results] [--processes 2]
 
