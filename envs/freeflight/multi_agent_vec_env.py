@@ -18,7 +18,7 @@ from freeflight.multi_agent_core import MultiAgentCore
 from freeflight.multi_agent_scenario import MultiAgentSettings, draw_airspace_scenario, draw_flight, flight_seed
 from freeflight.observation import observation_bounds
 from freeflight.settings import Setting
-from freeflight.vec_env import checked_actions, checked_queue
+from freeflight.vec_env import NoEnvObjects, checked_actions, checked_queue
 
 #: Per-row state that ``get_attr`` reads: the aircraft's, or its airspace's.
 PER_ROW_ATTRIBUTES = (
@@ -49,7 +49,7 @@ class ScenarioSummary:
     largest_cluster: int
 
 
-class FreeFlightMultiAgentVecEnv(VecEnv):
+class FreeFlightMultiAgentVecEnv(NoEnvObjects, VecEnv):
     """``n_scenarios`` airspaces of ``n_aircraft`` controlled aircraft each, as an SB3 VecEnv with one
     row per aircraft: row ``s * n_aircraft + i`` is aircraft ``i`` of airspace ``s``. Every aircraft
     has the single env's dynamics, actions (``Discrete(9)``), action repeat, rewards (the
@@ -94,6 +94,8 @@ class FreeFlightMultiAgentVecEnv(VecEnv):
     :param env_kwargs: the single env's settings (:class:`~freeflight.FreeFlightEnv`; ``n_routes`` counts
         the route intruders, 0 by default; ``observation`` must be ``"knn"``).
     """
+
+    row_name = "per-row"
 
     action_repeat = Setting()
     max_steps = Setting()
@@ -320,19 +322,6 @@ class FreeFlightMultiAgentVecEnv(VecEnv):
             f"{list(SHARED_ATTRIBUTES)} and the per-row state {list(PER_ROW_ATTRIBUTES)}"
         )
 
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        raise AttributeError("FreeFlightMultiAgentVecEnv's settings are fixed at construction; build a new one to change them")
-
-    def env_method(
-        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
-    ) -> list[Any]:
-        raise AttributeError(f"FreeFlightMultiAgentVecEnv has no per-row Env objects to call {method_name!r} on")
-
-    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
-        return [False for _ in self._rows(indices)]
-
-    def get_images(self) -> Sequence[np.ndarray | None]:
-        return [None for _ in range(self.num_envs)]
 
 
 def _same_options(a: dict[str, Any] | None, b: dict[str, Any] | None) -> bool:

@@ -76,7 +76,30 @@ def checked_queue(
     return checked
 
 
-class FreeFlightVecEnv(VecEnv):
+class NoEnvObjects:
+    """The VecEnv methods that need per-row ``Env`` objects, for VecEnvs that have none (the rows are
+    arrays of one vectorised core): settings fixed at construction, no methods to call, no wrappers,
+    no images. Put before ``VecEnv`` in the bases; the class needs a ``_rows(indices)``."""
+
+    #: What a row is, in the refusals' messages.
+    row_name = "per-env"
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        raise AttributeError(f"{type(self).__name__}'s settings are fixed at construction; build a new one to change them")
+
+    def env_method(
+        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
+    ) -> list[Any]:
+        raise AttributeError(f"{type(self).__name__} has no {self.row_name} Env objects to call {method_name!r} on")
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        return [False for _ in self._rows(indices)]  # type: ignore[attr-defined]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        return [None for _ in range(self.num_envs)]  # type: ignore[attr-defined]
+
+
+class FreeFlightVecEnv(NoEnvObjects, VecEnv):
     """``n_envs`` FreeFlight envs with the dynamics, rewards, info protocol and auto-reset of
     :class:`~freeflight.FreeFlightEnv`, stepped together with NumPy array operations.
 
@@ -223,16 +246,3 @@ class FreeFlightVecEnv(VecEnv):
             f"{list(SHARED_ATTRIBUTES)} and the per-env state {list(PER_ENV_ATTRIBUTES)}"
         )
 
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        raise AttributeError("FreeFlightVecEnv's settings are fixed at construction; build a new one to change them")
-
-    def env_method(
-        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
-    ) -> list[Any]:
-        raise AttributeError(f"FreeFlightVecEnv has no per-env Env objects to call {method_name!r} on")
-
-    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
-        return [False for _ in self._rows(indices)]
-
-    def get_images(self) -> Sequence[np.ndarray | None]:
-        return [None for _ in range(self.num_envs)]
