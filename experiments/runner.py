@@ -228,6 +228,11 @@ class RayBackend:
             # A local Ray's workers import the code this driver runs, wherever it was imported from
             # (not only what the driver's folder or an installed copy holds).
             job_env = runtime_env if runtime_env is not None or address is not None else _local_code_env()
+            if address is None:
+                # Ray starts its workers at niceness 15, below every other process: on a shared machine
+                # the jobs (this backend's whole work) would starve. They run at the driver's priority
+                # unless RAY_worker_niceness says otherwise.
+                os.environ.setdefault("RAY_worker_niceness", "0")
             ray.init(address=address, num_cpus=num_cpus, runtime_env=job_env, **init_kwargs)
         elif address is not None or num_cpus is not None or init_kwargs:
             raise ValueError("Ray is already initialised in this process: pass no address, num_cpus or ray.init arguments")
