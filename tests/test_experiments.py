@@ -702,3 +702,39 @@ def test_the_analysis_marks_each_claim_from_the_probability_of_improvement_acros
     text = Path(analysis.write_analysis(str(tmp_path), reps=200)).read_text()
     assert "| SafeDQN-10 is safer than DQN-10 (fewer collisions) | **not reproduced** |" in text
     assert "selected checkpoints, 3 seeds (`threshold_rules.json`) | 1.2% [0.73%, 1.7%] | met |" in text
+
+
+# ----------------------------------------------------------------------------- the paper's settings
+def test_the_paper_settings_study_changes_one_setting_at_a_time_from_the_papers_to_ours(tmp_path):
+    from experiments import paper_settings
+
+    specs = paper_settings.study_specs([0], TINY_BUDGET, ["lr"])
+    names = [s.name for s in specs]
+    assert names == ["DQN-X-seed0", "SafeDQN-X-seed0", "DQN-X-papersettings-seed0", "SafeDQN-X-papersettings-seed0",
+                     "DQN-X-papersettings-lr-seed0", "SafeDQN-X-papersettings-lr-seed0"]  # fmt: skip
+    ours, paper_x = specs[1], specs[3]
+    assert ours == paper.training_specs(TINY_BUDGET, ["SafeDQN-X"], k_curves=False)[0]  # the paper study's run
+    # The paper's settings: the env's defaults for the three env deviations, residual layers, the decayed rate.
+    assert not {"relative_positions", "progress_reward", "conflict_penalty"} & set(paper_x.env_kwargs)
+    assert {k: v for k, v in ours.env_kwargs.items() if k not in ("relative_positions", "progress_reward",
+            "conflict_penalty")} == paper_x.env_kwargs  # fmt: skip
+    assert paper_x.hyperparameters["policy_kwargs"]["residual"] is True
+    assert paper_x.hyperparameters["learning_rate"] == paper_settings.PAPER_LEARNING_RATE
+    assert specs[2].hyperparameters["policy_kwargs"]["features_extractor_class"] == "ResidualMlpExtractor"
+    # One change: ours for that setting only.
+    lr = specs[5]
+    assert lr.hyperparameters["learning_rate"] == ours.hyperparameters["learning_rate"]
+    assert lr.env_kwargs == paper_x.env_kwargs and lr.hyperparameters["policy_kwargs"]["residual"] is True
+    relative = paper_settings.paper_spec(ours, ["relative"])
+    assert relative.env_kwargs == {**paper_x.env_kwargs, "relative_positions": ours.env_kwargs["relative_positions"]}
+    with pytest.raises(ValueError, match="unknown changes \\['speed'\\]"):
+        paper_settings.paper_spec(ours, ["speed"])
+    with LocalBackend(processes=1, progress=False) as backend:
+        output = paper_settings.run_study(specs, backend, str(tmp_path), scenarios=ScenarioSet(3, 10, 200_000), reps=10)
+    assert output["not_finished"] == []
+    assert set(output["comparisons"]["SafeDQN-X"]["models"]) == {"SafeDQN-X", "SafeDQN-X-papersettings",
+                                                                  "SafeDQN-X-papersettings-lr"}  # fmt: skip
+    layout = ResultsLayout(str(tmp_path))
+    assert "`SafeDQN-X-papersettings-lr`: paper's settings + constant learning rate 3e-4" in Path(
+        layout.output("paper_settings.md")).read_text()  # fmt: skip
+    assert os.path.exists(os.path.join(layout.figures, "paper_settings_curves.png"))
