@@ -277,12 +277,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     attack = None
     if args.attack_epsilon is not None:
         attack = AttackSpec(args.attack_epsilon, "always", "total", perturbation=args.perturbation)
+    with backend_from_arguments(parser, args) as backend:
+        output = evaluate_and_compare(args.results, args.models, args.baseline, backend, scenarios, attack=attack)
     curves = attack is None and args.routes == 10  # the validation curves do not depend on the evaluation's settings
     if curves:
         os.makedirs(ResultsLayout(args.results).figures, exist_ok=True)
         figure_learning_curves(args.results, tuple(args.models), f"{args.name}_curves.png")
-    with backend_from_arguments(parser, args) as backend:
-        output = evaluate_and_compare(args.results, args.models, args.baseline, backend, scenarios, attack=attack)
     layout = ResultsLayout(args.results)
     write_json(layout.output(f"{args.name}.json"), output)
     seeds = sorted({e["seed"] for e in output["evaluations"]})

@@ -248,6 +248,14 @@ def figure_robustness(results: str) -> str | None:
     return figure_epsilon(data, ResultsLayout(results)) if data else None
 
 
+def figure_attack_labels(results: str) -> str | None:
+    """The goal attack with the paper's label and ours (``attack_labels.json``; :mod:`experiments.attack_labels`)."""
+    from experiments.attack_labels import figure
+
+    data = _read(results, "attack_labels.json")
+    return figure(data, ResultsLayout(results)) if data else None
+
+
 #: Every figure, in drawing order.
 FIGURES: tuple[Callable[[str], Any], ...] = (
     figure_routes,
@@ -257,6 +265,7 @@ FIGURES: tuple[Callable[[str], Any], ...] = (
     figure_strategic,
     figure_heatmaps,
     figure_robustness,
+    figure_attack_labels,
 )
 
 

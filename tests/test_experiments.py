@@ -375,7 +375,7 @@ def _sha256(path: Path) -> str:
 def test_figures_only_redraws_the_committed_figures_byte_for_byte(tmp_path, monkeypatch):
     import matplotlib
 
-    for name in ("routes.json", "attacks.json", "table1.json", "robustness.json"):
+    for name in ("routes.json", "attacks.json", "table1.json", "robustness.json", "attack_labels.json"):
         shutil.copy(COMMITTED / name, tmp_path / name)
     shutil.copytree(COMMITTED / "runs", tmp_path / "runs")
     os.makedirs(tmp_path / "checkpoints")

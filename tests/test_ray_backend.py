@@ -164,7 +164,7 @@ def test_bad_options_are_refused_with_clear_errors():
         working_dir_runtime_env(str(ROOT / "tests"))
 
 
-def test_the_command_line_selects_the_backend_and_refuses_options_of_the_other(capsys):
+def test_the_command_line_selects_the_backend_and_refuses_options_of_the_other(capsys, tmp_path):
     with pytest.raises(SystemExit):
         paper.main(["--backend", "local", "--address", "auto"])
     with pytest.raises(SystemExit):
@@ -185,8 +185,9 @@ def test_the_command_line_selects_the_backend_and_refuses_options_of_the_other(c
                            (robustness.main, []), (threshold_rules.main, [])):  # fmt: skip
         capsys.readouterr()
         with pytest.raises(SystemExit):
-            main([*required, "--backend", "local", "--address", "auto"])
+            main([*required, "--results", str(tmp_path), "--backend", "local", "--address", "auto"])
         assert "--address is for --backend ray" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # refused before anything was written
     # Subsets of the paper's runs are for training: a subset's table would replace the full one.
     with pytest.raises(SystemExit):
         paper.main(["--models", "DQN-X", "--stages", "train,table"])
