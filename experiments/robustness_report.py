@@ -70,23 +70,25 @@ def figure_epsilon(output: dict[str, Any], layout: ResultsLayout) -> str | None:
     if not lines:
         return None
     with plt.style.context("default"):
-        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+        fig, ax = plt.subplots(figsize=(8.4, 4.4))
+        colours = {model: plt.get_cmap("tab10")(i % 10) for i, model in enumerate(output["models"])}
         for model, attack, points in lines:
             x = [eps for eps, _ in points]
             y = [100 * p["collision_rate"] for _, p in points]
             low = [100 * (p["collision_rate"] - p["ci"]["collision_rate"][0]) for _, p in points]
             high = [100 * (p["ci"]["collision_rate"][1] - p["collision_rate"]) for _, p in points]
             ax.errorbar(x, y, yerr=[low, high], linestyle="--" if attack == "fgsm" else "-", marker="o", capsize=3,
-                        label=f"{model}, {attack.upper()}")  # fmt: skip
+                        color=colours[model], label=f"{model}, {attack.upper()}")  # fmt: skip
         ax.set_xlabel("epsilon (l-inf, every decision; 0 = clean)")
         ax.set_ylabel("collision rate (%)")
         ax.set_title(f"Strongest target per model, {checkpoint} checkpoint, {output['scenarios']['n']} paired 10-route "
                      f"scenarios, seeds {output['seeds']}")  # fmt: skip
         ax.title.set_fontsize(9)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
         ax.grid(alpha=0.3)
         os.makedirs(layout.figures, exist_ok=True)
         path = os.path.join(layout.figures, "robustness_epsilon.png")
+        fig.tight_layout()
         fig.savefig(path, dpi=120, metadata={"Software": None})
         plt.close(fig)
     return path
