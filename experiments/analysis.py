@@ -57,39 +57,58 @@ class Evidence:
         return "inconclusive"
 
 
-def _sources(results: str) -> dict[str, tuple[str, dict[str, Any]]]:
-    """The comparisons of each study: name -> (budget label, {checkpoint or family key: comparison})."""
-    layout = ResultsLayout(results)
-    found: dict[str, tuple[str, dict[str, Any]]] = {}
-    rules = layout.output("threshold_rules.json")
-    if os.path.exists(rules):
-        found["threshold_rules.json"] = ("default budget (800k)", read_json(rules)["comparisons"])
-    paper = os.path.join(results, "paper", "paper_budget_x.json")
-    if os.path.exists(paper):
-        found["paper/paper_budget_x.json"] = ("paper budget (1.6M)", read_json(paper)["comparisons"])
-    return found
+#: Each study's data: its file under the results folder, the budget it measured, and the name of each
+#: model there (the threshold-rule study names the mean-rule runs "<model> mean").
+SOURCES = (
+    ("threshold_rules.json", "default budget (800k)", {"SafeDQN-X mean": "SafeDQN-X", "SafeDQN-10 mean": "SafeDQN-10"}),
+    (os.path.join("paper", "paper_budget_x.json"), "paper budget (1.6M)", {}),
+    (os.path.join("paper", "paper_budget_10.json"), "paper budget (1.6M)", {}),
+)
+#: The claims: (claim, the claimed better model, the other, the metric).
+CLAIMS = (
+    ("SafeDQN-X is safer than DQN-X (fewer collisions)", "SafeDQN-X", "DQN-X", "collision_rate"),
+    ("SafeDQN-10 is safer than DQN-10 (fewer collisions)", "SafeDQN-10", "DQN-10", "collision_rate"),
+    ("SafeDQN-X has fewer conflicts than DQN-X", "SafeDQN-X", "DQN-X", "conflict_rate"),
+    ("the local state beats the global one (DQN-X collides less than DQN-10)", "DQN-X", "DQN-10", "collision_rate"),
+    ("the local state beats the global one (SafeDQN-X collides less than SafeDQN-10)", "SafeDQN-X", "SafeDQN-10",
+     "collision_rate"),
+)  # fmt: skip
 
 
-def _per_seed(comparison: Mapping[str, Any], model: str) -> dict[str, list[float]]:
-    return {metric: list(comparison["models"][model]["per_seed"][metric]) for metric in RATES}
+def _entries(results: str) -> dict[tuple[str, str], dict[str, tuple[str, dict[str, Any]]]]:
+    """(budget, checkpoint) -> model -> (source file, its comparison entry), from every study's data present."""
+    entries: dict[tuple[str, str], dict[str, tuple[str, dict[str, Any]]]] = {}
+    for source, budget, names in SOURCES:
+        path = os.path.join(results, source)
+        if not os.path.exists(path):
+            continue
+        for key, comparison in read_json(path)["comparisons"].items():
+            for model, entry in comparison["models"].items():
+                if model in names or " " not in model:  # the other rules of the threshold study are not the paper's
+                    entries.setdefault((budget, key.split()[-1]), {})[names.get(model, model)] = (source, entry)
+    return entries
 
 
-def _pooled(comparison: Mapping[str, Any], model: str, metric: str) -> float:
-    pooled = comparison["models"][model].get("pooled")
+def _per_seed(entry: Mapping[str, Any]) -> dict[str, list[float]]:
+    return {metric: list(entry["per_seed"][metric]) for metric in RATES}
+
+
+def _pooled(entry: Mapping[str, Any], metric: str) -> float:
+    pooled = entry.get("pooled")
     if pooled is not None:
         return float(pooled[metric])
-    values = comparison["models"][model]["per_seed"][metric]
+    values = entry["per_seed"][metric]
     return float(sum(values) / len(values))
 
 
-def _evidence(source: str, setting: str, groups: Mapping[str, Mapping[str, Any]], better: str, worse: str,
+def _evidence(source: str, setting: str, entries: Mapping[str, Mapping[str, Any]], better: str, worse: str,
               metric: str, reps: int) -> Evidence:  # fmt: skip
-    """rliable's probability that ``better`` improves on ``worse`` over the seeds of the two groups."""
+    """rliable's probability that ``better`` improves on ``worse`` over the seeds of their two entries."""
     from sb3_safedqn.evaluation import cross_seed_statistics
 
-    per_seed = {better: _per_seed(groups[better], better), worse: _per_seed(groups[worse], worse)}
+    per_seed = {better: _per_seed(entries[better]), worse: _per_seed(entries[worse])}
     seeds = min(len(values[metric]) for values in per_seed.values())
-    values = (_pooled(groups[better], better, metric), _pooled(groups[worse], worse, metric))
+    values = (_pooled(entries[better], metric), _pooled(entries[worse], metric))
     setting = f"{setting}, {seeds} seed{'s' if seeds != 1 else ''}"
     if seeds < 2:
         return Evidence(source, setting, better, worse, metric, *values, float("nan"), (float("nan"),) * 2, seeds)
@@ -100,37 +119,17 @@ def _evidence(source: str, setting: str, groups: Mapping[str, Mapping[str, Any]]
 
 
 def collect(results: str, reps: int = 2000) -> dict[str, list[Evidence]]:
-    """Every statistical claim's evidence in the studies' data under ``results``."""
-    claims: dict[str, list[Evidence]] = {
-        "SafeDQN-X is safer than DQN-X (fewer collisions)": [],
-        "SafeDQN-10 is safer than DQN-10 (fewer collisions)": [],
-        "SafeDQN-X has fewer conflicts than DQN-X": [],
-        "the local state beats the global one (DQN-X collides less than DQN-10)": [],
-        "the local state beats the global one (SafeDQN-X collides less than SafeDQN-10)": [],
-    }
-    x, ten, conflicts, local_dqn, local_safe = claims
-    for source, (budget, comparisons) in _sources(results).items():
-        for key, comparison in comparisons.items():
-            parts = key.split()
-            checkpoint = parts[-1]
-            setting = f"{budget}, {checkpoint} checkpoints"
-            models = comparison["models"]
-            safe_x = "SafeDQN-X mean" if "SafeDQN-X mean" in models else "SafeDQN-X"
-            if parts[0] in ("X", "selected", "last") and safe_x in models and "DQN-X" in models:
-                groups = {safe_x: comparison, "DQN-X": comparison}
-                claims[x].append(_evidence(source, setting, groups, safe_x, "DQN-X", "collision_rate", reps))
-                claims[conflicts].append(_evidence(source, setting, groups, safe_x, "DQN-X", "conflict_rate", reps))
-            if parts[0] == "10" and "SafeDQN-10 mean" in models and "DQN-10" in models:
-                groups = {"SafeDQN-10 mean": comparison, "DQN-10": comparison}
-                claims[ten].append(_evidence(source, setting, groups, "SafeDQN-10 mean", "DQN-10", "collision_rate", reps))
-                other = comparisons.get(f"X {checkpoint}")
-                if other is not None and "DQN-X" in other["models"] and "SafeDQN-X mean" in other["models"]:
-                    pair = {"DQN-X": other, "DQN-10": comparison}
-                    claims[local_dqn].append(_evidence(source, setting, pair, "DQN-X", "DQN-10", "collision_rate", reps))
-                    pair = {"SafeDQN-X mean": other, "SafeDQN-10 mean": comparison}
-                    claims[local_safe].append(
-                        _evidence(source, setting, pair, "SafeDQN-X mean", "SafeDQN-10 mean", "collision_rate", reps)
-                    )
+    """Every statistical claim's evidence in the studies' data under ``results``: each (budget, checkpoint)
+    where both of its models were measured."""
+    claims: dict[str, list[Evidence]] = {claim: [] for claim, _, _, _ in CLAIMS}
+    for (budget, checkpoint), models in _entries(results).items():
+        for claim, better, worse, metric in CLAIMS:
+            if better in models and worse in models:
+                sources = " and ".join(dict.fromkeys(f"`{models[m][0]}`" for m in (better, worse)))
+                entries = {better: models[better][1], worse: models[worse][1]}
+                claims[claim].append(
+                    _evidence(sources, f"{budget}, {checkpoint} checkpoints", entries, better, worse, metric, reps)
+                )
     return claims
 
 
@@ -153,19 +152,15 @@ def _rate(value: float) -> str:
 def target_rows(results: str) -> list[str]:
     """SafeDQN-X10's pooled collision rate in each study against the paper's 2.0%."""
     rows = []
-    for source, (budget, comparisons) in _sources(results).items():
-        for key, comparison in comparisons.items():
-            model = next((m for m in ("SafeDQN-X mean", "SafeDQN-X") if m in comparison["models"]), None)
-            if model is None:
-                continue
-            pooled = comparison["models"][model].get("pooled") or {}
-            if not pooled:
-                continue
-            ci = pooled["ci"]["collision_rate"]
-            met = "met" if pooled["collision_rate"] <= PAPER_SAFEDQN_X10_COLLISIONS else "missed"
-            seeds = len(comparison["models"][model]["per_seed"]["collision_rate"])
-            rows.append(f"| {budget}, {key.split()[-1]} checkpoints, {seeds} seed{'s' if seeds != 1 else ''} (`{source}`) | "
-                        f"{_rate(pooled['collision_rate'])} [{_rate(ci[0])}, {_rate(ci[1])}] | {met} |")  # fmt: skip
+    for (budget, checkpoint), models in _entries(results).items():
+        if "SafeDQN-X" not in models or not models["SafeDQN-X"][1].get("pooled"):
+            continue
+        source, entry = models["SafeDQN-X"]
+        pooled, seeds = entry["pooled"], len(entry["per_seed"]["collision_rate"])
+        ci = pooled["ci"]["collision_rate"]
+        met = "met" if pooled["collision_rate"] <= PAPER_SAFEDQN_X10_COLLISIONS else "missed"
+        rows.append(f"| {budget}, {checkpoint} checkpoints, {seeds} seed{'s' if seeds != 1 else ''} (`{source}`) | "
+                    f"{_rate(pooled['collision_rate'])} [{_rate(ci[0])}, {_rate(ci[1])}] | {met} |")  # fmt: skip
     return rows
 
 
