@@ -54,6 +54,17 @@ class Perturbation:
         raise NotImplementedError
 
 
+def keep_larger(
+    best: th.Tensor, best_value: th.Tensor | None, candidate: th.Tensor, value: th.Tensor
+) -> tuple[th.Tensor, th.Tensor]:
+    """Per observation (the first dimension), ``candidate`` where its ``value`` is larger than ``best_value``
+    (every one when there is no best yet): the bookkeeping of random restarts."""
+    if best_value is None:
+        return candidate, value
+    better = value > best_value
+    return th.where(better.view(-1, *([1] * (candidate.dim() - 1))), candidate, best), th.maximum(value, best_value)
+
+
 def project(x: th.Tensor, clean: th.Tensor, epsilon: float, low: th.Tensor, high: th.Tensor) -> th.Tensor:
     """Into the epsilon-ball around ``clean`` and then into the bounds (which only shrinks the step)."""
     x = th.minimum(th.maximum(x, clean - epsilon), clean + epsilon)
@@ -129,13 +140,7 @@ class PGD(Perturbation):
             x = self._run(scores_of, clean, labels, low, high, generator)
             with th.no_grad():
                 loss = F.cross_entropy(scores_of(x), labels, reduction="none")
-                loss = -loss if self.targeted else loss
-            if best_loss is None:
-                best, best_loss = x, loss
-            else:
-                better = loss > best_loss
-                best = th.where(better.view(-1, *([1] * (x.dim() - 1))), x, best)
-                best_loss = th.maximum(loss, best_loss)
+            best, best_loss = keep_larger(best, best_loss, x, -loss if self.targeted else loss)
         return best
 
     def _run(self, scores_of: ScoresOf, clean: th.Tensor, labels: th.Tensor, low: th.Tensor, high: th.Tensor,

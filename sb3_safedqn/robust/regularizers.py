@@ -7,7 +7,7 @@ from typing import Any, NamedTuple
 import torch as th
 
 from sb3_safedqn._checks import check_integer, check_real, is_real
-from sb3_safedqn.attacks.perturbations import project
+from sb3_safedqn.attacks.perturbations import keep_larger, project
 from sb3_safedqn.robust.bounds import observation_box
 from sb3_safedqn.robust.decision import CleanDecision, DecisionBounds
 
@@ -186,10 +186,5 @@ def violation_pgd(decision: DecisionBounds, observations: th.Tensor, clean: Clea
             x = project(x.detach() + step_size * gradient.sign(), observations, epsilon, low, high).detach()
         with th.no_grad():
             value = decision.violation(x, clean)
-        if best_violation is None:
-            best, best_violation = x, value
-        else:
-            better = value > best_violation
-            best = th.where(better.view(-1, *([1] * (x.dim() - 1))), x, best)
-            best_violation = th.maximum(value, best_violation)
+        best, best_violation = keep_larger(best, best_violation, x, value)
     return best.detach()
