@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from typing import Any
 
 from experiments.runner import BACKENDS, STORAGES, Backend, make_backend, working_dir_runtime_env
@@ -44,6 +45,15 @@ def backend_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -
         parser.error("--processes sets the CPUs of a local Ray; a cluster (--address) has its own")
     runtime_env = None if args.working_dir is None else working_dir_runtime_env(args.working_dir)
     return {"address": args.address, "num_cpus": args.processes, "storage": args.storage, "runtime_env": runtime_env}
+
+
+def parse_stages(parser: argparse.ArgumentParser, text: str, allowed: Sequence[str]) -> list[str]:
+    """A study's ``--stages`` (comma-separated), each one of ``allowed``; anything else is a command-line error."""
+    stages = [stage.strip() for stage in text.split(",") if stage.strip()]
+    unknown = sorted(set(stages) - set(allowed))
+    if unknown:
+        parser.error(f"unknown stages {unknown}; choose from {','.join(allowed)}")
+    return stages
 
 
 def backend_from_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Backend:

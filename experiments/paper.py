@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from experiments import aggregate, attack_plan, figures
-from experiments.cli import add_backend_arguments, backend_from_arguments
+from experiments.cli import add_backend_arguments, backend_from_arguments, parse_stages
 from experiments.records import ResultsLayout, read_json, write_json
 from experiments.runner import Backend
 from experiments.settings import load_settings
@@ -293,10 +293,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--figures-only", action="store_true", help="redraw the figures from the saved results")
     parser.add_argument("--tables-only", action="store_true", help="rewrite table1.md from table1.json and analysis.md")
     args = parser.parse_args(argv)
-    stages = [s for s in args.stages.split(",") if s]
-    unknown = sorted(set(stages) - set(STAGES))
-    if unknown:
-        parser.error(f"unknown stages {unknown}; choose from {STAGES}")
+    stages = parse_stages(parser, args.stages, STAGES)
     subset = args.models is not None or args.seeds is not None
     if subset and stages != ["train"]:
         parser.error("--models and --seeds pick runs to train: use them with --stages train")

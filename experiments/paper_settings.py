@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from experiments import comparison
-from experiments.cli import add_backend_arguments, backend_from_arguments
+from experiments.cli import add_backend_arguments, backend_from_arguments, parse_stages
 from experiments.paper import Budget, budgets, run_name, training_specs
 from experiments.records import ResultsLayout, write_json
 from experiments.residual import residual_policy_kwargs
@@ -153,9 +153,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples of rliable's cross-seed intervals")
     add_backend_arguments(parser)
     args = parser.parse_args(argv)
-    stages = [s.strip() for s in args.stages.split(",") if s.strip()]
-    if set(stages) - {"train", "evaluate"}:
-        parser.error(f"unknown stages {sorted(set(stages) - {'train', 'evaluate'})}; expected train, evaluate")
+    stages = parse_stages(parser, args.stages, ("train", "evaluate"))
     specs = study_specs(args.seeds, args.budget, args.changes)
     with backend_from_arguments(parser, args) as backend:
         run_study(specs, backend, args.results, stages, reps=args.reps)

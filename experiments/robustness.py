@@ -49,7 +49,7 @@ import numpy as np
 
 from experiments import comparison
 from experiments.attack_plan import PROBE_STEPS
-from experiments.cli import add_backend_arguments, backend_from_arguments
+from experiments.cli import add_backend_arguments, backend_from_arguments, parse_stages
 from experiments.paper import Budget, budgets, run_name, training_specs
 from experiments.records import ResultsLayout, record_algorithm, write_json
 from experiments.robustness_report import figure_epsilon, st_target_of, write_markdown
@@ -356,10 +356,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     add_backend_arguments(parser)
     parser.add_argument("--stages", default="train,evaluate", help="comma-separated: train, evaluate")
     args = parser.parse_args(argv)
-    stages = [s.strip() for s in args.stages.split(",") if s.strip()]
-    unknown = sorted(set(stages) - {"train", "evaluate"})
-    if unknown:
-        parser.error(f"unknown stages {unknown}; expected train, evaluate")
+    stages = parse_stages(parser, args.stages, ("train", "evaluate"))
     specs = study_specs(args.seeds, args.budget, args.timesteps, args.models)
     with backend_from_arguments(parser, args) as backend:
         output = run_study(specs, backend, args.results, stages, args.epsilons, checkpoints=args.checkpoints,
