@@ -55,7 +55,7 @@ from experiments.records import ResultsLayout, record_algorithm, write_json
 from experiments.robustness_report import figure_epsilon, st_target_of, write_markdown
 from experiments.runner import Backend
 from experiments.specs import AttackSpec, EvalSpec, ScenarioSet, TrainSpec, evaluation_of
-from experiments.threshold_rules import rule_run_name
+from experiments.threshold_rules import rule_model_name
 from sb3_safedqn.common.safety import DEFAULT_THRESHOLD
 
 #: The defence (experiments.defences' JSON form).
@@ -86,7 +86,7 @@ STUDY_MODELS = {
     "DQN-X": StudyModel("DQN-X"),
     "SafeDQN-X": StudyModel("SafeDQN-X"),
     "SafeDQN-X-margin": StudyModel(
-        "SafeDQN-X", {"safety_threshold": MARGIN_RULE}, run_stem=rule_run_name("SafeDQN-X", MARGIN_RULE, 0)[: -len("-seed0")]
+        "SafeDQN-X", {"safety_threshold": MARGIN_RULE}, run_stem=rule_model_name("SafeDQN-X", MARGIN_RULE)
     ),
     "SafeDQN-X-adv": StudyModel("SafeDQN-X", {"robust": ROBUST}),
     "SafeDQN-X-margin-adv": StudyModel("SafeDQN-X", {"robust": ROBUST, "safety_threshold": MARGIN_RULE}),
@@ -120,17 +120,17 @@ def robust_model_name(model: str, timesteps: int, default_timesteps: int) -> str
     return f"{model}{timesteps // 1000}k" if timesteps % 1000 == 0 else f"{model}{timesteps}"
 
 
-def _study_model(model: str) -> StudyModel:
-    """The study model of a name, ``<model><k>k`` included."""
+def _base_name(model: str) -> str:
+    """The study model's name of ``model``: ``SafeDQN-X-adv`` for ``SafeDQN-X-adv200k``."""
     for name in sorted(STUDY_MODELS, key=len, reverse=True):
         if model == name or re.fullmatch(re.escape(name) + r"\d+k?", model):
-            return STUDY_MODELS[name]
+            return name
     raise ValueError(f"unknown model {model!r}; the study's models: {list(STUDY_MODELS)}")
 
 
-def _base_name(model: str) -> str:
-    """``SafeDQN-X-adv`` for ``SafeDQN-X-adv200k``."""
-    return next(name for name, definition in STUDY_MODELS.items() if definition is _study_model(model))
+def _study_model(model: str) -> StudyModel:
+    """The study model of a name, ``<model><k>k`` included."""
+    return STUDY_MODELS[_base_name(model)]
 
 
 def run_stem(model: str) -> str:

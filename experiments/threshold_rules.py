@@ -44,9 +44,13 @@ def rule_tag(rule: str) -> str:
     return re.sub(r"[^A-Za-z0-9.]", "", rule.replace("%", "pct")).replace(".", "p")
 
 
+def rule_model_name(model: str, rule: str) -> str:
+    """The paper study's model name for the mean rule (so its runs are shared), a rule-tagged one otherwise."""
+    return model if rule == PAPER_RULE else f"{model}-{rule_tag(rule)}"
+
+
 def rule_run_name(model: str, rule: str, seed: int) -> str:
-    """The paper study's name for the mean rule (so its runs are shared), a rule-tagged one otherwise."""
-    return run_name(model, seed) if rule == PAPER_RULE else f"{model}-{rule_tag(rule)}-seed{seed}"
+    return run_name(rule_model_name(model, rule), seed)
 
 
 def study_specs(seeds: Sequence[int], rules: Sequence[str] = RULES) -> list[TrainSpec]:
