@@ -181,7 +181,7 @@ def write_analysis(results: str, reps: int = 2000) -> str:
     ]  # fmt: skip
     for claim, evidence in claims.items():
         cells = "<br>".join(
-            f"{e.setting}: {_rate(e.better_value)} against {_rate(e.worse_value)} {e.metric.replace('_rate', '')}"
+            f"{e.setting} ({e.source}): {_rate(e.better_value)} against {_rate(e.worse_value)} {e.metric.replace('_rate', '')}"
             + (f", P = {e.probability:.2f} [{e.ci[0]:.2f}, {e.ci[1]:.2f}]" if e.seeds >= 2 else "") + f" ({e.verdict})"
             for e in evidence
         )
