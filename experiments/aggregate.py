@@ -98,9 +98,9 @@ def table_markdown(rows: Sequence[dict[str, Any]], header: Sequence[str], analys
         "",
         *header,
         "",
-        "| Model | Collision (ours) | paper | Conflict (ours) | paper | Max-step (ours) | paper | Avg steps (ours) | paper "
-        "| Score (ours) | score* | paper | Success (ours) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| Model | Budget | Collision (ours) | paper | Conflict (ours) | paper | Max-step (ours) | paper | Avg steps (ours) "
+        "| paper | Score (ours) | score* | paper | Success (ours) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         paper = PAPER_TABLE.get((row["model"], row["routes"]))
@@ -113,7 +113,7 @@ def table_markdown(rows: Sequence[dict[str, Any]], header: Sequence[str], analys
             f"{row['avg_steps']:.0f}",
         ]
         theirs = ["-"] * 5 if paper is None else [f"{paper[0]:.1f}%", f"{paper[1]:.2f}%", f"{paper[2]:.1f}%", f"{paper[3]}"]
-        cells = [label]
+        cells = [label, f"{row['budget']}, {len(row['seeds'])} seed{'s' if len(row['seeds']) != 1 else ''}"]
         for mine, paper_value in zip(ours, theirs, strict=False):
             cells += [mine, paper_value]
         cells += [

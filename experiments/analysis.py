@@ -3,8 +3,10 @@ marked from the numbers across seeds (issue 15).
 
 Each claim is tested on every piece of evidence that has it: the threshold-rule study's mean-rule
 runs (default budget, 3 seeds, 1000 ten-route scenarios; ``threshold_rules.json``) and the paper
-budget's X runs (3 seeds; ``paper/paper_budget_x.json``), each at the selected and at the last
-checkpoint. A piece of evidence *supports* a claim when rliable's probability that the claimed
+budget's comparisons (3 seeds, 1000 scenarios: the X models and the 10-route ones on ten routes,
+``paper/paper_budget_x.json`` and ``paper_budget_10.json``; every model on five routes,
+``paper_budget_5.json``), each at the selected and at the last checkpoint; models are paired on the
+same scenarios only. A piece of evidence *supports* a claim when rliable's probability that the claimed
 model is better is significant at 95% (its stratified-bootstrap interval lies above 0.5),
 *contradicts* it when the interval lies below 0.5, and is *inconclusive* otherwise. A claim is
 "reproduced" when every piece supports it, "not reproduced" when none does and one contradicts it,
@@ -57,35 +59,42 @@ class Evidence:
         return "inconclusive"
 
 
-#: Each study's data: its file under the results folder, the budget it measured, and the name of each
-#: model there (the threshold-rule study names the mean-rule runs "<model> mean").
+#: Each study's data: its file under the results folder, the budget it measured, the routes of its scenarios,
+#: and the name of each model there (the threshold-rule study names the mean-rule runs "<model> mean").
 SOURCES = (
-    ("threshold_rules.json", "default budget (800k)", {"SafeDQN-X mean": "SafeDQN-X", "SafeDQN-10 mean": "SafeDQN-10"}),
-    (os.path.join("paper", "paper_budget_x.json"), "paper budget (1.6M)", {}),
-    (os.path.join("paper", "paper_budget_10.json"), "paper budget (1.6M)", {}),
+    ("threshold_rules.json", "default budget (800k)", 10, {"SafeDQN-X mean": "SafeDQN-X", "SafeDQN-10 mean": "SafeDQN-10"}),
+    (os.path.join("paper", "paper_budget_x.json"), "paper budget (1.6M)", 10, {}),
+    (os.path.join("paper", "paper_budget_10.json"), "paper budget (1.6M)", 10, {}),
+    (os.path.join("paper", "paper_budget_5.json"), "paper budget (1.6M)", 5, {}),
 )
 #: The claims: (claim, the claimed better model, the other, the metric).
 CLAIMS = (
     ("SafeDQN-X is safer than DQN-X (fewer collisions)", "SafeDQN-X", "DQN-X", "collision_rate"),
     ("SafeDQN-10 is safer than DQN-10 (fewer collisions)", "SafeDQN-10", "DQN-10", "collision_rate"),
+    ("SafeDQN-5 is safer than DQN-5 (fewer collisions)", "SafeDQN-5", "DQN-5", "collision_rate"),
     ("SafeDQN-X has fewer conflicts than DQN-X", "SafeDQN-X", "DQN-X", "conflict_rate"),
+    ("SafeDQN-10 has fewer conflicts than DQN-10", "SafeDQN-10", "DQN-10", "conflict_rate"),
+    ("SafeDQN-5 has fewer conflicts than DQN-5", "SafeDQN-5", "DQN-5", "conflict_rate"),
     ("the local state beats the global one (DQN-X collides less than DQN-10)", "DQN-X", "DQN-10", "collision_rate"),
     ("the local state beats the global one (SafeDQN-X collides less than SafeDQN-10)", "SafeDQN-X", "SafeDQN-10",
+     "collision_rate"),
+    ("the local state beats the global one (DQN-X collides less than DQN-5)", "DQN-X", "DQN-5", "collision_rate"),
+    ("the local state beats the global one (SafeDQN-X collides less than SafeDQN-5)", "SafeDQN-X", "SafeDQN-5",
      "collision_rate"),
 )  # fmt: skip
 
 
-def _entries(results: str) -> dict[tuple[str, str], dict[str, tuple[str, dict[str, Any]]]]:
-    """(budget, checkpoint) -> model -> (source file, its comparison entry), from every study's data present."""
-    entries: dict[tuple[str, str], dict[str, tuple[str, dict[str, Any]]]] = {}
-    for source, budget, names in SOURCES:
+def _entries(results: str) -> dict[tuple[str, int, str], dict[str, tuple[str, dict[str, Any]]]]:
+    """(budget, routes, checkpoint) -> model -> (source file, its comparison entry), from every study's data present."""
+    entries: dict[tuple[str, int, str], dict[str, tuple[str, dict[str, Any]]]] = {}
+    for source, budget, routes, names in SOURCES:
         path = os.path.join(results, source)
         if not os.path.exists(path):
             continue
         for key, comparison in read_json(path)["comparisons"].items():
             for model, entry in comparison["models"].items():
                 if model in names or " " not in model:  # the other rules of the threshold study are not the paper's
-                    entries.setdefault((budget, key.split()[-1]), {})[names.get(model, model)] = (source, entry)
+                    entries.setdefault((budget, routes, key.split()[-1]), {})[names.get(model, model)] = (source, entry)
     return entries
 
 
@@ -122,13 +131,14 @@ def collect(results: str, reps: int = 2000) -> dict[str, list[Evidence]]:
     """Every statistical claim's evidence in the studies' data under ``results``: each (budget, checkpoint)
     where both of its models were measured."""
     claims: dict[str, list[Evidence]] = {claim: [] for claim, _, _, _ in CLAIMS}
-    for (budget, checkpoint), models in _entries(results).items():
+    for (budget, routes, checkpoint), models in _entries(results).items():
         for claim, better, worse, metric in CLAIMS:
             if better in models and worse in models:
                 sources = " and ".join(dict.fromkeys(f"`{models[m][0]}`" for m in (better, worse)))
                 entries = {better: models[better][1], worse: models[worse][1]}
                 claims[claim].append(
-                    _evidence(sources, f"{budget}, {checkpoint} checkpoints", entries, better, worse, metric, reps)
+                    _evidence(sources, f"{budget}, {routes} routes, {checkpoint} checkpoints", entries, better, worse,
+                              metric, reps)
                 )
     return claims
 
@@ -152,8 +162,8 @@ def _rate(value: float) -> str:
 def target_rows(results: str) -> list[str]:
     """SafeDQN-X10's pooled collision rate in each study against the paper's 2.0%."""
     rows = []
-    for (budget, checkpoint), models in _entries(results).items():
-        if "SafeDQN-X" not in models or not models["SafeDQN-X"][1].get("pooled"):
+    for (budget, routes, checkpoint), models in _entries(results).items():
+        if routes != 10 or "SafeDQN-X" not in models or not models["SafeDQN-X"][1].get("pooled"):
             continue
         source, entry = models["SafeDQN-X"]
         pooled, seeds = entry["pooled"], len(entry["per_seed"]["collision_rate"])
@@ -174,7 +184,7 @@ def write_analysis(results: str, reps: int = 2000) -> str:
         "every piece of evidence, *not reproduced* when it is significant against it somewhere and nowhere for it, and "
         "*inconclusive* otherwise. Rates pool the episodes of every seed; P is the probability that the claimed model "
         "is better, with its stratified-bootstrap 95% interval. The claims without a cross-seed statistic are judged "
-        "by hand in docs/reproduction.md, and Table 1 above is the default budget's, 2 seeds.", "",
+        "by hand in docs/reproduction.md, and each row of Table 1 above names its budget and seeds.", "",
         f"**SafeDQN-X10 collides in at most the paper's {_rate(PAPER_SAFEDQN_X10_COLLISIONS)}** (issue 15's target):", "",
         "| evidence | SafeDQN-X10 collisions [95% CI] | target |", "|---|---|---|", *target_rows(results), "",
         "| claim | mark | evidence: claimed model against the other, P [95% CI] |", "|---|---|---|",

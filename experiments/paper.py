@@ -5,6 +5,7 @@ scenarios, attack them, and write Table 1 and the figures (``make reproduce``).
     python -m experiments.paper --budget paper        # 1.6 million transitions per model, 3 seeds
     python -m experiments.paper --budget smoke        # a few minutes, to check the pipeline
     python -m experiments.paper --figures-only        # redraw results/figures from the saved results
+    python -m experiments.paper --tables-only --include results/paper   # Table 1 of both budgets in results/
     python -m experiments.paper --results results/paper --stages table   # evaluate finished runs only
 
 Resumable: a finished run or evaluation is skipped, an interrupted run continues from its last
@@ -167,14 +168,45 @@ def table_rows(
             matching = [e for e in evaluations if e["model"] == model and e["routes"] == routes]
             if matching:
                 conflict_penalty = aggregate.conflict_penalty_of(runs[matching[0]["name"]]["env"])
-                rows.append(aggregate.pooled_row(label, routes, matching, budget.name, conflict_penalty))
+                row = aggregate.pooled_row(label, routes, matching, budget.name, conflict_penalty)
+                episodes = [runs[e["name"]].get("training_episodes") for e in matching]
+                row["training_episodes"] = float(np.mean(episodes)) if None not in episodes else None
+                rows.append(row)
     return rows
 
 
+def merge_rows(
+    kept: Sequence[dict[str, Any]], rows: Sequence[dict[str, Any]], known: Mapping[str, Budget] | None = None
+) -> list[dict[str, Any]]:
+    """Table 1 with ``rows`` replacing the rows of their budgets and checkpoints in ``kept``, in the paper's order.
+
+    :param known: the budgets rows may have, in the table's order (default: :func:`budgets`, default then paper).
+    """
+    replaced = {(row["budget"], row.get("checkpoint", "selected")) for row in rows}
+    merged = [row for row in kept if (row["budget"], row.get("checkpoint", "selected")) not in replaced] + list(rows)
+    order = list(budgets() if known is None else known)
+    unknown = sorted({row["budget"] for row in merged} - set(order))
+    if unknown:
+        raise ValueError(f"Table 1 rows of unknown budgets {unknown}; expected one of {order}")
+    labels = [label for label, _ in ROW_MODELS]
+    # The paper's row order, each model's budgets side by side.
+    return sorted(merged, key=lambda r: (TABLE_ROUTES.index(r["routes"]), labels.index(r["model"]), order.index(r["budget"])))
+
+
 def write_table_markdown(
-    layout: ResultsLayout, rows: list[dict[str, Any]], budget: Budget, runs: Sequence[dict[str, Any]], suffix: str = ""
+    layout: ResultsLayout,
+    rows: list[dict[str, Any]],
+    runs: Sequence[dict[str, Any]],
+    suffix: str = "",
+    known: Mapping[str, Budget] | None = None,
 ) -> None:
-    """table1.md from the rows, with the settings they came from and results/analysis.md appended."""
+    """table1.md from the rows of every budget, with the settings they came from and results/analysis.md appended.
+
+    :param runs: this results folder's run records: the training env's settings, and the mean training episodes of
+        rows written before rows kept them.
+    :param known: the rows' budgets by name (default: :func:`budgets`).
+    """
+    known = budgets() if known is None else known
     from experiments.settings import evaluation_env_kwargs
 
     # This study's main runs: not its k-curve runs, nor another study's variants of its models in the same folder.
@@ -182,22 +214,11 @@ def write_table_markdown(
         r for r in runs
         if r.get("k") in (None, 3) and r.get("training_episodes") is not None and r["name"] == run_name(r["model"], r["seed"])
     ]  # fmt: skip
-    episodes = np.mean([r["training_episodes"] for r in main_runs]) if main_runs else float("nan")
     env = main_runs[0]["env"] if main_runs else load_settings("safedqn").env_kwargs
     trained, measured = aggregate.conflict_penalty_of(env), aggregate.conflict_penalty_of(evaluation_env_kwargs(env))
-    selection = (
-        f"each evaluated at its checkpoint with the best score on {budget.validation_scenarios} validation scenarios "
-        f"(seeds {VALIDATION_BASE_SEED}+)"
-        if rows and rows[0].get("checkpoint", "selected") == "selected"
-        else "each evaluated at the end of training"
-    )
-    n = budget.table_scenarios
-    seeds = " and ".join(f"{TABLE_BASE_SEEDS[r]}-{TABLE_BASE_SEEDS[r] + n - 1}" for r in TABLE_ROUTES)
-    header = [
-        f"Budget `{budget.name}`: {budget.timesteps:,} training transitions per model "
-        f"(mean {episodes:,.0f} training episodes), {selection}, seeds {list(budget.seeds)}. "
-        f"Every model meets the same {n} scenarios with 5 routes and {n} with 10 "
-        f"(seeds {seeds}); rates pool the episodes of all seeds, with 95% bootstrap intervals.",
+    header = [_budget_header(known[budget], [r for r in rows if r["budget"] == budget], main_runs)
+              for budget in dict.fromkeys(r["budget"] for r in rows)]  # fmt: skip
+    header += [
         "Training settings: `hyperparams/safedqn.yml` (relative positions, progress shaping and the paper-scale conflict",
         f"penalty during training; see docs/reproduction.md). Scores use the env's default reward ({measured:g} per env step",
         f"in conflict); `score*` uses the paper's scale ({trained:g} per env step in conflict).",
@@ -209,6 +230,28 @@ def write_table_markdown(
             analysis = f.read()
     with open(layout.output(f"table1{suffix}.md"), "w") as f:
         f.write(aggregate.table_markdown(rows, header, analysis))
+
+
+def _budget_header(budget: Budget, rows: Sequence[dict[str, Any]], main_runs: Sequence[dict[str, Any]]) -> str:
+    """One budget's paragraph: its training, checkpoint selection, seeds and scenarios."""
+    episodes = [r["training_episodes"] for r in rows if r.get("training_episodes") is not None]
+    if not episodes:  # rows written before they kept it: this folder's runs of the budget
+        episodes = [r["training_episodes"] for r in main_runs if r.get("timesteps", budget.timesteps) == budget.timesteps]
+    mean_episodes = f"mean {np.mean(episodes):,.0f} training episodes" if episodes else "training episodes not recorded"
+    selection = (
+        f"each evaluated at its checkpoint with the best score on {budget.validation_scenarios} validation scenarios "
+        f"(seeds {VALIDATION_BASE_SEED}+)"
+        if rows[0].get("checkpoint", "selected") == "selected"
+        else "each evaluated at the end of training"
+    )
+    seeds = sorted({seed for r in rows for seed in r["seeds"]})
+    n = budget.table_scenarios
+    scenario_seeds = " and ".join(f"{TABLE_BASE_SEEDS[r]}-{TABLE_BASE_SEEDS[r] + n - 1}" for r in TABLE_ROUTES)
+    return (
+        f"Budget `{budget.name}`: {budget.timesteps:,} training transitions per model ({mean_episodes}), {selection}, "
+        f"seeds {seeds}. Every model meets the same {n} scenarios with 5 routes and {n} with 10 (seeds {scenario_seeds}); "
+        "rates pool the episodes of all seeds, with 95% bootstrap intervals."
+    )
 
 
 def _by_model(runs: Mapping[str, dict[str, Any]], seed: int) -> dict[str, dict[str, Any]]:
@@ -241,9 +284,12 @@ def reproduce(
 
     if "table" in stages:
         evaluations = backend.run(table_specs(budget, runs, models, checkpoint), results, "table 1")
-        rows = table_rows(evaluations, budget, runs)
-        write_json(layout.output(f"table1{suffix}.json"), rows)
-        write_table_markdown(layout, rows, budget, list(runs.values()), suffix)
+        # Rows of other budgets that --tables-only --include merged in are kept.
+        table = layout.output(f"table1{suffix}.json")
+        known = {**budgets(), budget.name: budget}
+        rows = merge_rows(read_json(table) if os.path.exists(table) else [], table_rows(evaluations, budget, runs), known)
+        write_json(table, rows)
+        write_table_markdown(layout, rows, list(runs.values()), suffix, known)
 
     if "routes" in stages and {"DQN-X", "SafeDQN-X"} <= set(models):
         n = budget.attack_scenarios // 2
@@ -292,6 +338,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     )  # fmt: skip
     parser.add_argument("--figures-only", action="store_true", help="redraw the figures from the saved results")
     parser.add_argument("--tables-only", action="store_true", help="rewrite table1.md from table1.json and analysis.md")
+    parser.add_argument(
+        "--include", nargs="+", default=[], metavar="DIR",
+        help="with --tables-only: merge the Table 1 rows of these results folders (another budget's) into table1.json",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     stages = parse_stages(parser, args.stages, STAGES)
     subset = args.models is not None or args.seeds is not None
@@ -300,10 +350,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.figures_only:
         figures.draw_all(args.results)
         return
+    if args.include and not args.tables_only:
+        parser.error("--include merges other results folders' Table 1 rows: use it with --tables-only")
     if args.tables_only:
         layout = ResultsLayout(args.results)
-        rows = read_json(layout.output("table1.json"))
-        write_table_markdown(layout, rows, budgets()[rows[0]["budget"]], layout.run_records())
+        suffix = "" if args.checkpoint == "selected" else f".{args.checkpoint}"
+        rows = read_json(layout.output(f"table1{suffix}.json"))
+        for folder in args.include:
+            rows = merge_rows(rows, read_json(ResultsLayout(folder).output(f"table1{suffix}.json")))
+        if args.include:
+            write_json(layout.output(f"table1{suffix}.json"), rows)
+        write_table_markdown(layout, rows, layout.run_records(), suffix)
         return
     budget = budgets()[args.budget]
     if args.seeds is not None:

@@ -6,10 +6,13 @@ rate of 1e-4 decayed by 0.9999 (:data:`PAPER_LEARNING_RATE`, read as every 80 tr
 episode). Ours are hyperparams/safedqn.yml's: relative positions, the progress shaping, the
 paper-scale conflict penalty, plain layers and a constant 3e-4. Each ablation run starts from the
 paper's settings and takes one of ours (:data:`CHANGES`); the run with all of ours is the paper
-study's (``results/paper``, the same names and specs, so it is reused).
+study's (``results/paper``, the same names and specs, so it is reused). ``--without`` adds the
+opposite runs: all of ours but one (``<model>-without-<change>``), for instance the shaping's effect
+on a model that learns (issue 15.7, path length).
 
     python -m experiments.paper_settings [--budget paper] [--seeds 0 1] [--results results/paper]
-                                         [--changes relative shaping conflict plain lr] [--stages train,evaluate]
+                                         [--changes relative shaping conflict plain lr] [--without shaping]
+                                         [--stages train,evaluate]
 
 Outputs in ``--results``: paper_settings.json, paper_settings.md and figures/paper_settings_curves.png.
 Every run is resumable; the evaluation takes the runs that have finished.
@@ -56,6 +59,21 @@ def setting_name(model: str, changes: Sequence[str] | None) -> str:
     return f"{model}-papersettings" + "".join(f"-{change}" for change in changes)
 
 
+def without_name(model: str, change: str) -> str:
+    """``<model>-without-<change>``: our settings but the paper's for ``change``."""
+    return f"{model}-without-{change}"
+
+
+def without_spec(spec: TrainSpec, change: str) -> TrainSpec:
+    """The paper study's run ``spec`` (our settings) with the paper's setting for ``change`` only."""
+    if change not in CHANGES:
+        raise ValueError(f"unknown change {change!r}; choose from {list(CHANGES)}")
+    ablated = paper_spec(spec, [kept for kept in CHANGES if kept != change])
+    name = without_name(spec.tags["model"], change)
+    return dataclasses.replace(ablated, name=run_name(name, spec.seed),
+                               tags={**ablated.tags, "model": name, "setting": f"ours without {CHANGES[change]}"})  # fmt: skip
+
+
 def paper_spec(spec: TrainSpec, kept: Sequence[str] = ()) -> TrainSpec:
     """The paper study's run ``spec`` (our settings) with the paper's settings, except the changes ``kept``."""
     unknown = sorted(set(kept) - set(CHANGES))
@@ -85,14 +103,18 @@ def _label(kept: Sequence[str] | None) -> str:
 
 
 def study_specs(
-    seeds: Sequence[int], budget: str | Budget = "paper", changes: Sequence[str] = tuple(CHANGES)
+    seeds: Sequence[int], budget: str | Budget = "paper", changes: Sequence[str] = tuple(CHANGES),
+    without: Sequence[str] = (),
 ) -> list[TrainSpec]:
-    """Our settings (the paper study's runs), the paper's, and the paper's with each one change, per model and seed."""
+    """Our settings (the paper study's runs), the paper's, and the paper's with each one change, per model and seed;
+    then ours without each change in ``without``."""  # fmt: skip
     base = dataclasses.replace(budgets()[budget] if isinstance(budget, str) else budget, seeds=tuple(seeds))
     ours = training_specs(base, models=MODELS, k_curves=False)
     specs = list(ours)
     for kept in [(), *((change,) for change in changes)]:
         specs += [paper_spec(spec, kept) for spec in ours]
+    for change in without:
+        specs += [without_spec(spec, change) for spec in ours]
     return specs
 
 
@@ -115,7 +137,7 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
         "not_finished": [m for m in settings if m not in done], "comparisons": {},
     }  # fmt: skip
     for model in MODELS:
-        mine = [m for m in done if m == model or m.startswith(f"{model}-papersettings")]
+        mine = [m for m in done if m == model or m.startswith((f"{model}-papersettings", f"{model}-without-"))]
         if model in mine and len(mine) > 1:
             result = comparison.evaluate_and_compare(
                 results, mine, model, backend, scenarios, ("selected",), seeds=seeds, reps=reps,
@@ -147,14 +169,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m experiments.paper_settings", description=__doc__.splitlines()[0])
     parser.add_argument("--budget", choices=sorted(budgets()), default="paper")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    parser.add_argument("--changes", nargs="*", choices=list(CHANGES), default=list(CHANGES))
+    parser.add_argument("--changes", nargs="*", choices=list(CHANGES), default=list(CHANGES),
+                        help="the paper's settings with one of ours each (default: all five)")
+    parser.add_argument("--without", nargs="*", choices=list(CHANGES), default=[],
+                        help="our settings with the paper's for one of these each")
     parser.add_argument("--results", default=os.path.join("results", "paper"))
     parser.add_argument("--stages", default="train,evaluate", help="comma-separated: train, evaluate")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples of rliable's cross-seed intervals")
     add_backend_arguments(parser)
     args = parser.parse_args(argv)
     stages = parse_stages(parser, args.stages, ("train", "evaluate"))
-    specs = study_specs(args.seeds, args.budget, args.changes)
+    specs = study_specs(args.seeds, args.budget, args.changes, args.without)
     with backend_from_arguments(parser, args) as backend:
         run_study(specs, backend, args.results, stages, reps=args.reps)
     path = ResultsLayout(args.results).output("paper_settings.md")

@@ -15,6 +15,7 @@ same paired ten-route scenarios and measures, over the successful episodes:
   detours on the way).
 
     python -m experiments.path_length [--results results results/paper] [--scenarios 200] [--action-repeat 5]
+                                      [--models DQN-X SafeDQN-X DQN-X-without-shaping ...]
 
 Outputs: ``path_length.json`` and ``path_length.md`` in the first ``--results`` folder.
 """
@@ -24,6 +25,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -78,8 +80,8 @@ def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, float]:
     return summary
 
 
-def study(results: Sequence[str], n_scenarios: int, action_repeat: int) -> dict[str, Any]:
-    """The pilot and every X model's selected checkpoint of each results folder, on the same scenarios."""
+def study(results: Sequence[str], n_scenarios: int, action_repeat: int, models: Sequence[str] = MODELS) -> dict[str, Any]:
+    """The pilot and every ``models`` run's selected checkpoint in each results folder, on the same scenarios."""
     import freeflight
     from freeflight.pilots import HeuristicPilot
 
@@ -92,7 +94,7 @@ def study(results: Sequence[str], n_scenarios: int, action_repeat: int) -> dict[
              **summarize(fly(HeuristicPilot(), {"n_routes": 10, "action_repeat": action_repeat}, scenarios))}]  # fmt: skip
     for folder in results:
         for record in ResultsLayout(folder).run_records():
-            if record["model"] not in MODELS or record["name"] != f"{record['model']}-seed{record['seed']}":
+            if record["model"] not in models or record["name"] != f"{record['model']}-seed{record['seed']}":
                 continue
             model = load_checkpoint(folder, record["name"], record_algorithm(record), "selected")
             env_kwargs = {**evaluation_env_kwargs(record["env"]), "n_routes": 10, "action_repeat": action_repeat}
@@ -108,7 +110,7 @@ def markdown(output: dict[str, Any]) -> str:
         "",
         f"{output['scenarios']} paired scenarios with {output['routes']} routes (seeds from {output['base_seed']}), "
         f"action repeat {output['action_repeat']}, the selected checkpoints; means over the successful episodes. "
-        "Regenerate with `python -m experiments.path_length`.",
+        f"Regenerate with `{output.get('command', 'python -m experiments.path_length')}`.",
         "",
         "| source | model | seed | budget | success | steps | path (px) | straight (px) | detour | speed (px/step) "
         f"| turning (deg) | turning decisions | path within {NEAR_GOAL:.0f} px of the goal |",
@@ -132,11 +134,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--results", nargs="+", default=["results", "results/paper"])
     parser.add_argument("--scenarios", type=int, default=200)
     parser.add_argument("--action-repeat", type=int, default=5)
+    parser.add_argument("--models", nargs="+", default=list(MODELS), help="the studies' model names (default: the X models)")
     args = parser.parse_args(argv)
     results = [folder for folder in args.results if os.path.isdir(os.path.join(folder, "runs"))]
     if not results:
         raise SystemExit(f"none of {args.results} holds a runs/ folder")
-    output = study(results, args.scenarios, args.action_repeat)
+    output = study(results, args.scenarios, args.action_repeat, args.models)
+    output["command"] = " ".join(["python -m experiments.path_length", *(sys.argv[1:] if argv is None else argv)])
     layout = ResultsLayout(results[0])
     suffix = "" if args.action_repeat == 5 else f"_repeat{args.action_repeat}"
     write_json(layout.output(f"path_length{suffix}.json"), output)

@@ -407,7 +407,9 @@ def test_committed_checkpoint_gives_the_committed_table1_numbers(one_torch_threa
     import freeflight
 
     row = next(
-        r for r in json.loads((ROOT / "results" / "table1.json").read_text()) if (r["model"], r["routes"]) == ("SafeDQN-X", 10)
+        r
+        for r in json.loads((ROOT / "results" / "table1.json").read_text())
+        if (r["model"], r["routes"], r["budget"]) == ("SafeDQN-X", 10, "default")
     )
     venv = freeflight.FreeFlightVecEnv(100, relative_positions=True, n_routes=10)
     metrics = evaluate_safety(committed_model(), venv, scenarios=freeflight.paired_scenarios(500, 10, 200_000))

@@ -255,6 +255,26 @@ def test_pipeline_end_to_end_on_the_local_backend(tmp_path):
         paper.reproduce(TINY_BUDGET, backend, results, ("train", "table"), models=("DQN-X", "SafeDQN-X"), k_curves=False)
     assert {name: os.path.getmtime(layout.run_record(name)) for name in runs} == mtimes
     assert json.dumps(read_json(layout.output("table1.json"))) == json.dumps(rows)
+    assert all(r["training_episodes"] == runs[f"{r['model']}-seed0"]["training_episodes"] for r in rows)
+    # Table 1 of two budgets: another folder's rows merged in, each row and paragraph naming its budget.
+    both, other = tmp_path / "both", tmp_path / "other"
+    for folder, budget in ((both, "default"), (other, "paper")):
+        folder.mkdir()
+        write_json(str(folder / "table1.json"), [{**row, "budget": budget} for row in rows])
+    paper.main(["--tables-only", "--results", str(both), "--include", str(other)])
+    merged = read_json(str(both / "table1.json"))
+    assert [(r["budget"], r["model"], r["routes"]) for r in merged] == [
+        (budget, r["model"], r["routes"]) for r in rows for budget in ("default", "paper")
+    ]
+    text = (both / "table1.md").read_text()
+    assert "Budget `default`: 800,000" in text and "Budget `paper`: 1,600,000" in text
+    assert "| SafeDQN-X10 | default, 1 seed |" in text and "| SafeDQN-X10 | paper, 1 seed |" in text
+    # Merging again replaces the other budget's rows rather than adding them twice.
+    paper.main(["--tables-only", "--results", str(both), "--include", str(other)])
+    assert read_json(str(both / "table1.json")) == merged
+    write_json(str(other / "table1.json"), [{**rows[0], "budget": "huge"}])
+    with pytest.raises(ValueError, match="unknown budgets \\['huge'\\]"):
+        paper.main(["--tables-only", "--results", str(both), "--include", str(other)])
     # A comparison under attack meets every model with every target it has, and keeps the strongest.
     from experiments import comparison
     from experiments.specs import AttackSpec
@@ -688,20 +708,34 @@ def test_the_analysis_marks_each_claim_from_the_probability_of_improvement_acros
         "10 selected": {"models": {"DQN-10": model((0.10, 0.11, 0.12)), "SafeDQN-10 mean": model((0.15, 0.16, 0.17))}},
         "X last": {"models": {"DQN-X": model((0.03,), (0.002,)), "SafeDQN-X mean": model((0.01,), (0.002,))}},
     }})  # fmt: skip
+    # Five-route scenarios: paired with the five-route models only, and not SafeDQN-X10's target.
+    os.makedirs(tmp_path / "paper")
+    write_json(str(tmp_path / "paper" / "paper_budget_5.json"), {"comparisons": {"selected": {"models": {
+        "DQN-5": model((0.05, 0.06, 0.07)), "SafeDQN-5": model((0.03, 0.035, 0.04)), "SafeDQN-X": model((0.05,) * 3),
+    }}}})  # fmt: skip
     claims = analysis.collect(str(tmp_path), reps=200)
     marks = {claim: analysis.mark(evidence) for claim, evidence in claims.items()}
     assert marks == {
         "SafeDQN-X is safer than DQN-X (fewer collisions)": "reproduced",  # the one-seed evidence is not counted
         "SafeDQN-10 is safer than DQN-10 (fewer collisions)": "not reproduced",
+        "SafeDQN-5 is safer than DQN-5 (fewer collisions)": "reproduced",
         "SafeDQN-X has fewer conflicts than DQN-X": "inconclusive",
+        "SafeDQN-10 has fewer conflicts than DQN-10": "inconclusive",
+        "SafeDQN-5 has fewer conflicts than DQN-5": "inconclusive",
         "the local state beats the global one (DQN-X collides less than DQN-10)": "reproduced",
         "the local state beats the global one (SafeDQN-X collides less than SafeDQN-10)": "reproduced",
+        "the local state beats the global one (DQN-X collides less than DQN-5)": "not measured",
+        "the local state beats the global one (SafeDQN-X collides less than SafeDQN-5)": "not reproduced",
     }
+    assert [e.setting for e in claims["SafeDQN-5 is safer than DQN-5 (fewer collisions)"]] == [
+        "paper budget (1.6M), 5 routes, selected checkpoints, 3 seeds"
+    ]
     one_seed = [e for e in claims["SafeDQN-X is safer than DQN-X (fewer collisions)"] if e.seeds == 1]
     assert len(one_seed) == 1 and one_seed[0].verdict == "one seed: not tested"
     text = Path(analysis.write_analysis(str(tmp_path), reps=200)).read_text()
     assert "| SafeDQN-10 is safer than DQN-10 (fewer collisions) | **not reproduced** |" in text
     assert "selected checkpoints, 3 seeds (`threshold_rules.json`) | 1.2% [0.73%, 1.7%] | met |" in text
+    assert "paper_budget_5" not in text.split("| claim | mark |")[0]  # the target table: ten routes only
 
 
 # ----------------------------------------------------------------------------- the paper's settings
@@ -729,6 +763,15 @@ def test_the_paper_settings_study_changes_one_setting_at_a_time_from_the_papers_
     assert relative.env_kwargs == {**paper_x.env_kwargs, "relative_positions": ours.env_kwargs["relative_positions"]}
     with pytest.raises(ValueError, match="unknown changes \\['speed'\\]"):
         paper_settings.paper_spec(ours, ["speed"])
+    # Ours without one change: the paper's setting for it, ours for the rest.
+    (no_shaping,) = [s for s in paper_settings.study_specs([0], TINY_BUDGET, [], ["shaping"]) if "without" in s.name
+                     and s.algorithm == "SafeDQN"]  # fmt: skip
+    assert no_shaping.name == "SafeDQN-X-without-shaping-seed0"
+    assert no_shaping.tags["setting"] == "ours without progress shaping"
+    assert no_shaping.env_kwargs == {k: v for k, v in ours.env_kwargs.items() if k != "progress_reward"}
+    assert no_shaping.hyperparameters == ours.hyperparameters
+    with pytest.raises(ValueError, match="unknown change 'speed'"):
+        paper_settings.without_spec(ours, "speed")
     with LocalBackend(processes=1, progress=False) as backend:
         output = paper_settings.run_study(specs, backend, str(tmp_path), scenarios=ScenarioSet(3, 10, 200_000), reps=10)
     assert output["not_finished"] == []
