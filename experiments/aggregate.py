@@ -91,8 +91,13 @@ def pooled_row(
     }
 
 
-def table_markdown(rows: Sequence[dict[str, Any]], header: Sequence[str], analysis: str | None = None) -> str:
-    """Table 1 in Markdown, ours beside the paper's, under ``header`` lines, with ``analysis`` appended."""
+def table_markdown(
+    rows: Sequence[dict[str, Any]], header: Sequence[str], analysis: str | None = None, source: str = "results/table1.json"
+) -> str:
+    """Table 1 in Markdown, ours beside the paper's, under ``header`` lines, with ``analysis`` appended.
+
+    :param source: the JSON file the rows are kept in (named for the per-seed values).
+    """
     lines = [
         "# Table 1: ours beside the paper's",
         "",
@@ -123,7 +128,7 @@ def table_markdown(rows: Sequence[dict[str, Any]], header: Sequence[str], analys
             f"{100 * row['success_rate']:.1f}%",
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "Per-seed interquartile means and per-seed values are in results/table1.json.", ""]
+    lines += ["", f"Per-seed interquartile means and per-seed values are in {source}.", ""]
     if analysis:
         lines.append(analysis)
     return "\n".join(lines) + "\n"

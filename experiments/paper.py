@@ -229,7 +229,7 @@ def write_table_markdown(
         with open(analysis_path) as f:
             analysis = f.read()
     with open(layout.output(f"table1{suffix}.md"), "w") as f:
-        f.write(aggregate.table_markdown(rows, header, analysis))
+        f.write(aggregate.table_markdown(rows, header, analysis, layout.output(f"table1{suffix}.json")))
 
 
 def _budget_header(budget: Budget, rows: Sequence[dict[str, Any]], main_runs: Sequence[dict[str, Any]]) -> str:
