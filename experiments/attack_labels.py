@@ -24,6 +24,7 @@ from typing import Any
 from experiments import comparison
 from experiments.attack_plan import ATTACK_BASE_SEED, ATTACK_ROUTES, EPSILONS
 from experiments.cli import add_backend_arguments, backend_from_arguments
+from experiments.comparison import percent
 from experiments.paper import budgets, run_name
 from experiments.records import ResultsLayout, read_json, write_json
 from experiments.runner import Backend
@@ -74,10 +75,6 @@ def run_study(backend: Backend, results: str, seeds: Sequence[int], scenarios: S
     return output
 
 
-def _percent(value: float, ci: Sequence[float] | None = None) -> str:
-    return f"{100 * value:.1f}%" + (f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else "")
-
-
 def write_markdown(output: dict[str, Any], path: str) -> None:
     """The pooled rates of both labels per model and epsilon, and the probability that the paper's label
     gives the worse outcome (more collisions, less success) than ours."""
@@ -106,8 +103,8 @@ def write_markdown(output: dict[str, Any], path: str) -> None:
                 ]  # fmt: skip
             lines.append(
                 f"| {cell['model']} | {cell['epsilon']:g} | {label} | "
-                f"{_percent(pooled['collision_rate'], ci['collision_rate'])} | {100 * pooled['conflict_rate']:.2f}% | "
-                f"{_percent(pooled['success_rate'])} | {_percent(pooled['max_step_rate'])} | {pooled['mean_steps']:.0f} | "
+                f"{percent(pooled['collision_rate'], ci['collision_rate'])} | {100 * pooled['conflict_rate']:.2f}% | "
+                f"{percent(pooled['success_rate'])} | {percent(pooled['max_step_rate'])} | {pooled['mean_steps']:.0f} | "
                 f"{probabilities[0]} | {probabilities[1]} |"
             )
     with open(path, "w") as f:

@@ -124,6 +124,13 @@ def markdown_table(comparison: Mapping[str, Any], title: str | None = None) -> s
     return "\n".join(lines) + "\n"
 
 
+def percent(value: Any, ci: Sequence[float] | None = None) -> str:
+    """A rate as a percentage with one decimal, and its interval if given; ``n/a`` for a missing or NaN value."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    return f"{100 * value:.1f}%" + (f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else "")
+
+
 def _cell(model: Mapping[str, Any], name: str, percent: bool) -> str:
     def fmt(value: float | None, digits: int = 1) -> str:
         if value is None or not math.isfinite(value):

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from experiments import comparison
+from experiments.comparison import percent
 from experiments.records import ResultsLayout
 
 #: Issue 10's targets for a robust model (selected checkpoints, rates pooled over seeds, 10 routes).
@@ -94,13 +95,6 @@ def figure_epsilon(output: dict[str, Any], layout: ResultsLayout) -> str | None:
     return path
 
 
-def _percent(value: Any, ci: Any = None) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "n/a"
-    text = f"{100 * value:.1f}%"
-    return text + (f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else "")
-
-
 def write_markdown(output: dict[str, Any], path: str) -> None:
     """robustness.md: the summary per model (pooled over seeds), the comparisons, and every row."""
     n = output["scenarios"]["n"]
@@ -148,10 +142,10 @@ def write_markdown(output: dict[str, Any], path: str) -> None:
                 rates = certified.get((checkpoint, attack, model, float(epsilon), target or None), [])
             lines.append(
                 f"| {checkpoint} | {attack}{extra} | {epsilon} | {model} | {target or '-'} | "
-                f"{_percent(pooled.get('collision_rate'), ci.get('collision_rate'))} | "
-                f"{_percent(pooled.get('success_rate'), ci.get('success_rate'))} | "
-                f"{_percent(pooled.get('max_step_rate'), ci.get('max_step_rate'))} | "
-                f"{_percent(float(np.mean(rates))) if rates else 'n/a'} |"
+                f"{percent(pooled.get('collision_rate'), ci.get('collision_rate'))} | "
+                f"{percent(pooled.get('success_rate'), ci.get('success_rate'))} | "
+                f"{percent(pooled.get('max_step_rate'), ci.get('max_step_rate'))} | "
+                f"{percent(float(np.mean(rates))) if rates else 'n/a'} |"
             )
     lines += ["", "## Cross-seed comparisons (rliable)", ""]
     if len(output["seeds"]) >= 2:
@@ -170,9 +164,9 @@ def write_markdown(output: dict[str, Any], path: str) -> None:
         frequency = f"{row['nominal_frequency']:g} / " + ("-" if row["frequency"] is None else f"{row['frequency']:.3f}")
         lines.append(
             f"| {row['model']} | {row['seed']} | {row['checkpoint_path']} | {row['attack']} | {row['target'] or '-'} | "
-            f"{row['epsilon']:g} | {frequency} | {_percent(m.get('collision_rate'), ci.get('collision_rate'))} | "
-            f"{_percent(m.get('success_rate'), ci.get('success_rate'))} | "
-            f"{_percent(m.get('max_step_rate'), ci.get('max_step_rate'))} | {_percent(row['certified_rate'])} |"
+            f"{row['epsilon']:g} | {frequency} | {percent(m.get('collision_rate'), ci.get('collision_rate'))} | "
+            f"{percent(m.get('success_rate'), ci.get('success_rate'))} | "
+            f"{percent(m.get('max_step_rate'), ci.get('max_step_rate'))} | {percent(row['certified_rate'])} |"
         )
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -207,35 +201,35 @@ def targets_table(output: dict[str, Any], checkpoint: str = "selected") -> list[
     def cells(model: str) -> list[tuple[str, bool | None]]:
         clean = _pooled(output, f"{checkpoint} clean", model)
         worst = strongest(model)
-        out = [(f"{_percent(worst[0])} ({worst[1]})", worst[0] <= MAX_ATTACKED_COLLISIONS) if worst else ("n/a", None)]
+        out = [(f"{percent(worst[0])} ({worst[1]})", worst[0] <= MAX_ATTACKED_COLLISIONS) if worst else ("n/a", None)]
         for key in sorted(k for k in output["comparisons"] if k.startswith(f"{checkpoint} st-")):
             pooled = _pooled(output, key, model)
             if pooled and clean:
                 ratio = pooled["collision_rate"] / clean["collision_rate"] if clean["collision_rate"] else math.inf
                 frequency = pooled.get("attack_frequency")
-                shown = f"{_percent(pooled['collision_rate'])}, {ratio:.2f}x clean" + (
-                    f" (attacked {_percent(frequency)} of decisions)" if frequency is not None else "")
+                shown = f"{percent(pooled['collision_rate'])}, {ratio:.2f}x clean" + (
+                    f" (attacked {percent(frequency)} of decisions)" if frequency is not None else "")
                 out.append((shown, ratio <= MAX_ST_RATIO))
             else:
                 out.append(("n/a", None))
         out += [
-            (_percent(clean["collision_rate"]), clean["collision_rate"] <= MAX_CLEAN_COLLISIONS),
-            (_percent(clean["success_rate"]), clean["success_rate"] >= MIN_CLEAN_SUCCESS),
-            (_percent(clean["max_step_rate"]), clean["max_step_rate"] <= MAX_CLEAN_MAX_STEP),
+            (percent(clean["collision_rate"]), clean["collision_rate"] <= MAX_CLEAN_COLLISIONS),
+            (percent(clean["success_rate"]), clean["success_rate"] >= MIN_CLEAN_SUCCESS),
+            (percent(clean["max_step_rate"]), clean["max_step_rate"] <= MAX_CLEAN_MAX_STEP),
         ]
         certified = _certified(output, model, checkpoint)
-        out.append((_percent(certified), None if certified is None else certified >= MIN_CERTIFIED))
+        out.append((percent(certified), None if certified is None else certified >= MIN_CERTIFIED))
         return out
 
     st_keys = sorted(k for k in output["comparisons"] if k.startswith(f"{checkpoint} st-"))
     measures = [(f"collisions under the strongest every-decision attack at epsilon {epsilon:g}",
-                 f"<= {_percent(MAX_ATTACKED_COLLISIONS)}")]  # fmt: skip
+                 f"<= {percent(MAX_ATTACKED_COLLISIONS)}")]  # fmt: skip
     measures += [(f"collisions under the strategically-timed attack, ~{k.split()[-1][1:]} of decisions",
                   f"<= {MAX_ST_RATIO:g}x its clean rate") for k in st_keys]  # fmt: skip
     measures += [
-        ("clean collisions", f"<= {_percent(MAX_CLEAN_COLLISIONS)}"), ("clean success", f">= {_percent(MIN_CLEAN_SUCCESS)}"),
-        ("clean max-step rate", f"<= {_percent(MAX_CLEAN_MAX_STEP)}"),
-        (f"certified decisions at epsilon {output['certify_epsilon']:g} (clean)", f">= {_percent(MIN_CERTIFIED)}"),
+        ("clean collisions", f"<= {percent(MAX_CLEAN_COLLISIONS)}"), ("clean success", f">= {percent(MIN_CLEAN_SUCCESS)}"),
+        ("clean max-step rate", f"<= {percent(MAX_CLEAN_MAX_STEP)}"),
+        (f"certified decisions at epsilon {output['certify_epsilon']:g} (clean)", f">= {percent(MIN_CERTIFIED)}"),
     ]  # fmt: skip
     lines = [
         f"## Issue 10's targets ({checkpoint} checkpoints, pooled over seeds {output['seeds']})", "",
