@@ -14,7 +14,8 @@ on a model that learns (issue 15.7, path length).
                                          [--changes relative shaping conflict plain lr] [--without shaping]
                                          [--stages train,evaluate]
 
-Outputs in ``--results``: paper_settings.json, paper_settings.md and figures/paper_settings_curves.png.
+Outputs in ``--results``: paper_settings.json, paper_settings.md and figures/paper_settings_curves.png
+(``--name`` changes the stem: a study of other seeds beside the committed one).
 Every run is resumable; the evaluation takes the runs that have finished.
 """
 
@@ -119,7 +120,8 @@ def study_specs(
 
 
 def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages: Sequence[str] = ("train", "evaluate"),
-              scenarios: ScenarioSet = SCENARIOS, reps: int = 2000) -> dict[str, Any] | None:  # fmt: skip
+              scenarios: ScenarioSet = SCENARIOS, reps: int = 2000,
+              name: str = "paper_settings") -> dict[str, Any] | None:  # fmt: skip
     """Train the runs, then evaluate the settings whose runs have all finished, each model against its
     version with our settings."""
     if "train" in stages:
@@ -147,20 +149,26 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
 
     os.makedirs(layout.figures, exist_ok=True)
     paper_models = tuple(setting_name(m, ()) for m in MODELS if setting_name(m, ()) in done)
-    figure_learning_curves(results, (*paper_models, *MODELS), "paper_settings_curves.png")
-    write_json(layout.output("paper_settings.json"), output)
+    figure_learning_curves(results, (*paper_models, *MODELS), f"{name}_curves.png")
+    write_json(layout.output(f"{name}.json"), output)
+    changes = [c for c in CHANGES if any(setting_name(m, (c,)) in settings for m in MODELS)]
+    without = [c for c in CHANGES if any(without_name(m, c) in settings for m in MODELS)]
+    command = " ".join([
+        "python -m experiments.paper_settings --seeds", *map(str, seeds), "--changes", *changes,
+        *(["--without", *without] if without else []), *(["--name", name] if name != "paper_settings" else []),
+    ])  # fmt: skip
     lines = [
         "# The paper's training settings, and one change at a time to ours", "",
         f"{output['timesteps']} transitions per run, seeds {seeds}, selected checkpoints, {scenarios.n} paired "
         f"{scenarios.n_routes}-route scenarios. Settings: "
         + "; ".join(f"`{m}`: {label}" for m, label in output["settings"].items())
         + ". Each model is compared with its version with our settings (rliable, across seeds). "
-        "Regenerate with `python -m experiments.paper_settings`.", "",
+        f"Regenerate with `{command}`.", "",
         *([f"Not finished on every seed yet: {output['not_finished']}.", ""] if output["not_finished"] else []),
     ]  # fmt: skip
     for model, result in output["comparisons"].items():
         lines.append(comparison.markdown_table(result, model))
-    with open(layout.output("paper_settings.md"), "w") as f:
+    with open(layout.output(f"{name}.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     return output
 
@@ -176,13 +184,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--results", default=os.path.join("results", "paper"))
     parser.add_argument("--stages", default="train,evaluate", help="comma-separated: train, evaluate")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples of rliable's cross-seed intervals")
+    parser.add_argument("--name", default="paper_settings", help="output file stem in --results (<name>.json, <name>.md)")
     add_backend_arguments(parser)
     args = parser.parse_args(argv)
     stages = parse_stages(parser, args.stages, ("train", "evaluate"))
     specs = study_specs(args.seeds, args.budget, args.changes, args.without)
     with backend_from_arguments(parser, args) as backend:
-        run_study(specs, backend, args.results, stages, reps=args.reps)
-    path = ResultsLayout(args.results).output("paper_settings.md")
+        run_study(specs, backend, args.results, stages, reps=args.reps, name=args.name)
+    path = ResultsLayout(args.results).output(f"{args.name}.md")
     if os.path.exists(path):
         with open(path) as f:
             print(f.read())

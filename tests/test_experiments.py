@@ -778,6 +778,7 @@ def test_the_paper_settings_study_changes_one_setting_at_a_time_from_the_papers_
     assert set(output["comparisons"]["SafeDQN-X"]["models"]) == {"SafeDQN-X", "SafeDQN-X-papersettings",
                                                                   "SafeDQN-X-papersettings-lr"}  # fmt: skip
     layout = ResultsLayout(str(tmp_path))
-    assert "`SafeDQN-X-papersettings-lr`: paper's settings + constant learning rate 3e-4" in Path(
-        layout.output("paper_settings.md")).read_text()  # fmt: skip
+    text = Path(layout.output("paper_settings.md")).read_text()
+    assert "`SafeDQN-X-papersettings-lr`: paper's settings + constant learning rate 3e-4" in text
+    assert "Regenerate with `python -m experiments.paper_settings --seeds 0 --changes lr`." in text
     assert os.path.exists(os.path.join(layout.figures, "paper_settings_curves.png"))
