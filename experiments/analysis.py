@@ -128,8 +128,8 @@ def _evidence(source: str, setting: str, entries: Mapping[str, Mapping[str, Any]
 
 
 def collect(results: str, reps: int = 2000) -> dict[str, list[Evidence]]:
-    """Every statistical claim's evidence in the studies' data under ``results``: each (budget, checkpoint)
-    where both of its models were measured."""
+    """Every statistical claim's evidence in the studies' data under ``results``: each (budget, routes,
+    checkpoint) where both of its models were measured on the same scenarios."""
     claims: dict[str, list[Evidence]] = {claim: [] for claim, _, _, _ in CLAIMS}
     for (budget, routes, checkpoint), models in _entries(results).items():
         for claim, better, worse, metric in CLAIMS:

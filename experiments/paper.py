@@ -206,8 +206,9 @@ def write_table_markdown(
         rows written before rows kept them.
     :param known: the rows' budgets by name (default: :func:`budgets`).
     """
-    known = budgets() if known is None else known
     from experiments.settings import evaluation_env_kwargs
+
+    known = budgets() if known is None else known
 
     # This study's main runs: not its k-curve runs, nor another study's variants of its models in the same folder.
     main_runs = [
