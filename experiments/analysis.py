@@ -59,13 +59,14 @@ class Evidence:
         return "inconclusive"
 
 
-#: Each study's data: its file under the results folder, the budget it measured, the routes of its scenarios,
-#: and the name of each model there (the threshold-rule study names the mean-rule runs "<model> mean").
+#: Each study's data: its file under the results folder, the budget it measured, and the name of each
+#: model there (the threshold-rule study names the mean-rule runs "<model> mean"). Each file records its
+#: scenario set, and only models met on the same set are compared.
 SOURCES = (
-    ("threshold_rules.json", "default budget (800k)", 10, {"SafeDQN-X mean": "SafeDQN-X", "SafeDQN-10 mean": "SafeDQN-10"}),
-    (os.path.join("paper", "paper_budget_x.json"), "paper budget (1.6M)", 10, {}),
-    (os.path.join("paper", "paper_budget_10.json"), "paper budget (1.6M)", 10, {}),
-    (os.path.join("paper", "paper_budget_5.json"), "paper budget (1.6M)", 5, {}),
+    ("threshold_rules.json", "default budget (800k)", {"SafeDQN-X mean": "SafeDQN-X", "SafeDQN-10 mean": "SafeDQN-10"}),
+    (os.path.join("paper", "paper_budget_x.json"), "paper budget (1.6M)", {}),
+    (os.path.join("paper", "paper_budget_10.json"), "paper budget (1.6M)", {}),
+    (os.path.join("paper", "paper_budget_5.json"), "paper budget (1.6M)", {}),
 )
 #: The claims: (claim, the claimed better model, the other, the metric).
 CLAIMS = (
@@ -85,16 +86,19 @@ CLAIMS = (
 
 
 def _entries(results: str) -> dict[tuple[str, int, str], dict[str, tuple[str, dict[str, Any]]]]:
-    """(budget, routes, checkpoint) -> model -> (source file, its comparison entry), from every study's data present."""
+    """(budget, routes, scenario seeds, checkpoint) -> model -> (source file, its comparison entry), from every
+    study's data present."""
     entries: dict[tuple[str, int, str], dict[str, tuple[str, dict[str, Any]]]] = {}
-    for source, budget, routes, names in SOURCES:
+    for source, budget, names in SOURCES:
         path = os.path.join(results, source)
         if not os.path.exists(path):
             continue
-        for key, comparison in read_json(path)["comparisons"].items():
+        data = read_json(path)
+        scenarios = (data["scenarios"]["n_routes"], (data["scenarios"]["base_seed"], data["scenarios"]["n"]))
+        for key, comparison in data["comparisons"].items():
             for model, entry in comparison["models"].items():
                 if model in names or " " not in model:  # the other rules of the threshold study are not the paper's
-                    entries.setdefault((budget, routes, key.split()[-1]), {})[names.get(model, model)] = (source, entry)
+                    entries.setdefault((budget, *scenarios, key.split()[-1]), {})[names.get(model, model)] = (source, entry)
     return entries
 
 
@@ -131,7 +135,7 @@ def collect(results: str, reps: int = 2000) -> dict[str, list[Evidence]]:
     """Every statistical claim's evidence in the studies' data under ``results``: each (budget, routes,
     checkpoint) where both of its models were measured on the same scenarios."""
     claims: dict[str, list[Evidence]] = {claim: [] for claim, _, _, _ in CLAIMS}
-    for (budget, routes, checkpoint), models in _entries(results).items():
+    for (budget, routes, _, checkpoint), models in _entries(results).items():
         for claim, better, worse, metric in CLAIMS:
             if better in models and worse in models:
                 sources = " and ".join(dict.fromkeys(f"`{models[m][0]}`" for m in (better, worse)))
@@ -162,7 +166,7 @@ def _rate(value: float) -> str:
 def target_rows(results: str) -> list[str]:
     """SafeDQN-X10's pooled collision rate in each study against the paper's 2.0%."""
     rows = []
-    for (budget, routes, checkpoint), models in _entries(results).items():
+    for (budget, routes, _, checkpoint), models in _entries(results).items():
         if routes != 10 or "SafeDQN-X" not in models or not models["SafeDQN-X"][1].get("pooled"):
             continue
         source, entry = models["SafeDQN-X"]

@@ -701,7 +701,8 @@ def test_the_analysis_marks_each_claim_from_the_probability_of_improvement_acros
         pooled["ci"] = {"collision_rate": [pooled["collision_rate"] - 0.005, pooled["collision_rate"] + 0.005]}
         return {"per_seed": per_seed, "pooled": pooled}
 
-    write_json(str(tmp_path / "threshold_rules.json"), {"comparisons": {
+    write_json(str(tmp_path / "threshold_rules.json"), {"scenarios": {"n": 1000, "n_routes": 10, "base_seed": 200_000},
+                                                        "comparisons": {
         # SafeDQN-X collides less on every seed; SafeDQN-10 more on every seed; conflicts overlap.
         "X selected": {"models": {"DQN-X": model((0.03, 0.02, 0.025), (0.002, 0.003, 0.001)),
                                   "SafeDQN-X mean": model((0.01, 0.012, 0.015), (0.0025, 0.0015, 0.002))}},
@@ -710,7 +711,8 @@ def test_the_analysis_marks_each_claim_from_the_probability_of_improvement_acros
     }})  # fmt: skip
     # Five-route scenarios: paired with the five-route models only, and not SafeDQN-X10's target.
     os.makedirs(tmp_path / "paper")
-    write_json(str(tmp_path / "paper" / "paper_budget_5.json"), {"comparisons": {"selected": {"models": {
+    write_json(str(tmp_path / "paper" / "paper_budget_5.json"), {"scenarios": {"n": 1000, "n_routes": 5, "base_seed": 200_000},
+                                                                 "comparisons": {"selected": {"models": {
         "DQN-5": model((0.05, 0.06, 0.07)), "SafeDQN-5": model((0.03, 0.035, 0.04)), "SafeDQN-X": model((0.05,) * 3),
     }}}})  # fmt: skip
     claims = analysis.collect(str(tmp_path), reps=200)
