@@ -29,9 +29,9 @@ from typing import Any
 
 from experiments import comparison
 from experiments.cli import add_backend_arguments, backend_from_arguments, parse_stages
+from experiments.networks import residual_policy_kwargs
 from experiments.paper import Budget, budgets, run_name, training_specs
 from experiments.records import ResultsLayout, write_json
-from experiments.residual import residual_policy_kwargs
 from experiments.runner import Backend
 from experiments.settings import load_settings
 from experiments.specs import ScenarioSet, TrainSpec

@@ -24,6 +24,8 @@ ALGORITHMS = {"DQN": "stable_baselines3:DQN", "SafeDQN": "sb3_safedqn:SafeDQN", 
 VEC_ENVS = {"FreeFlightVecEnv": "freeflight:FreeFlightVecEnv"}
 #: SB3 features extractors by name, for ``policy_kwargs["features_extractor_class"]`` (a class cannot be JSON data).
 FEATURES_EXTRACTORS = {"ResidualMlpExtractor": "sb3_safedqn.common.torch_layers:ResidualMlpExtractor"}
+#: Policies beyond the algorithms' own aliases (``"MlpPolicy"``, ...), for ``TrainSpec.policy``.
+POLICIES = {"DuelingMlpPolicy": "sb3_safedqn.common.dueling:DuelingDQNPolicy"}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 TIMINGS = ("always", "uniform", "st")
 TARGETS = ("goal", "safety", "total")
@@ -46,6 +48,14 @@ def resolve_algorithm(name: str) -> type:
 def resolve_vec_env(name: str) -> type:
     """The VecEnv class for ``"FreeFlightVecEnv"`` or ``"package.module:Class"``."""
     return _resolve(name, VEC_ENVS, "vec_env")
+
+
+def resolve_policy(name: str) -> str | type:
+    """The policy for ``TrainSpec.policy``: a class for a name of :data:`POLICIES` or ``"package.module:Class"``,
+    else the name itself (one of the algorithm's ``policy_aliases``, which the algorithm checks)."""
+    if name in POLICIES or ":" in name:
+        return _resolve(name, POLICIES, "policy")
+    return name
 
 
 def resolve_policy_kwargs(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -121,7 +131,8 @@ class TrainSpec:
     :param eval_every: transitions between evaluations (and checkpoints); a multiple of ``n_envs``
         that divides ``timesteps``.
     :param n_envs: training envs stepped together.
-    :param policy: the policy name.
+    :param policy: the policy: one of the algorithm's aliases (``"MlpPolicy"``), of :data:`POLICIES`
+        (``"DuelingMlpPolicy"``), or ``"package.module:Class"``.
     :param validation_n_envs: envs of the validation evaluation.
     :param vec_env: the VecEnv class of training and validation, ``cls(n_envs, **env_kwargs)``.
     :param tags: labels copied into the run record (``model``, ``k``, ...); they do not change training.
@@ -146,6 +157,11 @@ class TrainSpec:
         _check_name("TrainSpec.name", self.name)
         _check_class_name("TrainSpec.algorithm", self.algorithm, ALGORITHMS)
         _check_class_name("TrainSpec.vec_env", self.vec_env, VEC_ENVS)
+        if not (isinstance(self.policy, str) and re.match(r"^[\w.]+(:\w+)?$", self.policy)):
+            raise ValueError(
+                f"TrainSpec.policy must be an algorithm's policy alias, one of {sorted(POLICIES)} or 'package.module:Class', "
+                f"got {self.policy!r}"
+            )
         for name, minimum in (("timesteps", 1), ("seed", 0), ("eval_every", 1), ("n_envs", 1), ("validation_n_envs", 1)):
             _check_int(f"TrainSpec.{name}", getattr(self, name), minimum)
         if self.eval_every % self.n_envs or self.timesteps % self.eval_every:

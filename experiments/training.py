@@ -30,7 +30,14 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from experiments.defences import build_robust
 from experiments.records import ResultsLayout, read_json, write_json
 from experiments.schedules import build_learning_rate
-from experiments.specs import TrainSpec, resolve_algorithm, resolve_policy_kwargs, resolve_vec_env, spec_to_dict
+from experiments.specs import (
+    TrainSpec,
+    resolve_algorithm,
+    resolve_policy,
+    resolve_policy_kwargs,
+    resolve_vec_env,
+    spec_to_dict,
+)
 
 STATE = "state.json"
 
@@ -172,7 +179,7 @@ def _build_model(spec: TrainSpec, env: Any) -> Any:
         kwargs["robust"] = build_robust(kwargs["robust"])
     if "policy_kwargs" in kwargs:
         kwargs["policy_kwargs"] = resolve_policy_kwargs(kwargs["policy_kwargs"])
-    return resolve_algorithm(spec.algorithm)(spec.policy, env, seed=spec.seed, device="cpu", **kwargs)
+    return resolve_algorithm(spec.algorithm)(resolve_policy(spec.policy), env, seed=spec.seed, device="cpu", **kwargs)
 
 
 def train(spec: TrainSpec, results: str, callback: BaseCallback | None = None) -> dict[str, Any]:

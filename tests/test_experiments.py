@@ -658,15 +658,15 @@ def test_the_attack_label_study_runs_the_goal_attack_both_ways(tmp_path):
     assert os.path.exists(os.path.join(layout.figures, "attack_labels.png"))
 
 
-# ----------------------------------------------------------------------------- residual layers
+# ----------------------------------------------------------------------------- network variants
 def test_the_residual_study_trains_residual_dqn_and_safedqn_beside_the_plain_ones(tmp_path):
     from stable_baselines3 import DQN
 
-    from experiments import residual
+    from experiments import networks
     from sb3_safedqn import SafeDQN
     from sb3_safedqn.common.torch_layers import ResidualMlpExtractor
 
-    specs = residual.study_specs([0], TINY_BUDGET)
+    specs = networks.study_specs([0], TINY_BUDGET)
     assert [s.name for s in specs] == ["DQN-X-seed0", "SafeDQN-X-seed0", "DQN-X-res-seed0", "SafeDQN-X-res-seed0"]
     plain_arch = specs[0].hyperparameters["policy_kwargs"]["net_arch"]
     assert specs[2].hyperparameters["policy_kwargs"] == {
@@ -675,7 +675,7 @@ def test_the_residual_study_trains_residual_dqn_and_safedqn_beside_the_plain_one
     }  # fmt: skip
     assert specs[3].hyperparameters["policy_kwargs"] == {**specs[1].hyperparameters["policy_kwargs"], "residual": True}
     with LocalBackend(processes=1, progress=False) as backend:
-        output = residual.run_study(specs, backend, str(tmp_path), ScenarioSet(3, 10, 200_000), reps=10)
+        output = networks.run_study(specs, backend, str(tmp_path), ScenarioSet(3, 10, 200_000), reps=10)
     layout = ResultsLayout(str(tmp_path))
     dqn = DQN.load(layout.checkpoint("DQN-X-res-seed0", "last"), device="cpu")
     extractor = dqn.q_net.features_extractor
@@ -688,6 +688,30 @@ def test_the_residual_study_trains_residual_dqn_and_safedqn_beside_the_plain_one
     with pytest.raises(ValueError, match="features_extractor_class"):
         dataclasses.replace(specs[2], hyperparameters={**specs[2].hyperparameters, "policy_kwargs": {
             "features_extractor_class": "not a class"}})  # fmt: skip
+
+
+def test_the_dueling_study_compares_a_dueling_dqn_with_dqn_and_safedqn_with_it(tmp_path):
+    from stable_baselines3 import DQN
+
+    from experiments import networks
+    from sb3_safedqn import DuelingDQNPolicy
+
+    specs = networks.study_specs([0], TINY_BUDGET, "dueling")
+    assert [s.name for s in specs] == ["DQN-X-seed0", "SafeDQN-X-seed0", "DQN-X-dueling-seed0"]
+    assert specs[2].policy == "DuelingMlpPolicy" and specs[2].hyperparameters == specs[0].hyperparameters
+    with LocalBackend(processes=1, progress=False) as backend:
+        output = networks.run_study(specs, backend, str(tmp_path), ScenarioSet(3, 10, 200_000), reps=10, variant="dueling")
+    layout = ResultsLayout(str(tmp_path))
+    dqn = DQN.load(layout.checkpoint("DQN-X-dueling-seed0", "last"), device="cpu")
+    assert isinstance(dqn.policy, DuelingDQNPolicy)
+    improvements = output["comparisons"]["selected"]["improvements"]
+    assert {(i["model"], i["baseline"]) for i in improvements} == {("DQN-X-dueling", "DQN-X"), ("SafeDQN-X", "DQN-X-dueling")}
+    text = Path(layout.output("dueling.md")).read_text()
+    assert "| DQN-X-dueling | 1 |" in text and "--variant dueling --seeds 0 --results" in text
+    with pytest.raises(ValueError, match="unknown network variant 'wide'"):
+        networks.study_specs([0], TINY_BUDGET, "wide")
+    with pytest.raises(ValueError, match="TrainSpec.policy must be"):
+        dataclasses.replace(specs[2], policy="not a policy")
 
 
 # ----------------------------------------------------------------------------- analysis

@@ -24,6 +24,8 @@ from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
 
+from sb3_safedqn.common.dueling import DuelingHead
+
 #: Activations that are monotone non-decreasing, so that an interval maps to the interval of its end points.
 MONOTONE_ACTIVATIONS: tuple[type[nn.Module], ...] = (
     nn.ReLU, nn.ReLU6, nn.LeakyReLU, nn.Tanh, nn.Sigmoid, nn.ELU, nn.CELU, nn.SELU, nn.Softplus, nn.Hardtanh,
@@ -122,6 +124,9 @@ class NetworkBounds:
             _check_activation(q_net.trunk.activation, "the SafeDQN trunk")
             self.n_actions = int(q_net.action_space.n)
         else:
+            if isinstance(getattr(q_net, "q_net", None), DuelingHead):
+                raise ValueError("interval bounds do not cover DuelingDQNPolicy's dueling head; they cover SafeDQN's "
+                                 "dueling heads and SB3's plain QNetwork")  # fmt: skip
             layers = list(getattr(q_net, "q_net", []))
             if not layers or not isinstance(layers[-1], nn.Linear):
                 raise ValueError(f"interval bounds expect a QNetwork whose q_net is an MLP ending in nn.Linear, got {q_net}")

@@ -15,10 +15,10 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_safedqn._checks import check_bool, is_integer
+from sb3_safedqn.common.dueling import check_dueling_aggregation, dueling_combine
 from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, SafeDecision, ThresholdRule, ThresholdSpec, safe_actions, safe_greedy
 from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP, stacked_affine
 
-DUELING_AGGREGATIONS = ("mean", "max")
 SAFETY_HEAD_INITS = ("auto", "zeros", "uniform")
 #: Member index of each head in the stacked weights.
 GOAL, SAFETY = 0, 1
@@ -129,12 +129,7 @@ class SafeQNetwork(BasePolicy):
 
     def _dueling(self, out: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Q = V + (A - agg_a A) from the heads' output (..., 1 + n_actions), and V."""
-        value, advantage = out[..., 0], out[..., 1:]
-        if self.dueling_aggregation == "mean":
-            baseline = advantage.mean(dim=-1, keepdim=True)
-        else:
-            baseline = advantage.max(dim=-1, keepdim=True).values
-        return value.unsqueeze(-1) + advantage - baseline, value
+        return dueling_combine(out, self.dueling_aggregation)
 
     def paired_q_values(self, other: SafeQNetwork, obs: PyTorchObs, fused: bool | None = None) -> tuple[th.Tensor, th.Tensor]:
         """``self.stacked_q_values(obs)[0]`` and ``other.stacked_q_values(obs)[0]``, from one batched pass over both.
@@ -280,8 +275,7 @@ class SafeDQNPolicy(BasePolicy):
             net_arch = [] if features_extractor_class == NatureCNN else [128, 64, 32]
         if not isinstance(net_arch, (list, tuple)) or not all(is_integer(n) and n > 0 for n in net_arch):
             raise ValueError(f"net_arch must be a list of positive layer sizes, got {net_arch!r}")
-        if dueling_aggregation not in DUELING_AGGREGATIONS:
-            raise ValueError(f"dueling_aggregation must be one of {DUELING_AGGREGATIONS}, got {dueling_aggregation!r}")
+        check_dueling_aggregation(dueling_aggregation)
         if safety_head_init not in SAFETY_HEAD_INITS:
             raise ValueError(f"safety_head_init must be one of {SAFETY_HEAD_INITS}, got {safety_head_init!r}")
         self.safety_head_init = safety_head_init
