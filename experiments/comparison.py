@@ -79,6 +79,7 @@ def compare(
             "metric": item.metric,
             "probability": item.probability.value,
             "ci": [item.probability.low, item.probability.high],
+            "runs": list(item.runs),
             "significant": bool(item.significant),
         }
         for item in statistics.improvements
@@ -119,9 +120,17 @@ def markdown_table(comparison: Mapping[str, Any], title: str | None = None) -> s
             low, high = item["ci"]
             lines.append(
                 f"| {item['model']} | {item['baseline']} | {item['metric']} | {item['probability']:.2f} | "
-                f"[{low:.2f}, {high:.2f}] | {'yes' if item['significant'] else 'no'} |"
+                f"[{low:.2f}, {high:.2f}] | {_significance(item, comparison['models'])} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def _significance(item: Mapping[str, Any], models: Mapping[str, Any]) -> str:
+    """"yes" or "no"; "one seed: not tested" where a model has one run (its bootstrap interval is a point)."""
+    runs = item.get("runs") or [len(models[item[name]]["seeds"]) for name in ("model", "baseline")]
+    if min(runs) < 2:
+        return "one seed: not tested"
+    return "yes" if item["significant"] else "no"
 
 
 def percent(value: Any, ci: Sequence[float] | None = None) -> str:

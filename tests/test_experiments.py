@@ -443,7 +443,11 @@ def test_a_comparison_pools_the_episodes_of_all_seeds_and_ranks_the_models_acros
     # Fewer collisions on every seed: the safe model is better in every pair of runs.
     assert collisions["probability"] == pytest.approx(1.0) and collisions["significant"]
     table = comparison.markdown_table(result, "synthetic")
-    assert "| safe | 3 | 5.0% [" in table and "| safe | base | collision_rate | 1.00 |" in table
+    assert "| safe | 3 | 5.0% [" in table and "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | yes |" in table
+    one_seed = comparison.compare({name: runs[:1] for name, runs in groups.items()}, [("safe", "base")], reps=50)
+    assert not any(item["significant"] for item in one_seed["improvements"])
+    one_seed_table = comparison.markdown_table(one_seed)
+    assert "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | one seed: not tested |" in one_seed_table
     with pytest.raises(ValueError, match="kept no episodes"):
         comparison.pooled_metrics([{"name": "x", "metrics": {}}])
 

@@ -38,6 +38,19 @@ def test_iqm_and_probability_of_improvement():
     assert stats.as_dict()["probability_of_improvement"][0]["probability"][0] == 1.0
 
 
+def test_one_run_of_a_model_is_never_called_significant():
+    # One seed against three: the bootstrap over one run has no spread, so its interval is a point that excludes 0.5.
+    groups = {"one": SAFE[:1], "DQN-X": BASE}
+    stats = cross_seed_statistics(groups, ["collision_rate"], comparisons=[("one", "DQN-X")], reps=100)
+    single = stats.improvement("one", "DQN-X", "collision_rate")
+    assert single.probability.value == 1.0 and single.runs == (1, 3)
+    assert not single.tested and not single.significant
+    assert "not tested (1 and 3 runs)" in str(single)
+    assert stats.as_dict()["probability_of_improvement"][0]["runs"] == [1, 3]
+    two = cross_seed_statistics({"two": SAFE[:2], "DQN-X": BASE}, ["collision_rate"], comparisons=[("two", "DQN-X")], reps=100)
+    assert two.improvement("two", "DQN-X", "collision_rate").tested
+
+
 def test_seeded_reproducible_and_leaves_the_global_generator_alone():
     noisy = {"a": {"score": np.random.default_rng(1).random(8)}, "b": {"score": np.random.default_rng(2).random(8)}}
     kwargs = {"comparisons": [("a", "b")], "higher_is_better": {"score": True}, "reps": 200}

@@ -128,22 +128,31 @@ class Improvement:
     """The probability that ``model`` does better than ``baseline`` on ``metric``, across seeds:
     P(X > Y) + P(X = Y) / 2 for a run X of ``model`` and a run Y of ``baseline`` (rliable's
     probability of improvement, the Mann-Whitney U statistic over the product of the run counts),
-    where "better" is "lower" unless ``higher_is_better``."""
+    where "better" is "lower" unless ``higher_is_better``. ``runs`` counts the runs (seeds) of
+    ``model`` and of ``baseline``."""
 
     model: str
     baseline: str
     metric: str
     higher_is_better: bool
     probability: Estimate
+    runs: tuple[int, int]
+
+    @property
+    def tested(self) -> bool:
+        """Both models have two runs or more: with one, the bootstrap has no spread (its interval is the point)."""
+        return min(self.runs) >= 2
 
     @property
     def significant(self) -> bool:
-        """The interval excludes 0.5: one of the two is better at the chosen confidence."""
-        return self.probability.low > 0.5 or self.probability.high < 0.5
+        """Tested, and the interval excludes 0.5: one of the two is better at the chosen confidence."""
+        return self.tested and (self.probability.low > 0.5 or self.probability.high < 0.5)
 
     def __str__(self) -> str:
         direction = "higher" if self.higher_is_better else "lower"
-        if self.probability.low > 0.5:
+        if not self.tested:
+            verdict = f"not tested ({self.runs[0]} and {self.runs[1]} runs)"
+        elif self.probability.low > 0.5:
             verdict = f"{self.model} better"
         elif self.probability.high < 0.5:
             verdict = f"{self.baseline} better"
@@ -188,6 +197,7 @@ class CrossSeedStatistics:
                     "metric": e.metric,
                     "higher_is_better": e.higher_is_better,
                     "probability": [e.probability.value, e.probability.low, e.probability.high],
+                    "runs": list(e.runs),
                     "significant": e.significant,
                 }
                 for e in self.improvements
@@ -273,7 +283,8 @@ def cross_seed_statistics(
                     confidence_interval_size=confidence,
                 )  # fmt: skip
             probability = _estimate(points["pair"], intervals["pair"])
-            improvements.append(Improvement(model, baseline, metric, directions[metric], probability))
+            runs = (x.shape[0], y.shape[0])
+            improvements.append(Improvement(model, baseline, metric, directions[metric], probability, runs))
     return CrossSeedStatistics(values, estimates, improvements, confidence, reps)
 
 
