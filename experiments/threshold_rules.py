@@ -117,13 +117,18 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str) -> dic
 def write_markdown(output: dict[str, Any], path: str, specs: Sequence[TrainSpec]) -> None:
     seeds = sorted({spec.seed for spec in specs})
     timesteps = sorted({spec.timesteps for spec in specs})
+    rules = list(dict.fromkeys(spec.tags["rule"] for spec in specs if "rule" in spec.tags))
+    command = " ".join([
+        "python -m experiments.threshold_rules", *(["--seeds", *map(str, seeds)] if seeds != [0, 1, 2] else []),
+        *(["--rules", *rules] if rules != list(RULES) else []),
+    ])  # fmt: skip
     lines = [
         "# Threshold rules on FreeFlight",
         "",
         f"Training: hyperparams/safedqn.yml, {', '.join(f'{t:,}' for t in timesteps)} transitions per run, seeds {seeds}. "
         f"Evaluation: the same {SCENARIOS.n} paired scenarios with {SCENARIOS.n_routes} routes "
         f"(seeds {SCENARIOS.base_seed}-{SCENARIOS.base_seed + SCENARIOS.n - 1}) for every model. "
-        "Regenerate with `python -m experiments.threshold_rules`.",
+        f"Regenerate with `{command}`.",
         "",
     ]
     for name, result in output["comparisons"].items():

@@ -452,7 +452,7 @@ def test_a_comparison_pools_the_episodes_of_all_seeds_and_ranks_the_models_acros
         comparison.pooled_metrics([{"name": "x", "metrics": {}}])
 
 
-def test_the_threshold_study_shares_the_paper_studys_mean_and_dqn_runs():
+def test_the_threshold_study_shares_the_paper_studys_mean_and_dqn_runs(tmp_path):
     from experiments import threshold_rules
 
     specs = threshold_rules.study_specs([0], ["mean", "mean-margin:5%"])
@@ -467,6 +467,9 @@ def test_the_threshold_study_shares_the_paper_studys_mean_and_dqn_runs():
     margin = by_name["SafeDQN-X-meanmargin5pct-seed0"]
     assert margin.hyperparameters == {**paper_specs["SafeDQN-X-seed0"].hyperparameters, "safety_threshold": "mean-margin:5%"}
     assert threshold_rules.rule_tag("margin:0.05") == "margin0p05"
+    # The Markdown names the command that regenerates it: these seeds and rules, not the defaults.
+    threshold_rules.write_markdown({"comparisons": {}}, str(tmp_path / "rules.md"), specs)
+    assert "`python -m experiments.threshold_rules --seeds 0 --rules mean mean-margin:5%`" in (tmp_path / "rules.md").read_text()
 
 
 def test_path_length_takes_the_env_steps_apart_into_path_and_speed():
