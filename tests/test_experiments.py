@@ -469,7 +469,8 @@ def test_the_threshold_study_shares_the_paper_studys_mean_and_dqn_runs(tmp_path)
     assert threshold_rules.rule_tag("margin:0.05") == "margin0p05"
     # The Markdown names the command that regenerates it: these seeds and rules, not the defaults.
     threshold_rules.write_markdown({"comparisons": {}}, str(tmp_path / "rules.md"), specs)
-    assert "`python -m experiments.threshold_rules --seeds 0 --rules mean mean-margin:5%`" in (tmp_path / "rules.md").read_text()
+    command = "`python -m experiments.threshold_rules --seeds 0 --rules mean mean-margin:5%`"
+    assert command in (tmp_path / "rules.md").read_text()
 
 
 def test_path_length_takes_the_env_steps_apart_into_path_and_speed():
