@@ -5,7 +5,8 @@ Each claim is tested on every piece of evidence that has it: the threshold-rule 
 runs (default budget, 3 seeds, 1000 ten-route scenarios; ``threshold_rules.json``) and the paper
 budget's comparisons (3 seeds, 1000 scenarios: the X models and the 10-route ones on ten routes,
 ``paper/paper_budget_x.json`` and ``paper_budget_10.json``; every model on five routes,
-``paper_budget_5.json``), each at the selected and at the last checkpoint; models are paired on the
+``paper_budget_5.json``; the dueling DQN-X of ``paper/dueling.json``, for our control claim), each
+at the selected and at the last checkpoint; models are paired on the
 same scenarios only. A piece of evidence *supports* a claim when rliable's probability that the claimed
 model is better is significant at 95% (its stratified-bootstrap interval lies above 0.5),
 *contradicts* it when the interval lies below 0.5, and is *inconclusive* otherwise. A claim is
@@ -67,6 +68,7 @@ SOURCES = (
     (os.path.join("paper", "paper_budget_x.json"), "paper budget (1.6M)", {}),
     (os.path.join("paper", "paper_budget_10.json"), "paper budget (1.6M)", {}),
     (os.path.join("paper", "paper_budget_5.json"), "paper budget (1.6M)", {}),
+    (os.path.join("paper", "dueling.json"), "paper budget (1.6M)", {}),
 )
 #: The claims: (claim, the claimed better model, the other, the metric).
 CLAIMS = (
@@ -81,6 +83,9 @@ CLAIMS = (
      "collision_rate"),
     ("the local state beats the global one (DQN-X collides less than DQN-5)", "DQN-X", "DQN-5", "collision_rate"),
     ("the local state beats the global one (SafeDQN-X collides less than SafeDQN-5)", "SafeDQN-X", "SafeDQN-5",
+     "collision_rate"),
+    # Our control, not the paper's claim: the reference's DQN baseline has SafeDQN's dueling head.
+    ("SafeDQN-X is safer than a DQN-X with the same dueling head (our control)", "SafeDQN-X", "DQN-X-dueling",
      "collision_rate"),
 )  # fmt: skip
 
@@ -98,7 +103,9 @@ def _entries(results: str) -> dict[tuple[str, int, str], dict[str, tuple[str, di
         for key, comparison in data["comparisons"].items():
             for model, entry in comparison["models"].items():
                 if model in names or " " not in model:  # the other rules of the threshold study are not the paper's
-                    entries.setdefault((budget, *scenarios, key.split()[-1]), {})[names.get(model, model)] = (source, entry)
+                    # A model that several studies measured on the same scenarios keeps its first study's entry.
+                    models = entries.setdefault((budget, *scenarios, key.split()[-1]), {})
+                    models.setdefault(names.get(model, model), (source, entry))
     return entries
 
 
