@@ -747,6 +747,12 @@ def test_the_analysis_marks_each_claim_from_the_probability_of_improvement_acros
                                                                  "comparisons": {"selected": {"models": {
         "DQN-5": model((0.05, 0.06, 0.07)), "SafeDQN-5": model((0.03, 0.035, 0.04)), "SafeDQN-X": model((0.05,) * 3),
     }}}})  # fmt: skip
+    # The dueling study measured SafeDQN-X again on the paper comparison's scenarios: the first study's entry is kept.
+    ten_routes = {"n": 1000, "n_routes": 10, "base_seed": 200_000}
+    write_json(str(tmp_path / "paper" / "paper_budget_x.json"), {"scenarios": ten_routes, "comparisons": {"selected": {
+        "models": {"DQN-X": model((0.03, 0.02, 0.025)), "SafeDQN-X": model((0.01, 0.012, 0.015))}}}})  # fmt: skip
+    write_json(str(tmp_path / "paper" / "dueling.json"), {"scenarios": ten_routes, "comparisons": {"selected": {
+        "models": {"SafeDQN-X": model((0.5, 0.5, 0.5)), "DQN-X-dueling": model((0.011, 0.013, 0.014))}}}})  # fmt: skip
     claims = analysis.collect(str(tmp_path), reps=200)
     marks = {claim: analysis.mark(evidence) for claim, evidence in claims.items()}
     assert marks == {
@@ -760,7 +766,11 @@ def test_the_analysis_marks_each_claim_from_the_probability_of_improvement_acros
         "the local state beats the global one (SafeDQN-X collides less than SafeDQN-10)": "reproduced",
         "the local state beats the global one (DQN-X collides less than DQN-5)": "not measured",
         "the local state beats the global one (SafeDQN-X collides less than SafeDQN-5)": "not reproduced",
+        "SafeDQN-X is safer than a DQN-X with the same dueling head (our control)": "inconclusive",
     }
+    (control,) = claims["SafeDQN-X is safer than a DQN-X with the same dueling head (our control)"]
+    assert control.better_value == pytest.approx(0.037 / 3)
+    assert control.source == "`paper/paper_budget_x.json` and `paper/dueling.json`"
     assert [e.setting for e in claims["SafeDQN-5 is safer than DQN-5 (fewer collisions)"]] == [
         "paper budget (1.6M), 5 routes, selected checkpoints, 3 seeds"
     ]
