@@ -11,7 +11,7 @@ from sb3_contrib import QRDQN, TRPO, MaskablePPO, RecurrentPPO
 from stable_baselines3 import A2C, DQN, PPO, SAC
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper, VecFrameStack, VecNormalize
 
-from sb3_safedqn import SafeDQN
+from sb3_safedqn import DuelingDQNPolicy, SafeDQN
 from sb3_safedqn.attacks import FGSM, PGD, StrategicallyTimed, Uniform, VecAttack, action_preference, register_scores
 from tests.envs import SplitRewardEnv
 
@@ -301,13 +301,17 @@ class MaskedEnv(SplitRewardEnv):
         return np.array([True, True, False])
 
 
-@pytest.mark.parametrize("cls", [DQN, QRDQN, PPO, A2C, TRPO, MaskablePPO, SafeDQN])
-def test_every_supported_model_class(cls):
+@pytest.mark.parametrize(
+    "cls, policy",
+    [(cls, "MlpPolicy") for cls in (DQN, QRDQN, PPO, A2C, TRPO, MaskablePPO, SafeDQN)] + [(DQN, DuelingDQNPolicy)],
+    ids=["DQN", "QRDQN", "PPO", "A2C", "TRPO", "MaskablePPO", "SafeDQN", "DuelingDQN"],
+)
+def test_every_supported_model_class(cls, policy):
     env_class = MaskedEnv if cls is MaskablePPO else SplitRewardEnv
     kwargs = {"buffer_size": 10} if cls in (DQN, QRDQN, SafeDQN) else {"n_steps": 8}
     if cls is TRPO:
         kwargs["batch_size"] = 8
-    model = cls("MlpPolicy", env_class(), seed=0, **kwargs)
+    model = cls(policy, env_class(), seed=0, **kwargs)
     for perturbation in (FGSM(0.2), PGD(0.2, steps=3)):
         env = VecAttack(vec(env_class), model, perturbation, timing=StrategicallyTimed(0.0), seed=0)
         obs = env.reset()
