@@ -95,6 +95,7 @@ class DuelingQNetwork(QNetwork):
         super().__init__(observation_space, action_space, features_extractor, features_dim, net_arch, activation_fn,
                          normalize_images)  # fmt: skip
         self.dueling_aggregation = check_dueling_aggregation(dueling_aggregation)
+        # QNetwork.__init__ built its plain MLP (and drew its initial weights from the seeded generator); it is replaced.
         self.q_net = DuelingHead(features_dim, list(self.net_arch), activation_fn, int(action_space.n), dueling_aggregation)
 
     def state_values(self, obs: th.Tensor) -> th.Tensor:
