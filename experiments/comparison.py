@@ -125,6 +125,13 @@ def markdown_table(comparison: Mapping[str, Any], title: str | None = None) -> s
     return "\n".join(lines) + "\n"
 
 
+def write_markdown(path: str, header: Sequence[str], sections: Mapping[str, Mapping[str, Any]]) -> None:
+    """A study's Markdown: its ``header`` lines, then one :func:`markdown_table` per section (title -> comparison)."""
+    lines = [*header, *(markdown_table(result, title) for title, result in sections.items())]
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
 def _significance(item: Mapping[str, Any], models: Mapping[str, Any]) -> str:
     """"yes" or "no"; "one seed: not tested" where a model has one run (its bootstrap interval is a point)."""
     runs = item.get("runs") or [len(models[item[name]]["seeds"]) for name in ("model", "baseline")]

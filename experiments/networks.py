@@ -130,10 +130,7 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, scenar
         f"[95% CI over episodes]; IQMs and probabilities of improvement ({pairs}) are rliable's across seeds. "
         f"Regenerate with `{command}`.", "",
     ]  # fmt: skip
-    for checkpoint, result in output["comparisons"].items():
-        lines.append(comparison.markdown_table(result, checkpoint))
-    with open(layout.output(f"{chosen.output}.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
+    comparison.write_markdown(layout.output(f"{chosen.output}.md"), lines, output["comparisons"])
     return output
 
 

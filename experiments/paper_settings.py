@@ -166,10 +166,7 @@ def run_study(specs: Sequence[TrainSpec], backend: Backend, results: str, stages
         f"Regenerate with `{command}`.", "",
         *([f"Not finished on every seed yet: {output['not_finished']}.", ""] if output["not_finished"] else []),
     ]  # fmt: skip
-    for model, result in output["comparisons"].items():
-        lines.append(comparison.markdown_table(result, model))
-    with open(layout.output(f"{name}.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
+    comparison.write_markdown(layout.output(f"{name}.md"), lines, output["comparisons"])
     return output
 
 
