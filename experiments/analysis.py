@@ -90,10 +90,14 @@ CLAIMS = (
 )  # fmt: skip
 
 
-def _entries(results: str) -> dict[tuple[str, int, str], dict[str, tuple[str, dict[str, Any]]]]:
+#: (budget, routes, (scenario base seed, count), checkpoint) -> model -> (source file, its comparison entry).
+EntryIndex = dict[tuple[str, int, tuple[int, int], str], dict[str, tuple[str, dict[str, Any]]]]
+
+
+def _entries(results: str) -> EntryIndex:
     """(budget, routes, scenario seeds, checkpoint) -> model -> (source file, its comparison entry), from every
     study's data present."""
-    entries: dict[tuple[str, int, str], dict[str, tuple[str, dict[str, Any]]]] = {}
+    entries: EntryIndex = {}
     for source, budget, names in SOURCES:
         path = os.path.join(results, source)
         if not os.path.exists(path):

@@ -8,8 +8,9 @@ extractor holds the YAML's ``net_arch`` with residual connections, and the Q-net
 
 ``--variant dueling``: DQN-X-dueling is DQN-X with a dueling head
 (:class:`sb3_safedqn.common.dueling.DuelingDQNPolicy`, the head SafeDQN's two networks have), the
-paper's baseline architecture. It is compared with DQN-X (what the head does) and SafeDQN-X with it
-(the safety head against a DQN of the same architecture).
+reference code's baseline architecture (the paper says "traditional DQN"). It is compared with
+DQN-X (what the head does) and SafeDQN-X with it (the safety head against a DQN of the same
+architecture).
 
 Everything else is the paper study's DQN-X and SafeDQN-X (hyperparams/safedqn.yml, the mean rule),
 whose runs in ``--results`` are reused. Every model meets the same 1000 ten-route scenarios, and
