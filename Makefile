@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test demo lint bench slow reproduce
+.PHONY: setup test demo lint bench slow explore reproduce
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,12 @@ test: $(STAMP)
 
 slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
+
+# A fresh random search of every property test, ten times the examples (make test draws the same ones on every run).
+explore: $(STAMP)
+	HYPOTHESIS_PROFILE=explore $(PY) -m pytest -q -m "not slow" tests/test_attacks.py tests/test_freeflight.py \
+		tests/test_freeflight_equality.py tests/test_multi_agent_vec_env.py tests/test_robust.py tests/test_safety_rule.py \
+		tests/test_wrappers.py
 
 demo: $(STAMP)
 	$(PY) examples/train_safedqn_freeflight.py

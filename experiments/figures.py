@@ -2,13 +2,12 @@
 
 The output is byte-for-byte reproducible for a given matplotlib and FreeType: the Agg PNG writer
 stores no timestamp, matplotlib's own default style is used whatever the user's matplotlibrc says,
-and every input is read in a fixed order. The heat maps run the selected SafeDQN-X checkpoint on
-seeded scenarios, which is deterministic on the CPU.
+and every input is read in a fixed order. Every figure is drawn from saved numbers: the heat maps
+from ``heatmaps.json``, which :mod:`experiments.heatmaps` writes from the SafeDQN-X checkpoint.
 """
 
 from __future__ import annotations
 
-import glob
 import os
 import re
 from collections.abc import Callable
@@ -29,12 +28,12 @@ METRICS = (
     ("max_step_rate", "max-step reached", 100),
 )
 DPI = 110
-HEATMAP_SCENARIOS = (30, 10, 600_000)  # n, routes, base seed of the search for a safe and a dangerous state
 
 
-def _save(fig: Any, results: str, name: str) -> str:
+def _save(fig: Any, results: str, name: str, tight: bool = True) -> str:
     path = os.path.join(ResultsLayout(results).figures, name)
-    fig.tight_layout()
+    if tight:
+        fig.tight_layout()
     fig.savefig(path, dpi=DPI, format="png")
     plt.close(fig)
     print(f"wrote {path}")
@@ -58,7 +57,7 @@ def _plot_metric(
         ax.fill_between(xs, low, high, alpha=0.15, color=ax.lines[-1].get_color())
 
 
-def _read(results: str, name: str) -> list[dict[str, Any]]:
+def _read(results: str, name: str) -> Any:
     path = ResultsLayout(results).output(name)
     return read_json(path) if os.path.exists(path) else []
 
@@ -175,69 +174,51 @@ def figure_strategic(results: str) -> list[str]:
 
 
 def figure_heatmaps(results: str) -> str | None:
-    """A safe and a dangerous state of SafeDQN-X, chosen by its safety value, with the 3 x 3 action maps."""
-    from freeflight import FreeFlightEnv, paired_scenarios
+    """A safe and a dangerous state of SafeDQN-X and its 3 x 3 action maps (``heatmaps.json``, :mod:`experiments.heatmaps`)."""
+    from freeflight import FreeFlightEnv
     from freeflight.rendering import draw_airspace
 
-    from experiments.evaluation import load_checkpoint
-    from experiments.records import record_algorithm
-    from experiments.settings import evaluation_env_kwargs
-
-    layout = ResultsLayout(results)
-    selected = sorted(glob.glob(os.path.join(glob.escape(layout.root), "checkpoints", "SafeDQN-X-seed*.selected.zip")))
-    if not selected:
+    data = _read(results, "heatmaps.json")
+    if not data:
         return None
-    name = os.path.basename(selected[0]).removesuffix(".selected.zip")
-    record = read_json(layout.run_record(name))
-    model = load_checkpoint(results, name, record_algorithm(record))
-    n, routes, base_seed = HEATMAP_SCENARIOS
-    env = FreeFlightEnv(**{**evaluation_env_kwargs(record["env"]), "n_routes": routes})
-    visited = []  # (safety value, scenario seed, decision index)
-    for seed, options in paired_scenarios(n, routes, base_seed):
-        obs, _ = env.reset(seed=seed, options=options)
-        for decision in range(200):
-            explanation = model.explain(obs)
-            goal_distance = np.hypot(env.ownship_state["x"] - env.goal[0], env.ownship_state["y"] - env.goal[1])
-            if decision >= 5 and goal_distance > 80:  # mid-flight states: not the start, not the final approach
-                visited.append((explanation.safety_value, seed, decision))
-            obs, _, terminated, truncated, _ = env.step(explanation.action)
-            if terminated or truncated:
-                break
-    visited.sort()
-    chosen = [("safe state", visited[-1]), ("dangerous state", visited[0])]
-    fig, axes = plt.subplots(2, 4, figsize=(17, 8.4))
-    for row, (label, (_, seed, decision)) in enumerate(chosen):
-        obs, _ = env.reset(seed=seed, options={"n_routes": routes})
-        for _ in range(decision):
-            obs, *_ = env.step(model.explain(obs).action)
-        e = model.explain(obs)
+    env = FreeFlightEnv(**data["env"])
+    fig, axes = plt.subplots(2, 4, figsize=(17, 9.0))
+    for row, state in enumerate(data["states"]):
+        env.reset(seed=state["seed"], options={"n_routes": data["env"]["n_routes"]})
+        for action in state["actions"]:
+            env.step(action)
         draw_airspace(axes[row, 0], env)
-        axes[row, 0].set_title(f"{label}: safety value {e.safety_value:.4f}")
-        for col, (title, probabilities) in enumerate(
-            (("overall", e.total_probabilities), ("goal", e.goal_probabilities), ("safety", e.safety_probabilities)), start=1
+        axes[row, 0].set_title(f"{state['label']}\nV_safety {state['safety_value']:.4f}, threshold {state['threshold']:.4f}")
+        for col, (title, key) in enumerate(
+            (("overall", "total_probabilities"), ("goal", "goal_probabilities"), ("safety", "safety_probabilities")), start=1
         ):
             ax = axes[row, col]
-            image = ax.imshow(probabilities.reshape(3, 3), cmap="viridis")
+            image = ax.imshow(np.reshape(state[key], (3, 3)), cmap="viridis")
             fig.colorbar(image, ax=ax, fraction=0.046)
             ax.set_xticks(range(3), ["left", "keep", "right"])
             ax.set_yticks(range(3), ["decelerate", "keep", "accelerate"])
             for action, mark, color, offset in (
-                (e.action, "a", "#b000ff", 0.0),
-                (e.goal_action, "aG", "red", 0.25),
-                (e.safety_action, "aS", "#00c000", -0.25),
+                (state["action"], "a", "#b000ff", 0.0),
+                (state["goal_action"], "aG", "red", 0.25),
+                (state["safety_action"], "aS", "#00c000", -0.25),
             ):
-                ax.text(
-                    action % 3,
-                    action // 3 + offset,
-                    mark,
-                    ha="center",
-                    va="center",
-                    color=color,
-                    fontsize=12,
-                    fontweight="bold",
-                )
+                ax.text(action % 3, action // 3 + offset, mark, ha="center", va="center", color=color,
+                        fontsize=12, fontweight="bold")  # fmt: skip
             ax.set_title(f"{title} action probabilities")
-    return _save(fig, results, "heatmaps.png")
+    temperature = data["states"][0]["temperature"]
+    fig.text(
+        0.5, 0.005,
+        f"Maps: softmax(Q / {temperature:g}) over the 9 actions (rows: speed change, columns: heading change) of the total, "
+        "goal and safety Q.  a: the action taken (best total Q among the safe actions);  aG: the goal head's best;  "
+        "aS: the safety head's best.\n"
+        "V_safety is the safety head's state value, the mean over actions of Q_safety: the expected discounted sum of "
+        "safety penalties (collision -1, conflict -0.5 per env step), so 0 at best and negative near traffic. The learned "
+        "value can exceed 0 slightly where no penalty is in reach; an action is safe when its Q_safety is at least the "
+        "threshold.",
+        ha="center", va="bottom", fontsize=8.5, wrap=True,
+    )  # fmt: skip
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    return _save(fig, results, "heatmaps.png", tight=False)
 
 
 def figure_robustness(results: str) -> str | None:
@@ -313,7 +294,7 @@ def draw_all(results: str = "results", heatmaps: bool = True) -> list[str]:
     """Draw every figure whose data the results folder holds; return the files written.
 
     :param results: the results folder.
-    :param heatmaps: also draw the heat maps (they run the SafeDQN-X checkpoint: about 15 seconds).
+    :param heatmaps: also draw the heat maps.
     """
     os.makedirs(ResultsLayout(results).figures, exist_ok=True)
     written: list[str] = []

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments import aggregate, attack_plan, figures
+from experiments import aggregate, attack_plan, figures, heatmaps
 from experiments.cli import add_backend_arguments, backend_from_arguments, parse_stages
 from experiments.records import ResultsLayout, read_json, write_json
 from experiments.runner import Backend
@@ -316,6 +316,7 @@ def reproduce(
         write_json(layout.output(f"attacks{suffix}.json"), attacks)
 
     if "figures" in stages and checkpoint == "selected":
+        heatmaps.write_heatmap_states(results)
         figures.draw_all(results)
 
 

@@ -14,6 +14,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper, VecFram
 from sb3_safedqn import DuelingDQNPolicy, SafeDQN
 from sb3_safedqn.attacks import FGSM, PGD, StrategicallyTimed, Uniform, VecAttack, action_preference, register_scores
 from tests.envs import SplitRewardEnv
+from tests.profiles import examples
 
 
 class MixedBoundsEnv(SplitRewardEnv):
@@ -551,7 +552,7 @@ def box_bounds():
     return st.lists(feature, min_size=1, max_size=6).map(to_space)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(
     space=box_bounds(),
     epsilon=st.floats(0, 2),

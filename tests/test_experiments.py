@@ -393,19 +393,40 @@ def _sha256(path: Path) -> str:
 
 
 def test_figures_only_redraws_the_committed_figures_byte_for_byte(tmp_path, monkeypatch):
+    """Every figure is drawn from saved numbers alone (no checkpoint in the folder), so it redraws exactly."""
     import matplotlib
 
-    for name in ("routes.json", "attacks.json", "table1.json", "robustness.json", "attack_labels.json"):
+    for name in ("routes.json", "attacks.json", "table1.json", "robustness.json", "attack_labels.json", "heatmaps.json"):
         shutil.copy(COMMITTED / name, tmp_path / name)
     shutil.copytree(COMMITTED / "runs", tmp_path / "runs")
-    os.makedirs(tmp_path / "checkpoints")
-    shutil.copy(COMMITTED / "checkpoints" / "SafeDQN-X-seed0.selected.zip", tmp_path / "checkpoints")
     monkeypatch.setitem(matplotlib.rcParams, "lines.linewidth", 7.0)  # a user's matplotlibrc must not matter
     paper.main(["--figures-only", "--results", str(tmp_path)])
     committed = sorted((COMMITTED / "figures").glob("*.png"))
     assert [p.name for p in committed] == sorted(p.name for p in (tmp_path / "figures").glob("*.png"))
     for path in committed:
         assert _sha256(tmp_path / "figures" / path.name) == _sha256(path), path.name
+
+
+def test_the_heat_maps_data_is_what_the_checkpoint_gives_to_the_precision_stored(tmp_path):
+    """The heat maps' numbers come from the SafeDQN-X checkpoint: rerun, they match the committed file up to
+    the last stored digit (the network's float results differ in their last bits between CPUs)."""
+    from experiments import heatmaps
+
+    os.makedirs(tmp_path / "runs")
+    os.makedirs(tmp_path / "checkpoints")
+    shutil.copy(COMMITTED / "runs" / "SafeDQN-X-seed0.json", tmp_path / "runs")
+    shutil.copy(COMMITTED / "checkpoints" / "SafeDQN-X-seed0.selected.zip", tmp_path / "checkpoints")
+    fresh, committed = heatmaps.heatmap_states(str(tmp_path)), read_json(str(COMMITTED / "heatmaps.json"))
+    assert fresh is not None and fresh.keys() == committed.keys()
+    assert {k: v for k, v in fresh.items() if k != "states"} == {k: v for k, v in committed.items() if k != "states"}
+    for new, old in zip(fresh["states"], committed["states"], strict=True):
+        assert (new["label"], new["seed"], new["actions"]) == (old["label"], old["seed"], old["actions"])
+        for key, value in old.items():
+            if isinstance(value, float) or (isinstance(value, list) and isinstance(value[0], float)):
+                np.testing.assert_allclose(new[key], value, atol=2 * 10.0**-heatmaps.DECIMALS, err_msg=key)
+            else:
+                assert new[key] == value, key
+    assert heatmaps.heatmap_states(str(tmp_path / "runs")) is None  # no checkpoint: no heat maps
 
 
 def _synthetic_evaluation(name: str, seed: int, collisions: int, episodes: int = 20) -> dict:

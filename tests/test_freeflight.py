@@ -13,6 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
+from tests.profiles import examples
+
 KEEP = 4  # keep speed, keep heading
 
 
@@ -395,7 +397,7 @@ def test_record_video(tmp_path):
 
 
 # ----------------------------------------------------------------------------- properties
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=examples(25), deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     n_routes=st.integers(1, 25),
@@ -429,7 +431,7 @@ def test_invariants(seed, n_routes, k, repeat, relative, actions):
         assert info["env_steps"] == repeat
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=examples(20), deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n_routes=st.integers(1, 25))
 def test_scenario_is_a_function_of_the_seed(seed, n_routes):
     first, _ = FreeFlightEnv(n_routes=n_routes).reset(seed=seed)

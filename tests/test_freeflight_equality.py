@@ -14,6 +14,8 @@ from freeflight import FreeFlightEnv, FreeFlightVecEnv
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tests.profiles import examples
+
 N_ENVS = 3
 ROUNDED = {"goal_distance": 1e-12}  # px; the last bits of math.hypot against np.hypot
 
@@ -49,7 +51,7 @@ def assert_same_info(vec_info: dict, info: dict, shaped: bool) -> None:
             assert math.isclose(got, value, rel_tol=0, abs_tol=tolerance), (key, got, value)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(kwargs=env_settings(), seed=st.integers(0, 2**31 - 1), actions=st.lists(st.integers(0, 8), min_size=3, max_size=150))
 def test_vec_env_plays_the_single_envs_episodes(kwargs, seed, actions):
     shaped = kwargs["progress_reward"] != 0
@@ -82,7 +84,7 @@ def test_vec_env_plays_the_single_envs_episodes(kwargs, seed, actions):
         assert venv.get_attr("ownship_state") == [env.ownship_state for env in envs]
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(
     rows=st.integers(1, 80),
     slots=st.integers(1, 30),

@@ -7,12 +7,13 @@ import pytest
 from freeflight import scenario as sc
 from freeflight.info import INFO_KEYS
 from freeflight.pilots import HeuristicPilot
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.vec_env import VecMonitor
 
 from sb3_safedqn.evaluation import evaluate_safety
+from tests.profiles import examples
 
 TERMINAL_KEYS = ("terminal_observation", "TimeLimit.truncated")
 
@@ -95,7 +96,7 @@ env_settings = st.fixed_dictionaries(
 )
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(25), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     n_airspaces=st.integers(1, 3),
     n_aircraft=st.integers(1, 6),
@@ -103,6 +104,13 @@ env_settings = st.fixed_dictionaries(
     seed=st.integers(0, 10_000),
     action_seed=st.integers(0, 10_000),
 )
+# Two aircraft collide at the third of five env steps while other airspaces fly on: the rows' info and
+# terminal observation are those of their last env step (the VecEnv once reported the 1e9 px sentinel).
+@example(
+    n_airspaces=3, n_aircraft=2, seed=166, action_seed=1,
+    env_kwargs={"n_routes": (0, 2), "k_neighbors": 1, "action_repeat": 5, "noise": 1.0,
+                "relative_positions": False, "progress_reward": 0.0, "max_steps": 111},
+)  # fmt: skip
 def test_vec_env_plays_the_parallel_envs_trajectories(n_airspaces, n_aircraft, env_kwargs, seed, action_seed):
     play_both(n_airspaces, n_aircraft, env_kwargs, seed, 40, action_seed)
 

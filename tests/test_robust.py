@@ -26,6 +26,7 @@ from sb3_safedqn.robust import (
     violation_pgd,
 )
 from tests.envs import SplitRewardEnv
+from tests.profiles import examples
 from tests.test_resume import SETTINGS, Dumps, interrupted, uninterrupted
 
 OBS_DIM, N_ACTIONS = 4, 5
@@ -52,7 +53,7 @@ def uniform_in(box, n, generator):
 
 
 # ----------------------------------------------------------------------------- interval bounds
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(30), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     residual=st.booleans(), shared_trunk=st.booleans(), fused=st.booleans(), aggregation=st.sampled_from(["mean", "max"]),
     activation=st.sampled_from([nn.ReLU, nn.Tanh, nn.LeakyReLU]), net_arch=st.sampled_from([[16, 16], [8, 12, 8], [6]]),
@@ -82,7 +83,7 @@ def test_safedqn_bounds_contain_every_point_of_the_box(residual, shared_trunk, f
             assert margins.contains(margin, 1e-5).all(), rule
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=examples(15), deadline=None)
 @given(activation=st.sampled_from([nn.ReLU, nn.Tanh, nn.ELU]), net_arch=st.sampled_from([[16, 16], [], [7]]),
        epsilon=st.floats(0.0, 0.5), seed=st.integers(0, 1000))  # fmt: skip
 def test_dqn_bounds_contain_every_point_of_the_box(activation, net_arch, epsilon, seed):

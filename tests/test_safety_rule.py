@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 
 from sb3_safedqn import ThresholdRule, safe_greedy
 from sb3_safedqn.common.safety import safe_actions
+from tests.profiles import examples
 
 # Two observations, four actions. Row 0: the best total (action 0) is unsafe.
 Q_GOAL = th.tensor([[1.5, 0.5, 0.2, 0.0], [0.0, 0.3, 0.1, 0.2]])
@@ -150,7 +151,7 @@ def test_callable_threshold_of_the_wrong_type(returned):
 values = st.floats(-10, 10, allow_nan=False, width=32)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=examples(200), deadline=None)
 @given(
     base=values,
     noise=st.lists(st.floats(0, 1, width=32), min_size=2, max_size=9),
@@ -168,7 +169,7 @@ def test_indifferent_safety_values_keep_every_action(base, noise, tau, spec, q_g
     assert decision.actions.item() == (q_goal_t + q_safety).argmax().item()
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(
     q_safety=st.lists(values, min_size=2, max_size=9),
     q_goal=st.lists(st.floats(-1e3, 1e3, allow_nan=False, width=32), min_size=9, max_size=9),

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from sb3_safedqn import SafeDQN, SafetyRewardError
 from sb3_safedqn.wrappers import CostToSafetyReward, RewardTermsToSplit, SplitReward
+from tests.profiles import examples
 
 
 class InfoEnv(gym.Env):
@@ -146,7 +147,7 @@ def close(a, b, *scale):
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(reward=finite, cost=st.floats(0, 1e3), weight=st.floats(1e-3, 1e2))
 def test_cost_adapter_keeps_reward_the_sum_of_its_parts(reward, cost, weight):
     total, info = stepped(CostToSafetyReward(OneStepEnv(reward, {"cost": cost}), cost_weight=weight))
@@ -156,7 +157,7 @@ def test_cost_adapter_keeps_reward_the_sum_of_its_parts(reward, cost, weight):
     assert total == reward + safety
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(
     terms=st.dictionaries(st.sampled_from("abcdef"), finite, min_size=1),
     weights=st.lists(st.floats(-10, 10, allow_nan=False), min_size=6, max_size=6),
@@ -180,7 +181,7 @@ def test_terms_adapter_keeps_reward_the_sum_of_its_parts(terms, weights, data):
     assert close(total - info["safety_reward"], goal, *parts)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(reward=finite, safety=finite, add_to_reward=st.booleans())
 def test_callable_adapter_keeps_reward_the_sum_of_its_parts(reward, safety, add_to_reward):
     env = SplitReward(OneStepEnv(reward, {}), lambda o, a, r, i: safety, add_to_reward=add_to_reward)

@@ -121,9 +121,16 @@ class FreeFlightCore:
             nearest = self._move_others(active)
             self.goal_distance = goal_distance(self.x, self.y, self.goal_x, self.goal_y, xp)
             self._record_trail(active)
-            if not totals.add(classify(nearest, self.goal_distance, active, xp), self.t):
+            flies_on = totals.add(classify(nearest, self.goal_distance, active, xp), self.t)
+            if totals.active is not active:  # some rows stopped at this env step
+                self._rows_stopped(active, totals.active)
+            if not flies_on:
                 break
         return totals.result(distance_before, self.goal_distance, self.t)
+
+    def _rows_stopped(self, before: np.ndarray | None, after: np.ndarray) -> None:
+        """Rows that flew this env step (``before``; None: all) and stopped at it (not in ``after``). A row's
+        own traffic stops with it here, so its final state is simply its state after the decision."""
 
     def _move_others(self, active: np.ndarray | None) -> np.ndarray:
         """One env step of everything but the rows' own aircraft (the route traffic of every ``active`` row),

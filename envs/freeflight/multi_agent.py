@@ -154,12 +154,13 @@ class FreeFlightParallelEnv(ParallelEnv):
         result = core.step(chosen)
         ended = (result.terminated | result.truncated) & flying
         infos = core.infos(result)
-        obs = core.observe()
         if ended.any():
-            final = obs  # what the finished aircraft saw at the end of the decision, as the VecEnv's terminal observation
             core.land(ended)
             core.measure()
-            obs = np.where(ended[:, None], final, core.observe())
+        obs = core.observe()
+        if ended.any():
+            # What a finished aircraft saw at its last env step, as the VecEnv's terminal observation.
+            obs[ended] = core.final_observations(np.flatnonzero(ended))
         agents = self.agents
         indices = [self._index[agent] for agent in agents]
         rewards = (result.goal_part + result.safety_part).tolist()

@@ -64,6 +64,7 @@ class MultiAgentCore(FreeFlightCore):
         self.trails: list[list[tuple[float, float]]] = [[] for _ in range(self.n_rows)]
         self._candidates = n + self.traffic.n_slots
         self.distances = np.full((self.n_rows, self._candidates), FAR)
+        self._final_observation = np.zeros((self.n_rows, observation_size(self._m)), dtype=np.float32)
         self._update_flying()
 
     # ------------------------------------------------------------------ loading and landing
@@ -127,7 +128,15 @@ class MultiAgentCore(FreeFlightCore):
         self.airspace_t += 1 if airspaces_active is None else airspaces_active
         if self.traffic.n_slots:
             self.traffic.advance(self.airspace_t, self._clock, airspaces_active)
-        return self._measure(self.alive if active is None else active)
+        if active is None:
+            return self._measure(self.alive)
+        before = self.intruder_distance
+        nearest = self._measure(active)
+        # A row that stopped earlier in this decision (a collision at its third of five env steps, say) keeps
+        # the distance of its last env step, as a single env's row does: the others flying on in its
+        # airspace, or nobody (a sentinel 1e9 px), are not what its info reports.
+        self.intruder_distance = np.where(active, nearest, before)
+        return nearest
 
     def _measure(self, present: np.ndarray) -> np.ndarray:
         """Each aircraft's distances to its candidates, with the aircraft not ``present`` out of the air."""
@@ -158,6 +167,16 @@ class MultiAgentCore(FreeFlightCore):
             reach = (reach.astype(np.float32) @ reach.astype(np.float32)) > 0
         sizes = reach.sum(axis=2).max(axis=1)
         self.largest_cluster[busy] = np.maximum(self.largest_cluster[busy], sizes)
+
+    def _rows_stopped(self, before: np.ndarray | None, after: np.ndarray) -> None:
+        # The others fly on after an aircraft stops (the rest of the decision's env steps), and it is then
+        # out of the air: what it saw at its last env step is its final observation.
+        stopped = np.flatnonzero(np.logical_not(after) if before is None else before & np.logical_not(after))
+        self._final_observation[stopped] = self.observe(stopped)
+
+    def final_observations(self, rows: np.ndarray) -> np.ndarray:
+        """What the aircraft of ``rows``, which stopped in the last decision, saw at their last env step."""
+        return self._final_observation[rows].copy()
 
     def _record_trail(self, active: np.ndarray | None) -> None:
         if self.keep_trails:

@@ -234,7 +234,7 @@ class FreeFlightMultiAgentVecEnv(NoEnvObjects, VecEnv):
         rewards = (result.goal_part + result.safety_part).astype(np.float32)
         rows = np.flatnonzero(ended)
         if len(rows):
-            terminal = core.observe(rows)
+            terminal = core.final_observations(rows)
             truncated = result.truncated
             for j, row in enumerate(rows.tolist()):
                 infos[row]["terminal_observation"] = terminal[j]

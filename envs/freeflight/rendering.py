@@ -16,13 +16,16 @@ if TYPE_CHECKING:
     from freeflight.multi_agent import FreeFlightParallelEnv
 
 
-def draw_airspace(ax: Any, env: FreeFlightEnv, trail_values: np.ndarray | None = None, trail_label: str = "") -> None:
+def draw_airspace(
+    ax: Any, env: FreeFlightEnv, trail_values: np.ndarray | None = None, trail_label: str = "", legend: bool = True
+) -> None:
     """Draw the env's current state on a matplotlib axes.
 
     :param ax: the axes to draw on (cleared by the caller).
     :param env: an env after ``reset``.
     :param trail_values: optional value per trail point (for instance the safety value), shown as colour.
     :param trail_label: colour-bar label for ``trail_values``.
+    :param legend: draw the key of the markers and the scale (:func:`draw_key`).
     """
     scenario = env.scenario
     assert scenario is not None
@@ -49,6 +52,31 @@ def draw_airspace(ax: Any, env: FreeFlightEnv, trail_values: np.ndarray | None =
     goal = env.goal
     ax.add_patch(_circle(tuple(goal), sc.GOAL_RADIUS, "#2ca02c", fill=False, lw=0.8))
     ax.scatter([goal[0]], [goal[1]], s=120, color="#2ca02c", marker="*", zorder=4, label="goal")
+    if legend:
+        draw_key(ax, multi_agent=False)
+
+
+def draw_key(ax: Any, multi_agent: bool) -> None:
+    """A compact legend of the markers and a scale bar with the separation distances (1 px ~ 30 m)."""
+    from matplotlib.lines import Line2D
+
+    own = "aircraft (trail, * its goal, x landed)" if multi_agent else "ownship and trail"
+    handles = [
+        Line2D([], [], color="#e0a800" if not multi_agent else "#555555", marker=(3, 0, 0), markeredgecolor="k", lw=1.2,
+               label=own),
+        Line2D([], [], color="#7a8fb5", marker="o", markerfacecolor="#d62728", markeredgecolor="#d62728", markersize=4,
+               lw=0.8, label="route and intruder"),
+        Line2D([], [], color="#d62728", ls="--", lw=0.8, label=f"conflict circle ({sc.CONFLICT_DISTANCE:g} px)"),
+    ]  # fmt: skip
+    if not multi_agent:
+        handles.insert(1, Line2D([], [], color="#2ca02c", marker="*", markersize=9, lw=0,
+                                 label=f"goal ({sc.GOAL_RADIUS:g} px radius)"))  # fmt: skip
+    ax.legend(handles=handles, loc="lower left", fontsize=6, framealpha=0.85, handlelength=1.6, borderpad=0.3)
+    # Scale bar, bottom right: 100 px and the NMAC distance.
+    size = sc.AIRSPACE_SIZE
+    x1, y0 = size - 12, 16
+    ax.plot([x1 - 100, x1], [y0, y0], color="k", lw=1.2, zorder=6)
+    ax.text(x1, y0 + 8, f"100 px = 3 km; NMAC < {sc.NMAC_DISTANCE:g} px", ha="right", va="bottom", fontsize=6, zorder=6)
 
 
 def _draw_frame(ax: Any) -> None:
@@ -72,7 +100,8 @@ def _draw_routes(ax: Any, routes: np.ndarray, velocity: np.ndarray, intruders: n
 
 
 def draw_flights(
-    ax: Any, env: FreeFlightParallelEnv, trail_values: Sequence[np.ndarray] | None = None, trail_label: str = ""
+    ax: Any, env: FreeFlightParallelEnv, trail_values: Sequence[np.ndarray] | None = None, trail_label: str = "",
+    legend: bool = True,
 ) -> None:
     """Draw a multi-agent env's current state: routes and intruders as :func:`draw_airspace` does, and
     every controlled aircraft with its trail, its goal and (while it flies) its separation circle.
@@ -82,6 +111,7 @@ def draw_flights(
     :param trail_values: optional values along each aircraft's trail (one array per aircraft, one
         value per trail point, for instance the safety value), shown on one colour scale.
     :param trail_label: colour-bar label for ``trail_values``.
+    :param legend: draw the key of the markers and the scale (:func:`draw_key`).
     """
     scenario = env.scenario
     assert scenario is not None
@@ -113,6 +143,8 @@ def draw_flights(
         ax.annotate(str(i), (trail[0, 0], trail[0, 1]), fontsize=6, ha="center", va="center", zorder=6)
     if points is not None:
         ax.figure.colorbar(points, ax=ax, fraction=0.046, pad=0.02, label=trail_label)
+    if legend:
+        draw_key(ax, multi_agent=True)
 
 
 def _aircraft_colours(n: int) -> list[Any]:
