@@ -30,6 +30,8 @@ from stable_baselines3.common.type_aliases import MaybeCallback, RolloutReturn, 
 from stable_baselines3.common.utils import should_collect_more_steps
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_safedqn.common.dqn_arguments import check_learn_budget
+
 #: The locals of SB3's ``collect_rollouts`` that finishing a step early reads.
 _STEP_LOCALS = ("replay_buffer", "buffer_actions", "new_obs", "rewards", "dones", "infos", "num_collected_steps")
 
@@ -64,6 +66,7 @@ class ResumableOffPolicy:
 
     # The methods below override SB3's OffPolicyAlgorithm / BaseAlgorithm methods of the same name.
     def learn(self, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 4, **kwargs: Any) -> Any:
+        check_learn_budget(self, total_timesteps, kwargs.get("reset_num_timesteps", True))  # type: ignore[arg-type]
         self._log_interval = log_interval  # for the episodes a resumed step still has to count
         return super().learn(total_timesteps, callback=callback, log_interval=log_interval, **kwargs)  # type: ignore[misc]
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 import numpy as np
@@ -12,6 +13,7 @@ from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.type_aliases import GymEnv
 from torch.nn import functional as F
 
+from sb3_safedqn.common.dqn_arguments import check_dqn_arguments
 from sb3_safedqn.common.resume import ResumableOffPolicy
 from sb3_safedqn.robust.regularizers import RobustTraining
 from sb3_safedqn.robust.training import RobustTrainingMixin, check_robust
@@ -27,6 +29,7 @@ class RobustDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
     Like SafeDQN it resumes losslessly from a checkpoint taken at any step
     (:class:`~sb3_safedqn.common.resume.ResumableOffPolicy`), and ``schedule_state()`` reports the
     robust budget. Policies: DQN's ``MlpPolicy`` (interval bounds cover MLPs on Box observations).
+    DQN's arguments are checked as SafeDQN checks them (:mod:`sb3_safedqn.common.dqn_arguments`).
 
     :param robust: see above.
     """
@@ -38,6 +41,8 @@ class RobustDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         env = maybe_make_env(env, verbose) if isinstance(env, str) else env
         if env is not None and not isinstance(env.action_space, spaces.Discrete):
             raise ValueError(f"RobustDQN needs a Discrete action space (one Q-value per action), got {env.action_space}")
+        arguments = inspect.signature(DQN.__init__).bind(self, policy, env, *args, **kwargs).arguments
+        check_dqn_arguments(arguments, "RobustDQN")
         self.robust = check_robust(robust)
         super().__init__(policy, env, *args, **kwargs)
 

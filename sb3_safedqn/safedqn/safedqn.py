@@ -20,13 +20,14 @@ from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from torch.nn import functional as F
 
-from sb3_safedqn._checks import check_bool, check_integer, check_real, is_real
+from sb3_safedqn._checks import check_bool
 from sb3_safedqn.common.buffers import (
     SafetyDictReplayBuffer,
     SafetyReplayBuffer,
     SafetyReplayBufferSamples,
     SafetyRewardStorage,
 )
+from sb3_safedqn.common.dqn_arguments import check_dqn_arguments
 from sb3_safedqn.common.resume import ResumableOffPolicy
 from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, ThresholdSpec, safe_actions
 from sb3_safedqn.explanation import SafetyExplanation, build_explanation
@@ -125,9 +126,10 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         None (default) trains as before. See docs/robustness.md.
 
     See :class:`~stable_baselines3.dqn.DQN` for the other parameters. ``n_steps > 1`` is refused:
-    n-step returns would need the two reward streams accumulated separately. Unlike DQN, SafeDQN
-    checks DQN's numeric parameters too (``gamma`` and ``tau`` in their ranges, positive sizes and
-    intervals, finite rates): a ``ValueError`` names the one that is out of range.
+    n-step returns would need the two reward streams accumulated separately. SafeDQN accepts every
+    value DQN gives a meaning (``tau=0``, ``gradient_steps=-1``, an infinite ``max_grad_norm``, ...)
+    and refuses, with a ``ValueError`` that names it, every value DQN breaks on or silently replaces
+    (:mod:`sb3_safedqn.common.dqn_arguments`).
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -184,26 +186,22 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
             raise ValueError(f"safety_key must be a non-empty string, got {safety_key!r}")
         if bootstrap not in BOOTSTRAPS:
             raise ValueError(f"bootstrap must be one of {BOOTSTRAPS}, got {bootstrap!r}")
-        if n_steps != 1:
-            raise ValueError(f"SafeDQN supports n_steps=1 only (got {n_steps}): n-step returns would mix the reward parts")
         if policy_kwargs and "safety_threshold" in policy_kwargs:
             raise ValueError("pass safety_threshold to SafeDQN itself, not in policy_kwargs")
-        if not callable(learning_rate):
-            check_real(learning_rate, "learning_rate", 0.0, meaning="or a schedule")
-        probabilities = {"exploration_initial_eps": exploration_initial_eps, "exploration_final_eps": exploration_final_eps,
-                         "exploration_fraction": exploration_fraction}  # fmt: skip
-        for name, value in probabilities.items():
-            if not (is_real(value) and 0 <= value <= 1):
-                raise ValueError(f"{name} is a probability and must lie in [0, 1], got {value!r}")
-        # DQN's own parameters, which SB3 takes unchecked: a gamma of 1.5 or a batch of 0 would train on
-        # diverging targets or empty batches (NaN losses) without a word.
-        check_real(gamma, "gamma", 0.0, 1.0, meaning="the discount factor")
-        check_real(tau, "tau", 0.0, 1.0, low_open=True, meaning="the soft update coefficient, 1 for hard updates")
-        check_real(max_grad_norm, "max_grad_norm", 0.0, low_open=True, meaning="the gradient clipping norm")
-        check_integer(buffer_size, "buffer_size", minimum=1)
-        check_integer(batch_size, "batch_size", minimum=1)
-        check_integer(learning_starts, "learning_starts", minimum=0)
-        check_integer(target_update_interval, "target_update_interval", minimum=1)
+        check_dqn_arguments(
+            dict(
+                learning_rate=learning_rate, buffer_size=buffer_size, learning_starts=learning_starts, batch_size=batch_size,
+                tau=tau, gamma=gamma, train_freq=train_freq, gradient_steps=gradient_steps,
+                replay_buffer_kwargs=replay_buffer_kwargs, optimize_memory_usage=optimize_memory_usage, n_steps=n_steps,
+                target_update_interval=target_update_interval, exploration_fraction=exploration_fraction,
+                exploration_initial_eps=exploration_initial_eps, exploration_final_eps=exploration_final_eps,
+                max_grad_norm=max_grad_norm, stats_window_size=stats_window_size, tensorboard_log=tensorboard_log,
+                policy_kwargs=policy_kwargs, verbose=verbose, seed=seed, device=device,
+            ),
+            "SafeDQN",
+        )
+        if n_steps != 1:
+            raise ValueError(f"SafeDQN supports n_steps=1 only (got {n_steps}): n-step returns would mix the reward parts")
         self.safety_key = safety_key
         self.bootstrap = bootstrap
         self.safe_exploration = check_bool(safe_exploration, "safe_exploration")
@@ -459,9 +457,6 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSafeDQN:
-        # Any int: with reset_num_timesteps=False, SB3 trains until num_timesteps reaches num_timesteps + total, and a
-        # resumed run that is already there (or past it, by the last step of several envs) passes 0 or less.
-        check_integer(total_timesteps, "total_timesteps")
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
