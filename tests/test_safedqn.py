@@ -597,3 +597,42 @@ def test_the_residual_extractor_gives_sb3_dqn_the_papers_residual_layers():
         ResidualMlpExtractor(space, net_arch=[])
     with pytest.raises(ValueError, match="flat Box"):
         ResidualMlpExtractor(gym_spaces.Box(0.0, 1.0, (2, 2), np.float32))
+
+
+# ----------------------------------------------------------------------------- margins in the head's units
+class _LargePenaltyEnv(SplitRewardEnv):
+    """SplitRewardEnv with its safety part scaled by 1000 (-500 when state[0] > 0.5)."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        safety = info["safety_reward"] * 1000
+        return obs, reward - info["safety_reward"] + safety, terminated, truncated, {**info, "safety_reward": safety}
+
+
+def test_p_percent_margins_follow_vec_normalize_into_the_units_the_safety_head_learns(tmp_path):
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    venv = VecNormalize(DummyVecEnv([_LargePenaltyEnv]), norm_obs=False, norm_reward=True, gamma=0.9)
+    model = SafeDQN("MlpPolicy", venv, gamma=0.9, safety_threshold="mean-margin:5%", **SMALL).learn(400)
+    scale = 1.0 / np.sqrt(venv.ret_rms.var + venv.epsilon)
+    rule = model.policy.threshold_rule
+    assert model.largest_safety_penalty == 500.0  # in the env's units, as the docs give it
+    assert rule.reward_scale == pytest.approx(scale, rel=1e-6) and scale < 0.05
+    assert rule.margin == pytest.approx(0.05 * 500 * scale, rel=1e-6)  # not 25: the head learns values of order 1
+    with th.no_grad():
+        q = model.q_net.q_values(th.as_tensor(np.random.default_rng(0).random((256, 4)), dtype=th.float32)).q_safety
+    assert rule.margin < float((q.max(dim=1).values - q.min(dim=1).values).max())  # a margin that can exclude
+    model.save(tmp_path / "model")
+    loaded = SafeDQN.load(tmp_path / "model")
+    assert loaded.policy.threshold_rule.margin == pytest.approx(rule.margin, rel=1e-6)
+    plain = SafeDQN("MlpPolicy", _LargePenaltyEnv(), safety_threshold="margin:0.1", **SMALL).learn(100)
+    assert plain.policy.threshold_rule.reward_scale == 1.0 and plain.policy.threshold_rule.margin == 0.1
+
+
+def test_a_loaded_replay_buffer_gives_the_p_percent_margins_their_scale(tmp_path):
+    trained = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold="mean-margin:5%", **SMALL).learn(200)
+    trained.save_replay_buffer(tmp_path / "buffer")
+    fresh = SafeDQN("MlpPolicy", SplitRewardEnv(), safety_threshold="mean-margin:5%", **SMALL)
+    assert fresh.largest_safety_penalty == 0.0 and fresh.policy.threshold_rule.margin == float("inf")
+    fresh.load_replay_buffer(tmp_path / "buffer")
+    assert fresh.largest_safety_penalty == 0.5 and fresh.policy.threshold_rule.margin == pytest.approx(0.025)

@@ -65,6 +65,10 @@ class ThresholdRule:
         #: The largest safety penalty (-min safety reward) seen in training; 0 until one is seen.
         #: Only the ``p%`` margins read it (the policy keeps it, and saves it with the weights).
         self.penalty_scale = 0.0
+        #: The factor from the env's safety-reward units to those the safety head learns: 1, or
+        #: ``VecNormalize``'s reward scale 1 / sqrt(var + epsilon) when it normalises rewards. Margins are
+        #: given in the env's units and applied in the head's.
+        self.reward_scale = 1.0
         self.set(spec)
 
     def set(self, spec: ThresholdSpec) -> None:
@@ -88,12 +92,15 @@ class ThresholdRule:
 
     @property
     def margin(self) -> float | None:
-        """tau of a margin rule, in the units of the safety reward (inf for a ``p%`` margin before any penalty)."""
+        """tau of a margin rule in the units the safety head learns (the env's safety-reward units times
+        :attr:`reward_scale`); inf for a ``p%`` margin before any penalty."""
         if self._kind not in ("margin", "mean-margin"):
             return None
         if not self.relative:
-            return self._parameter  # type: ignore[return-value]
-        return self._parameter * self.penalty_scale if self.penalty_scale > 0 else math.inf  # type: ignore[operator]
+            return self._parameter * self.reward_scale  # type: ignore[operator]
+        if self.penalty_scale <= 0:
+            return math.inf
+        return self._parameter * self.penalty_scale * self.reward_scale  # type: ignore[operator]
 
     def __call__(self, q_safety: th.Tensor) -> th.Tensor:
         """The threshold delta(x), shape (batch,)."""

@@ -280,8 +280,10 @@ class SafeDQNPolicy(BasePolicy):
             raise ValueError(f"safety_head_init must be one of {SAFETY_HEAD_INITS}, got {safety_head_init!r}")
         self.safety_head_init = safety_head_init
         self.threshold_rule = ThresholdRule(safety_threshold)
-        # The largest safety penalty seen in training, saved with the weights (the "p%" margins are relative to it).
+        # The largest safety penalty seen in training, saved with the weights (the "p%" margins are relative to it),
+        # and the scale from the env's reward units to the head's (VecNormalize's), which the margins are applied in.
         self.register_buffer("largest_safety_penalty", th.zeros((), dtype=th.float32))
+        self.register_buffer("safety_reward_scale", th.ones((), dtype=th.float32))
         self.net_arch = [int(n) for n in net_arch]
         self.activation_fn = activation_fn
         self.residual = check_bool(residual, "residual")
@@ -351,12 +353,24 @@ class SafeDQNPolicy(BasePolicy):
             self.largest_safety_penalty.fill_(penalty)
             self.threshold_rule.penalty_scale = penalty
 
+    def set_safety_reward_scale(self, scale: float) -> None:
+        """Record the factor from the env's safety rewards to those the head learns (``VecNormalize``'s reward
+        scale; 1 without reward normalisation): the margins of the safety rule are applied in the head's units."""
+        scale = float(np.float32(scale))
+        if scale != self.threshold_rule.reward_scale:
+            self.safety_reward_scale.fill_(scale)
+            self.threshold_rule.reward_scale = scale
+
     def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False) -> Any:
-        # Files saved before the penalty scale existed have no entry for it: no penalty recorded.
-        if "largest_safety_penalty" not in state_dict:
-            state_dict = {**state_dict, "largest_safety_penalty": th.zeros((), dtype=th.float32)}
+        # Files saved before the penalty scale (or the reward scale) existed have no entry for it: no penalty
+        # recorded, rewards not normalised.
+        defaults = {
+            "largest_safety_penalty": th.zeros((), dtype=th.float32), "safety_reward_scale": th.ones((), dtype=th.float32)
+        }
+        state_dict = {**{k: v for k, v in defaults.items() if k not in state_dict}, **state_dict}
         result = super().load_state_dict(state_dict, strict=strict, assign=assign)
         self.threshold_rule.penalty_scale = float(self.largest_safety_penalty)
+        self.threshold_rule.reward_scale = float(self.safety_reward_scale)
         return result
 
     def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:

@@ -345,6 +345,10 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         penalty = -min(replay_buffer.latest_safety_rewards.tolist())  # type: ignore[attr-defined]
         if penalty > self.policy.threshold_rule.penalty_scale:
             self.policy.observe_safety_penalty(penalty)
+        normalizer = self._vec_normalize_env
+        if normalizer is not None and normalizer.norm_reward:
+            # The buffer divides both reward parts by this at sampling: the units the safety head learns.
+            self.policy.set_safety_reward_scale(1.0 / np.sqrt(normalizer.ret_rms.var + normalizer.epsilon))
 
     # ------------------------------------------------------------------ acting
     def predict(
@@ -469,7 +473,8 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer``, refusing a buffer without safety rewards, or with another safety key.
 
-        On refusal the model keeps the buffer it had.
+        On refusal the model keeps the buffer it had. The largest safety penalty the buffer holds becomes the
+        ``p%`` margins' scale if it is larger than the model's (:attr:`largest_safety_penalty`).
         """
         previous = self.replay_buffer
         try:
@@ -487,6 +492,12 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         except BaseException:
             self.replay_buffer = previous
             raise
+        # The penalties the buffer holds are penalties seen in training: the "p%" margins' scale covers them
+        # (a fresh model given a full buffer would otherwise count every action safe until a new penalty came).
+        buffer = self.replay_buffer
+        stored = buffer.safety_rewards if buffer.full else buffer.safety_rewards[: buffer.pos]
+        if stored.size:
+            self.policy.observe_safety_penalty(max(0.0, -float(stored.min())))
 
 
 _UNSET = object()
