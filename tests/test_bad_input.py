@@ -446,6 +446,8 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
     ("evaluate-n-bootstrap-negative", lambda: evaluate(seeds=[0], n_bootstrap=-1), ValueError,
      "n_bootstrap must be an int >= 0, got -1"),
     ("evaluate-n-bootstrap-float", lambda: evaluate(seeds=[0], n_bootstrap=1.5), ValueError, "n_bootstrap must be an int"),
+    ("evaluate-deterministic-string", lambda: evaluate(seeds=[0], deterministic="no"), ValueError,
+     "deterministic must be a bool (True or False), got 'no'"),
     ("evaluate-ci-seed", lambda: evaluate(seeds=[0], ci_seed=-1), ValueError, "ci_seed must be an int >= 0"),
     ("evaluate-key-empty", lambda: evaluate(seeds=[0], collision_key=""), ValueError,
      "collision_key must be an info key (a non-empty str) or None, got ''"),
@@ -610,3 +612,16 @@ def test_a_refused_queue_queues_nothing():
     with pytest.raises(ValueError, match="seed"):
         venv.queue_scenarios([(0, None), (-1, None)])
     assert venv.queued == 0
+
+
+def test_a_fixed_threshold_no_safety_value_reaches_is_named_in_a_warning():
+    with pytest.warns(UserWarning, match=r"safety_threshold=0.5 is above 0.*no action will count as safe"):
+        model = safedqn(safety_threshold=0.5)
+    with pytest.warns(UserWarning, match="safety_threshold=2.0 is above 0"):
+        model.safety_threshold = 2.0
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        safedqn(safety_threshold=-0.1)
+        safedqn(safety_threshold=0.0)

@@ -26,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_safedqn._checks import check_integer, check_real
+from sb3_safedqn._checks import check_bool, check_integer, check_real
 from sb3_safedqn.evaluation.protocols import CleanDecisions, Predictor, Scenario, ScenarioQueue
 from sb3_safedqn.evaluation.records import (
     DEFAULT_KEYS,
@@ -97,6 +97,7 @@ def evaluate_safety(
         raise TypeError(f"model must have SB3's predict(observation, ...), got {type(model).__name__}")
     if not isinstance(env, (gym.Env, VecEnv)):
         raise TypeError(f"env must be a Gymnasium env or an SB3 VecEnv, got {type(env).__name__}")
+    deterministic = check_bool(deterministic, "deterministic")
     keys = OutcomeKeys(collision_key, success_key, conflict_key, safety_key)
     guard = None if max_episode_steps is None else check_integer(max_episode_steps, "max_episode_steps", minimum=1)
     check_integer(n_bootstrap, "n_bootstrap", minimum=0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
@@ -206,6 +207,17 @@ class SafeQNetwork(BasePolicy):
         return data
 
 
+def _warn_if_unreachable(rule: ThresholdRule) -> None:
+    """Warn about a fixed threshold above 0, which no safety value reaches under the reward-split protocol."""
+    if rule.kind == "fixed" and rule.parameter > 0:
+        warnings.warn(
+            f"safety_threshold={rule.parameter!r} is above 0, but safety values are sums of safety rewards <= 0: "
+            "no action will count as safe, and SafeDQN will act by argmax Q_safety alone. A fixed threshold is a "
+            "safety value (<= 0), for instance -0.1",
+            stacklevel=3,
+        )
+
+
 class SafeDQNPolicy(BasePolicy):
     """Policy of :class:`~sb3_safedqn.SafeDQN`: online and target :class:`SafeQNetwork`, one optimizer for both heads.
 
@@ -280,6 +292,7 @@ class SafeDQNPolicy(BasePolicy):
             raise ValueError(f"safety_head_init must be one of {SAFETY_HEAD_INITS}, got {safety_head_init!r}")
         self.safety_head_init = safety_head_init
         self.threshold_rule = ThresholdRule(safety_threshold)
+        _warn_if_unreachable(self.threshold_rule)
         # The largest safety penalty seen in training, saved with the weights (the "p%" margins are relative to it),
         # and the scale from the env's reward units to the head's (VecNormalize's), which the margins are applied in.
         self.register_buffer("largest_safety_penalty", th.zeros((), dtype=th.float32))
@@ -345,6 +358,7 @@ class SafeDQNPolicy(BasePolicy):
     def set_safety_threshold(self, spec: ThresholdSpec) -> None:
         """Change the safety rule in place: the online and target networks share it (validated first)."""
         self.threshold_rule.set(spec)
+        _warn_if_unreachable(self.threshold_rule)
 
     def observe_safety_penalty(self, penalty: float) -> None:
         """Record a safety penalty (-safety reward) seen in training; the scale of the ``p%`` margins is the largest."""
