@@ -80,6 +80,8 @@ def compare(
             "probability": item.probability.value,
             "ci": [item.probability.low, item.probability.high],
             "runs": list(item.runs),
+            "p_two_sided": item.test.p_two_sided,
+            "testable": item.testable,
             "significant": bool(item.significant),
         }
         for item in statistics.improvements
@@ -133,10 +135,15 @@ def write_markdown(path: str, header: Sequence[str], sections: Mapping[str, Mapp
 
 
 def _significance(item: Mapping[str, Any], models: Mapping[str, Any]) -> str:
-    """"yes" or "no"; "one seed: not tested" where a model has one run (its bootstrap interval is a point)."""
+    """"yes" or "no" by the exact permutation test over seeds (two-sided, 5%); "not testable at 5%" where the
+    seed counts cannot reach p < 0.05 (3 seeds against 3, say), whatever the bootstrap interval says."""
     runs = item.get("runs") or [len(models[item[name]]["seeds"]) for name in ("model", "baseline")]
-    if min(runs) < 2:
-        return "one seed: not tested"
+    if "testable" in item:
+        testable = item["testable"]
+    else:  # a comparison saved before the permutation test: the smallest two-sided p of its seed counts
+        testable = 2 / math.comb(sum(runs), runs[0]) < 0.05
+    if not testable:
+        return f"not testable at 5% ({runs[0]} vs {runs[1]} seeds)"
     return "yes" if item["significant"] else "no"
 
 

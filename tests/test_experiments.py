@@ -461,14 +461,23 @@ def test_a_comparison_pools_the_episodes_of_all_seeds_and_ranks_the_models_acros
     assert result["models"]["base"]["pooled"]["collision_rate"] == pytest.approx((4 + 5 + 6) / 60)
     assert result["models"]["base"]["per_seed"]["collision_rate"] == pytest.approx([0.2, 0.25, 0.3])
     collisions = next(item for item in result["improvements"] if item["metric"] == "collision_rate")
-    # Fewer collisions on every seed: the safe model is better in every pair of runs.
-    assert collisions["probability"] == pytest.approx(1.0) and collisions["significant"]
+    # Fewer collisions on every seed: the safe model is better in every pair of runs, but 3 seeds against 3
+    # cannot reach p < 0.05 in the exact test (the smallest two-sided p is 2/20), whatever the interval says.
+    assert collisions["probability"] == pytest.approx(1.0) and not collisions["significant"]
+    assert collisions["p_two_sided"] == pytest.approx(0.1) and not collisions["testable"]
     table = comparison.markdown_table(result, "synthetic")
-    assert "| safe | 3 | 5.0% [" in table and "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | yes |" in table
+    assert "| safe | 3 | 5.0% [" in table
+    assert "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | not testable at 5% (3 vs 3 seeds) |" in table
+    five = {
+        "safe": [_synthetic_evaluation(f"safe-seed{s}", s, collisions=1) for s in range(5)],
+        "base": [_synthetic_evaluation(f"base-seed{s}", s, collisions=4 + s) for s in range(5)],
+    }
+    five_table = comparison.markdown_table(comparison.compare(five, [("safe", "base")], reps=50))
+    assert "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | yes |" in five_table
     one_seed = comparison.compare({name: runs[:1] for name, runs in groups.items()}, [("safe", "base")], reps=50)
     assert not any(item["significant"] for item in one_seed["improvements"])
     one_seed_table = comparison.markdown_table(one_seed)
-    assert "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | one seed: not tested |" in one_seed_table
+    assert "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | not testable at 5% (1 vs 1 seeds) |" in one_seed_table
     with pytest.raises(ValueError, match="kept no episodes"):
         comparison.pooled_metrics([{"name": "x", "metrics": {}}])
 

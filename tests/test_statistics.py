@@ -1,11 +1,12 @@
-"""Cross-seed statistics (rliable): per-seed values, IQMs with stratified bootstrap intervals, probability of improvement."""
+"""Cross-seed statistics (rliable): per-seed values, IQMs with stratified bootstrap intervals, probability of
+improvement; and the exact permutation test that decides significance."""
 
 import sys
 
 import numpy as np
 import pytest
 
-from sb3_safedqn.evaluation import cross_seed_statistics, evaluate_safety, interquartile_mean
+from sb3_safedqn.evaluation import cross_seed_statistics, evaluate_safety, interquartile_mean, permutation_test
 
 rliable = pytest.importorskip("rliable")
 from rliable import metrics as rl_metrics  # noqa: E402
@@ -27,12 +28,16 @@ def test_iqm_and_probability_of_improvement():
     # Every SafeDQN-X seed has fewer collisions than every DQN-X seed: P(improvement) = 1, lower being better.
     collisions = stats.improvement("SafeDQN-X", "DQN-X", "collision_rate")
     assert collisions.probability.value == 1.0 and not collisions.higher_is_better
-    assert collisions.probability.low > 0.5 and collisions.significant
+    # The bootstrap interval excludes 0.5, but 4 seeds against 3 separate completely in 1 of C(7, 4) = 35
+    # splits: one-sided p = 1/35, two-sided 2/35 > 0.05, so no difference can be significant here.
+    assert collisions.probability.low > 0.5
+    assert collisions.test.p_better == pytest.approx(1 / 35) and collisions.test.exact and collisions.test.splits == 35
+    assert not collisions.testable and not collisions.significant and collisions.verdict == "not testable at 5%"
     # Success (higher is better): pairs 0.97>0.94, 0.97>0.96, ... P = (#greater + #ties/2) / 12 = 10.5 / 12.
     success = stats.improvement("SafeDQN-X", "DQN-X", "success_rate")
     assert success.higher_is_better and success.probability.value == pytest.approx(10.5 / 12)
     assert success.probability.low <= success.probability.value <= success.probability.high
-    assert "SafeDQN-X better" in str(collisions)
+    assert "not testable at 5%" in str(collisions) and "permutation p = 0.0571" in str(collisions)
     reverse = cross_seed_statistics({"a": BASE, "b": SAFE}, ["collision_rate"], comparisons=[("a", "b")], reps=100)
     assert reverse.improvement("a", "b", "collision_rate").probability.value == 0.0
     assert stats.as_dict()["probability_of_improvement"][0]["probability"][0] == 1.0
@@ -44,11 +49,53 @@ def test_one_run_of_a_model_is_never_called_significant():
     stats = cross_seed_statistics(groups, ["collision_rate"], comparisons=[("one", "DQN-X")], reps=100)
     single = stats.improvement("one", "DQN-X", "collision_rate")
     assert single.probability.value == 1.0 and single.runs == (1, 3)
-    assert not single.tested and not single.significant
-    assert "not tested (1 and 3 runs)" in str(single)
-    assert stats.as_dict()["probability_of_improvement"][0]["runs"] == [1, 3]
-    two = cross_seed_statistics({"two": SAFE[:2], "DQN-X": BASE}, ["collision_rate"], comparisons=[("two", "DQN-X")], reps=100)
-    assert two.improvement("two", "DQN-X", "collision_rate").tested
+    assert not single.testable and not single.significant
+    assert "not testable at 5%" in str(single) and "1 vs 3 seeds" in str(single)
+    entry = stats.as_dict()["probability_of_improvement"][0]
+    assert entry["runs"] == [1, 3] and entry["p_better"] == pytest.approx(0.25) and not entry["testable"]
+
+
+def test_five_seeds_against_five_can_be_significant_and_three_against_three_cannot():
+    rng = np.random.default_rng(0)
+    better, worse = rng.uniform(0.00, 0.01, 5), rng.uniform(0.02, 0.03, 5)
+    stats = cross_seed_statistics({"a": {"collision_rate": better}, "b": {"collision_rate": worse}}, ["collision_rate"],
+                                  comparisons=[("a", "b"), ("b", "a")], reps=200)  # fmt: skip
+    forward, backward = stats.improvement("a", "b", "collision_rate"), stats.improvement("b", "a", "collision_rate")
+    assert forward.test.p_better == pytest.approx(1 / 252) and forward.test.p_two_sided == pytest.approx(2 / 252)
+    assert forward.significant and forward.verdict == "a better"
+    assert backward.significant and backward.verdict == "a better" and backward.test.p_worse == pytest.approx(1 / 252)
+    three = permutation_test(better[:3], worse[:3], higher_is_better=False)
+    assert three.p_better == pytest.approx(0.05) and three.smallest_p == pytest.approx(0.05)
+    assert not three.testable(two_sided=False) and not three.testable()
+    two = permutation_test(better[:2], worse[:2], higher_is_better=False)
+    assert two.p_better == pytest.approx(1 / 6)
+
+
+def test_the_permutation_test_counts_every_split_by_hand():
+    # Scores a = [3, 1], b = [2, 0]; mean difference 1. The 6 splits of [3, 1, 2, 0] into two pairs give
+    # differences {3,1}: 1, {3,2}: 2, {3,0}: 0, {1,2}: 0, {1,0}: -2, {2,0}: -1.
+    test = permutation_test([3.0, 1.0], [2.0, 0.0])
+    assert test.difference == 1.0 and test.exact and test.splits == 6
+    assert test.p_better == pytest.approx(2 / 6) and test.p_worse == pytest.approx(5 / 6)
+    assert permutation_test([3.0, 1.0], [2.0, 0.0], higher_is_better=False).p_better == pytest.approx(5 / 6)
+    tied = permutation_test([1.0, 1.0, 1.0], [1.0, 1.0, 1.0])
+    assert tied.p_better == tied.p_worse == 1.0 and tied.p_two_sided == 1.0  # identical runs: nothing to see
+    assert permutation_test(np.array([[3.0, 3.0], [1.0, 1.0]]), [[2.0, 2.0], [0.0, 0.0]]).p_better == pytest.approx(2 / 6)
+
+
+def test_many_runs_sample_the_splits_and_stay_seeded():
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(0.3, 1, 12), rng.normal(0, 1, 12)  # C(24, 12) = 2.7M splits
+    sampled = permutation_test(x, y, max_exact_splits=5000, seed=3)
+    assert not sampled.exact and sampled.splits == 5000 and sampled.smallest_p == pytest.approx(1 / 5001)
+    assert sampled == permutation_test(x, y, max_exact_splits=5000, seed=3)
+    exact = permutation_test(x[:6], y[:6])
+    close = permutation_test(x[:6], y[:6], max_exact_splits=100, seed=0)  # 924 splits, sampled 100
+    assert exact.exact and not close.exact and abs(exact.p_better - close.p_better) < 0.15
+    with pytest.raises(ValueError, match="one finite score per run"):
+        permutation_test([1.0, float("nan")], [0.0])
+    with pytest.raises(ValueError, match="one finite score per run"):
+        permutation_test([], [0.0])
 
 
 def test_seeded_reproducible_and_leaves_the_global_generator_alone():

@@ -29,15 +29,19 @@ from sb3_safedqn.evaluation.records import (
 )
 from sb3_safedqn.evaluation.runners import evaluate_safety
 from sb3_safedqn.evaluation.statistics import (
+    ALPHA,
     CrossSeedStatistics,
     Estimate,
     Improvement,
+    PermutationTest,
     cross_seed_statistics,
     interquartile_mean,
+    permutation_test,
     summarize,
 )
 
 __all__ = [
+    "ALPHA",
     "CONFLICT_STEPS_KEY",
     "ENV_STEPS_KEY",
     "HIGHER_IS_BETTER",
@@ -49,6 +53,7 @@ __all__ = [
     "Estimate",
     "Improvement",
     "OutcomeKeys",
+    "PermutationTest",
     "Predictor",
     "SafetyEvalCallback",
     "SafetyMetrics",
@@ -57,6 +62,7 @@ __all__ = [
     "cross_seed_statistics",
     "evaluate_safety",
     "interquartile_mean",
+    "permutation_test",
     "summarize",
 ]
 

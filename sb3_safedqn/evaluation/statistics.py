@@ -1,5 +1,6 @@
 """Statistics: the metrics of one evaluation with bootstrap intervals over episodes, and, across
-seeds, rliable's interquartile means, stratified bootstrap intervals and probability of improvement.
+seeds, rliable's interquartile means, stratified bootstrap intervals and probability of improvement,
+with an exact permutation test of per-seed scores for significance.
 
 The cross-seed part needs the optional extra ``stats`` (``pip install "sb3-safedqn[stats]"``); it
 is imported on first use.
@@ -7,6 +8,7 @@ is imported on first use.
 
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
@@ -123,13 +125,115 @@ class Estimate:
         return f"{self.value:.4g} [{self.low:.4g}, {self.high:.4g}]"
 
 
+#: The significance level of the permutation tests.
+ALPHA = 0.05
+#: Above this many splits of the runs into two groups, the permutation test samples splits instead of
+#: enumerating them all.
+MAX_EXACT_SPLITS = 200_000
+
+
+@dataclass(frozen=True)
+class PermutationTest:
+    """A permutation test of the difference between two models' mean per-seed scores.
+
+    Under the null hypothesis the runs of both models are exchangeable: every split of the pooled
+    runs into groups of the two sizes is equally likely. ``p_better`` is the share of splits whose
+    difference is at least the observed one (``model`` better, one-sided), ``p_worse`` the share at
+    most it. With few runs every split is enumerated (``exact``); otherwise ``splits`` random splits
+    are drawn, and the p-values are (count + 1) / (splits + 1).
+
+    :param difference: mean(model) - mean(baseline), signed so that positive is better.
+    :param p_better: one-sided p-value of "model is better".
+    :param p_worse: one-sided p-value of "baseline is better".
+    :param splits: splits enumerated or sampled.
+    :param exact: all splits enumerated.
+    :param smallest_p: the smallest one-sided p-value the run counts allow (1 / C(n + m, n) when exact):
+        with 3 runs against 3 it is 0.05, with 2 against 2 it is 1/6, so no difference can be significant.
+    """
+
+    difference: float
+    p_better: float
+    p_worse: float
+    splits: int
+    exact: bool
+    smallest_p: float
+
+    @property
+    def p_two_sided(self) -> float:
+        """Twice the smaller one-sided p-value (at most 1): a difference in either direction."""
+        return min(1.0, 2 * min(self.p_better, self.p_worse))
+
+    def testable(self, alpha: float = ALPHA, two_sided: bool = True) -> bool:
+        """Whether the run counts allow a p-value below ``alpha`` at all."""
+        return (2 * self.smallest_p if two_sided else self.smallest_p) < alpha
+
+
+def permutation_test(
+    model: Sequence[float] | np.ndarray,
+    baseline: Sequence[float] | np.ndarray,
+    higher_is_better: bool = True,
+    max_exact_splits: int = MAX_EXACT_SPLITS,
+    seed: int = 0,
+) -> PermutationTest:
+    """The exact permutation test of a difference in mean per-seed score (:class:`PermutationTest`).
+
+    :param model: one score per run (seed) of the model; a (runs, tasks) array is averaged over tasks.
+    :param baseline: the same for the baseline.
+    :param higher_is_better: the direction of "better".
+    :param max_exact_splits: enumerate every split up to this many, sample this many above it.
+    :param seed: seed of the sampled splits.
+    """
+    x, y = (_run_scores(values, name) for values, name in ((model, "model"), (baseline, "baseline")))
+    check_integer(max_exact_splits, "max_exact_splits", minimum=1)
+    sign = 1.0 if higher_is_better else -1.0
+    pooled = sign * np.concatenate([x, y])
+    n, total = len(x), len(x) + len(y)
+    observed = pooled[:n].mean() - pooled[n:].mean()
+    count = math.comb(total, n)
+    if count <= max_exact_splits:
+        chosen = np.zeros((count, total), dtype=bool)
+        for row, group in enumerate(itertools.combinations(range(total), n)):
+            chosen[row, list(group)] = True
+    else:
+        rng = np.random.default_rng(seed)
+        order = np.argsort(rng.random((max_exact_splits, total)), axis=1)
+        chosen = np.zeros((max_exact_splits, total), dtype=bool)
+        np.put_along_axis(chosen, order[:, :n], True, axis=1)
+    sums = chosen @ pooled
+    differences = sums / n - (pooled.sum() - sums) / (total - n)
+    # A float tolerance, so that a split with the observed difference counts as at least as extreme.
+    tolerance = 1e-12 * max(1.0, float(np.abs(pooled).max()))
+    at_least, at_most = int((differences >= observed - tolerance).sum()), int((differences <= observed + tolerance).sum())
+    if count <= max_exact_splits:
+        return PermutationTest(float(observed), at_least / count, at_most / count, count, True, 1 / count)
+    splits = max_exact_splits
+    return PermutationTest(
+        float(observed), (at_least + 1) / (splits + 1), (at_most + 1) / (splits + 1), splits, False, 1 / (splits + 1)
+    )
+
+
+def _run_scores(values: Sequence[float] | np.ndarray, name: str) -> np.ndarray:
+    array = np.asarray(values, dtype=float)
+    if array.ndim == 2:
+        array = array.mean(axis=1)
+    if array.ndim != 1 or len(array) == 0 or not np.isfinite(array).all():
+        raise ValueError(f"{name} needs one finite score per run (shape (runs,) or (runs, tasks)), got {np.asarray(values)!r}")
+    return array
+
+
 @dataclass(frozen=True)
 class Improvement:
     """The probability that ``model`` does better than ``baseline`` on ``metric``, across seeds:
     P(X > Y) + P(X = Y) / 2 for a run X of ``model`` and a run Y of ``baseline`` (rliable's
     probability of improvement, the Mann-Whitney U statistic over the product of the run counts),
-    where "better" is "lower" unless ``higher_is_better``. ``runs`` counts the runs (seeds) of
-    ``model`` and of ``baseline``."""
+    where "better" is "lower" unless ``higher_is_better``, with rliable's stratified-bootstrap interval
+    over seeds. ``runs`` counts the runs (seeds) of ``model`` and of ``baseline``.
+
+    Significance is the exact permutation test's (``test``, :func:`permutation_test`), not the
+    bootstrap interval's: with complete separation of a few seeds the interval collapses to
+    [1.00, 1.00] although, with 3 seeds against 3, no test can reach p < 0.05. A difference is
+    significant when the test's two-sided p-value is below :data:`ALPHA`; a claim stated in advance
+    in one direction reads the one-sided ``test.p_better``."""
 
     model: str
     baseline: str
@@ -137,29 +241,31 @@ class Improvement:
     higher_is_better: bool
     probability: Estimate
     runs: tuple[int, int]
+    test: PermutationTest
 
     @property
-    def tested(self) -> bool:
-        """Both models have two runs or more: with one, the bootstrap has no spread (its interval is the point)."""
-        return min(self.runs) >= 2
+    def testable(self) -> bool:
+        """Whether the run counts allow a two-sided p-value below :data:`ALPHA` at all (5 seeds against 5 do,
+        3 against 3 do not)."""
+        return self.test.testable(ALPHA)
 
     @property
     def significant(self) -> bool:
-        """Tested, and the interval excludes 0.5: one of the two is better at the chosen confidence."""
-        return self.tested and (self.probability.low > 0.5 or self.probability.high < 0.5)
+        """The permutation test's two-sided p-value is below :data:`ALPHA`: one of the two is better."""
+        return self.test.p_two_sided < ALPHA
+
+    @property
+    def verdict(self) -> str:
+        """``"<model> better"``, ``"<baseline> better"``, ``"not significant"`` or ``"not testable at 5%"``."""
+        if self.significant:
+            return f"{self.model if self.test.difference > 0 else self.baseline} better"
+        return "not significant" if self.testable else f"not testable at {100 * ALPHA:g}%"
 
     def __str__(self) -> str:
         direction = "higher" if self.higher_is_better else "lower"
-        if not self.tested:
-            verdict = f"not tested ({self.runs[0]} and {self.runs[1]} runs)"
-        elif self.probability.low > 0.5:
-            verdict = f"{self.model} better"
-        elif self.probability.high < 0.5:
-            verdict = f"{self.baseline} better"
-        else:
-            verdict = "not significant"
         claim = f"P({self.model} better than {self.baseline} on {self.metric}, {direction} is better)"
-        return f"{claim} = {self.probability}: {verdict}"
+        test = f"permutation p = {self.test.p_two_sided:.3g} (two-sided, {self.runs[0]} vs {self.runs[1]} seeds)"
+        return f"{claim} = {self.probability} over seeds; {test}: {self.verdict}"
 
 
 @dataclass
@@ -198,6 +304,12 @@ class CrossSeedStatistics:
                     "higher_is_better": e.higher_is_better,
                     "probability": [e.probability.value, e.probability.low, e.probability.high],
                     "runs": list(e.runs),
+                    "difference": e.test.difference,
+                    "p_better": e.test.p_better,
+                    "p_worse": e.test.p_worse,
+                    "p_two_sided": e.test.p_two_sided,
+                    "exact": e.test.exact,
+                    "testable": e.testable,
                     "significant": e.significant,
                 }
                 for e in self.improvements
@@ -284,7 +396,8 @@ def cross_seed_statistics(
                 )  # fmt: skip
             probability = _estimate(points["pair"], intervals["pair"])
             runs = (x.shape[0], y.shape[0])
-            improvements.append(Improvement(model, baseline, metric, directions[metric], probability, runs))
+            test = permutation_test(x, y, directions[metric], seed=seed)
+            improvements.append(Improvement(model, baseline, metric, directions[metric], probability, runs, test))
     return CrossSeedStatistics(values, estimates, improvements, confidence, reps)
 
 
