@@ -1,4 +1,4 @@
-"""The Ray backend against the local backend on the same jobs, on this machine (issue 13's speedup).
+"""The Ray backend against the local backend on the same jobs, on this machine (the speedup docs/scaling.md reports).
 
 Each round runs the same small set of FreeFlight jobs (SafeDQN-X and DQN-X training runs, then
 their evaluations) through ``LocalBackend(processes=N)`` and through ``RayBackend`` on a local Ray

@@ -6,9 +6,11 @@ where the model strongly prefers one action), and under a uniform attack at the 
 attack's measured frequency (the matched-frequency comparison of the paper).
 
 Models are trained on first use and saved under ``--models`` (default ``examples/models``);
-later runs load them.
+later runs load them. The first run trains about 180,000 steps in all (a few minutes on 2 CPU
+cores); ``--short`` trains a tenth of that (models that balance less well, saved apart) and plays
+fewer episodes, to see the script work in well under a minute.
 
-    python examples/attack_any_sb3_model.py [--episodes 20] [--epsilons 0.01 0.05 0.1 0.2]
+    python examples/attack_any_sb3_model.py [--episodes 20] [--epsilons 0.01 0.05 0.1 0.2] [--short]
 """
 
 import argparse
@@ -16,6 +18,7 @@ import os
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from sb3_contrib import QRDQN
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.env_util import make_vec_env
@@ -43,11 +46,13 @@ RECIPES = {
 }
 
 
-def load_or_train(folder: str, seed: int) -> dict:
+def load_or_train(folder: str, seed: int, short: bool = False) -> dict:
     os.makedirs(folder, exist_ok=True)
     models = {}
     for name, (cls, kwargs, steps) in RECIPES.items():
-        path = os.path.join(folder, f"cartpole_{name.lower().replace('-', '')}.zip")
+        if short:  # a tenth of the budget (the replay warm-up shrinks with it), under its own file name
+            steps, kwargs = steps // 10, {**kwargs, "learning_starts": 100} if "learning_starts" in kwargs else kwargs
+        path = os.path.join(folder, f"cartpole_{name.lower().replace('-', '')}{'_short' if short else ''}.zip")
         if os.path.exists(path):
             models[name] = cls.load(path)
         else:
@@ -75,8 +80,10 @@ def play(model, episodes: int, seed: int, perturbation=None, timing=None) -> tup
 
 
 # 3. The table: model x timing x epsilon -> mean return and attack frequency.
-def main(episodes: int, epsilons: list[float], beta: float, models_folder: str, seed: int) -> None:
-    models = load_or_train(models_folder, seed)
+def main(episodes: int, epsilons: list[float], beta: float, models_folder: str, seed: int, short: bool = False) -> None:
+    # The networks are small: one torch thread trains as fast, and more threads slow a busy machine down many times over.
+    th.set_num_threads(1)
+    models = load_or_train(models_folder, seed, short)
     print(f"\nCartPole-v1, {episodes} episodes per row, FGSM on the model's action scores (seed {seed})")
     print(f"{'model':<7} {'timing':<28} {'epsilon':>7} {'return':>8} {'attack freq.':>12}")
     for name, model in models.items():
@@ -98,5 +105,8 @@ if __name__ == "__main__":
     parser.add_argument("--beta", type=float, default=0.2)
     parser.add_argument("--models", default="examples/models")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--short", action="store_true", help="train a tenth of the budget, play 4 episodes at one epsilon")
     args = parser.parse_args()
-    main(args.episodes, args.epsilons, args.beta, args.models, args.seed)
+    if args.short:
+        args.episodes, args.epsilons = min(args.episodes, 4), args.epsilons[-1:]
+    main(args.episodes, args.epsilons, args.beta, args.models, args.seed, args.short)

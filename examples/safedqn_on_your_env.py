@@ -18,6 +18,7 @@ import argparse
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from stable_baselines3 import DQN
 
 from sb3_safedqn import SafeDQN
@@ -40,6 +41,8 @@ def make_env() -> gym.Env:
 
 
 def main(steps: int, seed: int) -> None:
+    # The networks are small: one torch thread trains as fast, and more threads slow a busy machine down many times over.
+    th.set_num_threads(1)
     # 1. The same hyperparameters for both (a standard CartPole DQN setting).
     hyperparameters = dict(
         learning_rate=1e-3, buffer_size=50_000, learning_starts=1000, batch_size=64, gamma=0.99, train_freq=4,

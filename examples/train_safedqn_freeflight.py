@@ -19,6 +19,7 @@ matplotlib.use("Agg")
 import freeflight  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import torch as th  # noqa: E402
 from freeflight import ACTION_NAMES, FreeFlightEnv, FreeFlightVecEnv  # noqa: E402
 from freeflight.rendering import draw_airspace  # noqa: E402
 from stable_baselines3.common.vec_env import VecMonitor  # noqa: E402
@@ -36,6 +37,8 @@ SETTINGS = load_settings("safedqn")
 
 def main(timesteps: int, seed: int, out: str) -> None:
     os.makedirs(out, exist_ok=True)
+    # The networks are small: one torch thread trains as fast, and more threads slow a busy machine down many times over.
+    th.set_num_threads(1)
 
     # 1. Train. 16 FreeFlight envs stepped together; every reset draws 3-25 routes. The env reports
     #    the safety part of each reward in info["safety_reward"], which is all SafeDQN needs.

@@ -433,7 +433,7 @@ def test_integer_observations_keep_their_dtype():
 
 
 def test_numpy_scalars_are_numbers():
-    # Issue 12, case 6: numpy scalars were refused as "must be a finite number".
+    # Case 6 of docs/reliability.md: numpy scalars were refused as "must be a finite number".
     fgsm = FGSM(np.float32(0.1))
     pgd = PGD(np.float64(0.2), steps=np.int64(5), step_size=np.float32(0.05))
     uniform, strategic = Uniform(np.float64(0.5)), StrategicallyTimed(np.float32(0.1), temperature=np.int64(2))
@@ -468,7 +468,7 @@ def test_non_numbers_are_refused(make, match):
 
 
 def test_action_groups_are_checked_against_the_model_when_the_attack_is_built():
-    # Issue 12, case 5: action_groups=[[0, 99]] was accepted and failed with an IndexError on first use.
+    # Case 5 of docs/reliability.md: action_groups=[[0, 99]] was accepted and failed with an IndexError on first use.
     model = DQN("MlpPolicy", SplitRewardEnv(), buffer_size=10)  # Discrete(3)
     with pytest.raises(ValueError, match=r"name actions \[99\], outside the model's Discrete\(3\)"):
         VecAttack(vec(SplitRewardEnv), model, FGSM(0.1), StrategicallyTimed(0.1, action_groups=[[0, 99]]))
@@ -478,7 +478,7 @@ def test_action_groups_are_checked_against_the_model_when_the_attack_is_built():
 
 
 def test_a_gymnasium_env_is_refused_with_the_way_to_a_vec_env():
-    # Issue 12, case 7: "'TimeLimit' object has no attribute 'num_envs'".
+    # Case 7 of docs/reliability.md: "'TimeLimit' object has no attribute 'num_envs'".
     env = gym.make("CartPole-v1")
     model = DQN("MlpPolicy", env, buffer_size=10)
     # \w*: once rl_zoo3 is imported (the zoo tests do), gymnasium's TimeLimit is its PatchedTimeLimit.

@@ -2,8 +2,8 @@
 
 Each case is ``(id, call, error, fragment)``: ``call()`` must raise exactly ``error`` (not a
 subclass, not a parent) with ``fragment`` in its message, the part that names what is wrong. The
-promises this table checks are listed in docs/reliability.md. Cases marked "issue 12, case N" are
-the inputs of issue 12 that gave an obscure error before.
+promises this table checks are listed in docs/reliability.md. Cases marked "case N" are
+the inputs that once gave an obscure error (docs/reliability.md lists them).
 """
 
 from __future__ import annotations
@@ -217,7 +217,7 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
     ("safedqn-threshold-bool", lambda: safedqn(safety_threshold=True), ValueError,
      "safety_threshold must be a rule name, a number or a callable; got True"),
     ("safedqn-threshold-list", lambda: safedqn(safety_threshold=[0.1]), ValueError, "got list"),
-    ("safedqn-threshold-callable-returns-str (issue 12, case 4)", lambda: predicted(safety_threshold=lambda q: "low"),
+    ("safedqn-threshold-callable-returns-str (case 4)", lambda: predicted(safety_threshold=lambda q: "low"),
      TypeError, "a callable safety_threshold must return a real number or a tensor"),
     ("safedqn-threshold-callable-wrong-shape", lambda: predicted(safety_threshold=lambda q: th.zeros(5)), ValueError,
      "must return a scalar or one value per observation (shape (1,)), got shape (5,)"),
@@ -230,7 +230,7 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
      "bootstrap must be one of ('joint', 'independent'), got 'both'"),
     ("safedqn-n-steps", lambda: safedqn(n_steps=3), ValueError, "SafeDQN supports n_steps=1 only (got 3)"),
     ("safedqn-box-actions-env", lambda: safedqn(BoxActionEnv()), ValueError, "SafeDQN needs a Discrete action space"),
-    ("safedqn-box-actions-env-id (issue 12, case 8)", lambda: safedqn("Pendulum-v1"), ValueError,
+    ("safedqn-box-actions-env-id (case 8)", lambda: safedqn("Pendulum-v1"), ValueError,
      "SafeDQN needs a Discrete action space"),
     ("safedqn-safe-exploration-string", lambda: safedqn(safe_exploration="no"), ValueError,
      "safe_exploration must be a bool (True or False), got 'no'"),
@@ -263,7 +263,7 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
     ("safedqn-learn-float", lambda: safedqn().learn(100.5), ValueError, "total_timesteps must be an int, got 100.5"),
     ("safedqn-learn-missing-safety-key", lambda: learned(NoSafetyKeyEnv()), SafetyRewardError,
      "info of env 0 has no safety reward under 'safety_reward'"),
-    ("safedqn-learn-positive-safety (issue 12, case 11)", lambda: learned(PositiveSafetyEnv()), SafetyRewardError,
+    ("safedqn-learn-positive-safety (case 11)", lambda: learned(PositiveSafetyEnv()), SafetyRewardError,
      "but the safety part of the reward must be <= 0"),
     ("safedqn-predict-shape", lambda: safedqn().predict(np.zeros(5, np.float32)), ValueError,
      "Unexpected observation shape (5,)"),
@@ -277,13 +277,13 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
      "is not a complete saved model: it lacks ['policy.pth']"),
     ("safedqn-load-missing-file", lambda: SafeDQN.load(Files.folder / "nowhere.zip"), FileNotFoundError,
      "No such file or directory"),
-    ("safedqn-load-a-dqn-file (issue 12, case 9)", lambda: SafeDQN.load(dqn_file()), ValueError,
+    ("safedqn-load-a-dqn-file (case 9)", lambda: SafeDQN.load(dqn_file()), ValueError,
      "does not hold a SafeDQN model"),
     ("safedqn-load-bad-threshold", lambda: SafeDQN.load(safedqn_file(), safety_threshold="biggest"), ValueError,
      "unknown safety_threshold 'biggest'"),
-    ("dqn-load-of-safedqn-then-learn (issue 12, case 10)", safedqn_loaded_by_dqn_then_learn, TypeError,
+    ("dqn-load-of-safedqn-then-learn (case 10)", safedqn_loaded_by_dqn_then_learn, TypeError,
      "a SafeQNetwork cannot be trained through forward()"),
-    ("safedqn-load-replay-buffer-of-dqn (issue 12, case 1)", dqn_buffer_loaded_into_safedqn, ValueError,
+    ("safedqn-load-replay-buffer-of-dqn (case 1)", dqn_buffer_loaded_into_safedqn, ValueError,
      "holds no safety rewards"),
     ("safedqn-load-replay-buffer-other-key", buffer_with_another_key_loaded, ValueError,
      "stored info['cost'], but this model reads info['safety_reward']"),
@@ -319,9 +319,9 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
     ("buffer-add-bool", lambda: buffer_add(safety=False), SafetyRewardError, "must be a finite real number, got False"),
     ("buffer-add-positive", lambda: buffer_add(safety=0.5), SafetyRewardError,
      "is 0.5, but the safety part of the reward must be <= 0"),
-    ("buffer-add-beyond-float32 (issue 12, case 2)", lambda: buffer_add(safety=-1e39, reward=-1e39), SafetyRewardError,
+    ("buffer-add-beyond-float32 (case 2)", lambda: buffer_add(safety=-1e39, reward=-1e39), SafetyRewardError,
      "beyond float32's finite range"),
-    ("buffer-add-reward-beyond-float32 (issue 12, case 2)", lambda: buffer_add(safety=0.0, reward=1e39), ValueError,
+    ("buffer-add-reward-beyond-float32 (case 2)", lambda: buffer_add(safety=0.0, reward=1e39), ValueError,
      "the reward of env 0 is 1e+39; the replay buffer stores rewards as float32"),
     ("buffer-add-goal-part-beyond-float32", lambda: buffer_add(safety=-3e38, reward=3e38), ValueError,
      "the goal part of the reward of env 0"),
@@ -409,11 +409,11 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
     ("strategic-groups-float", lambda: StrategicallyTimed(0.1, action_groups=[[0, 1.5]]), ValueError, "got [[0, 1.5]]"),
     ("strategic-groups-bool", lambda: StrategicallyTimed(0.1, action_groups=[[True]]), ValueError, "got [[True]]"),
     ("strategic-groups-string", lambda: StrategicallyTimed(0.1, action_groups="01"), ValueError, "got '01'"),
-    ("strategic-groups-outside-the-model (issue 12, case 5)",
+    ("strategic-groups-outside-the-model (case 5)",
      lambda: attack(timing=StrategicallyTimed(0.1, action_groups=[[0, 99]])), ValueError,
      "action_groups [[0, 99]] name actions [99], outside the model's Discrete(3) (indices 0..2)"),
     # --- VecAttack
-    ("attack-gym-env (issue 12, case 7)", lambda: attack(venv=gym.make("CartPole-v1"), model=dqn(gym.make("CartPole-v1"))),
+    ("attack-gym-env (case 7)", lambda: attack(venv=gym.make("CartPole-v1"), model=dqn(gym.make("CartPole-v1"))),
      TypeError, "TimeLimit. Make one from a Gymnasium env with DummyVecEnv([lambda: env])"),
     ("attack-target-safety-of-dqn", lambda: attack(target="safety"), ValueError,
      "target 'safety' is not available for DQN; its targets: ['total']"),
@@ -569,7 +569,7 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
      "actions must be 3 ints in Discrete(9), got shape (2,)"),
     ("vec-actions-float", lambda: vec_stepped(FreeFlightVecEnv(2), np.array([0.5, 1.0])), ValueError,
      "got shape (2,) and dtype float64"),
-    ("vec-state-before-reset (issue 12, case 12)", lambda: FreeFlightVecEnv(2).get_attr("ownship_state"), AttributeError,
+    ("vec-state-before-reset (case 12)", lambda: FreeFlightVecEnv(2).get_attr("ownship_state"), AttributeError,
      "'ownship_state' is the state of an episode; call reset() first"),
     ("vec-get-attr-unknown", lambda: FreeFlightVecEnv(2).get_attr("wind"), AttributeError,
      "FreeFlightVecEnv.get_attr has no 'wind'"),

@@ -109,7 +109,7 @@ def test_confidence_intervals():
 
 
 def test_no_bootstrap_gives_no_intervals():
-    # Issue 12, case 3: n_bootstrap=0 was an IndexError. It now means "no intervals".
+    # Case 3 of docs/reliability.md: n_bootstrap=0 was an IndexError. It now means "no intervals".
     m = evaluate_safety(Constant(), ScriptedEnv(), seeds=range(4), n_bootstrap=0)
     assert m.ci == {} and m.as_dict()["ci"] == {}
     assert m.collision_rate == 0.25

@@ -636,3 +636,19 @@ def test_a_loaded_replay_buffer_gives_the_p_percent_margins_their_scale(tmp_path
     assert fresh.largest_safety_penalty == 0.0 and fresh.policy.threshold_rule.margin == float("inf")
     fresh.load_replay_buffer(tmp_path / "buffer")
     assert fresh.largest_safety_penalty == 0.5 and fresh.policy.threshold_rule.margin == pytest.approx(0.025)
+
+
+# ----------------------------------------------------------------------------- progress without a terminal
+def test_progress_bar_prints_plain_lines_when_stdout_is_not_a_terminal(capsys):
+    from sb3_safedqn import RobustDQN
+    from sb3_safedqn.common.progress import ProgressLines, progress_callback
+
+    SafeDQN("MlpPolicy", SplitRewardEnv(), **SMALL).learn(200, progress_bar=True)
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[SafeDQN]")]
+    assert len(lines) == 10 and lines[0].startswith("[SafeDQN] 20 transitions (10% of this learn)")
+    assert lines[-1].startswith("[SafeDQN] 200 transitions (100% of this learn)")
+    RobustDQN("MlpPolicy", SplitRewardEnv(), **SMALL).learn(100, progress_bar=True)
+    assert capsys.readouterr().out.count("[RobustDQN]") == 10
+    assert isinstance(progress_callback(), ProgressLines)  # pytest's captured stdout is no terminal
+    with pytest.raises(ValueError, match="every must be a finite number > 0"):
+        ProgressLines(0.0)

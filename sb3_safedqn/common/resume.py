@@ -20,6 +20,7 @@ see "Save, load and resume" in docs/safedqn.md.
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 import numpy as np
@@ -31,6 +32,7 @@ from stable_baselines3.common.utils import should_collect_more_steps
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_safedqn.common.dqn_arguments import check_learn_budget
+from sb3_safedqn.common.progress import ProgressLines
 
 #: The locals of SB3's ``collect_rollouts`` that finishing a step early reads.
 _STEP_LOCALS = ("replay_buffer", "buffer_actions", "new_obs", "rewards", "dones", "infos", "num_collected_steps")
@@ -87,6 +89,10 @@ class ResumableOffPolicy:
         elif callback is not None and not isinstance(callback, BaseCallback):
             callback = ConvertCallback(callback)
         chain: list[BaseCallback] = [_FinishStep()] if callback is None else [_FinishStep(), callback]
+        if progress_bar and not sys.stdout.isatty():
+            # A rich progress bar writes nothing to a log file or a pipe until the end: print plain lines there.
+            chain.append(ProgressLines())
+            progress_bar = False
         return super()._init_callback(chain, progress_bar)  # type: ignore[misc]
 
     def collect_rollouts(

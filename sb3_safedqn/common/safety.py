@@ -1,6 +1,6 @@
 """The safety-threshold rule and the reward-split protocol.
 
-The rule (DESIGN.md, "SafeDQN: the paper's rule, made precise"): with a threshold delta(x), the safe
+The rule (the paper's, made precise): with a threshold delta(x), the safe
 set is S = {u : Q_safety(x, u) >= delta(x)} and the action is argmax over S of Q_goal + Q_safety.
 
 A computed threshold (every string rule) never exceeds max_u Q_safety(x, u), so its safe set always

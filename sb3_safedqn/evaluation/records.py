@@ -1,6 +1,6 @@
 """What one evaluation records: the outcome keys it reads, per-episode records, and the metrics.
 
-Outcome keys (DESIGN.md, "Metrics"; each may be None where the env does not report it):
+Outcome keys (the paper's Table 1 metrics read them; each may be None where the env does not report it):
 
 * ``collision_key``: the info flag of a collision, read at the last step of each episode;
 * ``success_key``: the info flag of reaching the goal, read at the last step;
