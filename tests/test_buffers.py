@@ -7,7 +7,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_safedqn import SafeDQN, SafetyRewardError
-from sb3_safedqn.common.buffers import SafetyDictReplayBuffer, SafetyReplayBuffer
+from sb3_safedqn.common.buffers import SafetyDictReplayBuffer, SafetyNStepReplayBuffer, SafetyReplayBuffer
 from tests.envs import SplitRewardEnv
 
 OBS_SPACE = spaces.Box(-10.0, 10.0, (3,), np.float32)
@@ -179,3 +179,82 @@ def test_a_refused_replay_buffer_leaves_the_model_working(tmp_path):
     assert model.replay_buffer is buffer
     model.learn(20, reset_num_timesteps=False)  # trains on its own buffer, as before
     assert model.replay_buffer.pos == 40
+
+
+# ----------------------------------------------------------------------------- n-step returns of both parts
+def _nstep_buffer(rows, n_steps=3, gamma=0.5, size=20):
+    """A one-env n-step buffer holding ``rows``: (goal part, safety part, terminated, truncated) per step;
+    observation i is [i], so that next_observations tell which step a window ended at."""
+    space = spaces.Box(-1e3, 1e3, (1,), np.float32)
+    buffer = SafetyNStepReplayBuffer(size, space, spaces.Discrete(2), n_steps=n_steps, gamma=gamma)
+    for i, (goal, safety, terminated, truncated) in enumerate(rows):
+        info = {"safety_reward": safety, "TimeLimit.truncated": truncated}
+        buffer.add(np.array([[i]], np.float32), np.array([[i + 1]], np.float32), np.array([[0]]),
+                   np.array([goal + safety], np.float32), np.array([terminated or truncated]), [info])  # fmt: skip
+    return buffer
+
+
+def test_n_step_returns_of_both_parts_match_a_hand_computation():
+    g = 0.5
+    #        goal   safety  terminated truncated
+    rows = [(0.1, 0.0, False, False),   # 0
+            (0.2, -0.5, False, False),  # 1
+            (0.3, 0.0, False, False),   # 2
+            (1.0, 0.0, True, False),    # 3: the goal, terminal
+            (0.1, -1.0, False, False),  # 4
+            (0.2, 0.0, False, True),    # 5: truncated at the step limit
+            (0.4, -0.5, False, False),  # 6
+            (0.5, 0.0, False, False),   # 7
+            (0.6, -1.0, False, False),  # 8: the last step written (its episode still runs)
+            ]  # fmt: skip
+    buffer = _nstep_buffer(rows, gamma=g)
+    samples = buffer._get_samples(np.array([0, 2, 3, 4, 6, 7]))
+    expected = {  # start: (goal return, safety return, steps in the window, done)
+        0: (0.1 + g * 0.2 + g**2 * 0.3, g * -0.5, 3, 0.0),
+        2: (0.3 + g * 1.0, 0.0, 2, 1.0),  # the termination ends the window: no bootstrap
+        3: (1.0, 0.0, 1, 1.0),
+        4: (0.1 + g * 0.2, -1.0, 2, 0.0),  # the truncation ends it: bootstrap from s_6
+        6: (0.4 + g * 0.5 + g**2 * 0.6, -0.5 + g**2 * -1.0, 3, 0.0),
+        7: (0.5 + g * 0.6, g * -1.0, 2, 0.0),  # the write position ends it
+    }
+    for row, start in enumerate([0, 2, 3, 4, 6, 7]):
+        goal, safety, steps, done = expected[start]
+        assert samples.goal_rewards[row, 0].item() == pytest.approx(goal, abs=1e-6), start
+        assert samples.safety_rewards[row, 0].item() == pytest.approx(safety, abs=1e-6), start
+        assert samples.rewards[row, 0].item() == pytest.approx(goal + safety, abs=1e-6), start
+        assert samples.discounts[row, 0].item() == pytest.approx(g**steps), start
+        assert samples.dones[row, 0].item() == done, start
+        assert samples.next_observations[row, 0].item() == start + steps, start  # s_{t+k}
+        assert samples.observations[row, 0].item() == start
+    assert buffer.timeouts[8, 0] == 0  # the write position's temporary end is undone
+
+
+def test_one_step_windows_are_the_one_step_buffer():
+    rows = [(0.1 * i, -0.5 * (i % 3 == 0), i % 4 == 3, False) for i in range(12)]
+    one, plain = _nstep_buffer(rows, n_steps=1), SafetyReplayBuffer(20, spaces.Box(-1e3, 1e3, (1,), np.float32),
+                                                                     spaces.Discrete(2))  # fmt: skip
+    for i, (goal, safety, terminated, _truncated) in enumerate(rows):
+        plain.add(np.array([[i]], np.float32), np.array([[i + 1]], np.float32), np.array([[0]]),
+                  np.array([goal + safety], np.float32), np.array([terminated]), [{"safety_reward": safety}])  # fmt: skip
+    batch = np.arange(11)
+    a, b = one._get_samples(batch), plain._get_samples(batch)
+    for field in ("observations", "next_observations", "dones", "rewards", "goal_rewards", "safety_rewards"):
+        assert th.allclose(getattr(a, field), getattr(b, field)), field
+    assert th.allclose(a.discounts, th.full((11, 1), 0.5))
+
+
+def test_n_step_parts_follow_vec_normalize_like_the_one_step_buffer():
+    venv = VecNormalize(DummyVecEnv([SplitRewardEnv]), norm_obs=False, norm_reward=True, gamma=0.9)
+    model = SafeDQN("MlpPolicy", venv, n_steps=3, gamma=0.9, learning_starts=20, buffer_size=500, batch_size=8, seed=0)
+    model.learn(200)
+    buffer = model.replay_buffer
+    assert isinstance(buffer, SafetyNStepReplayBuffer) and buffer.n_steps == 3 and buffer.gamma == 0.9
+    np.random.seed(1)
+    samples = buffer.sample(64, env=venv)
+    np.random.seed(1)  # the same transitions, unscaled
+    raw = buffer.sample(64)
+    scale = float(1.0 / np.sqrt(venv.ret_rms.var + venv.epsilon))
+    assert raw.safety_rewards.min() < 0 and scale != pytest.approx(1.0)
+    assert th.allclose(samples.safety_rewards, raw.safety_rewards * scale, atol=1e-6)
+    assert th.allclose(samples.goal_rewards, raw.goal_rewards * scale, atol=1e-6)
+    assert th.allclose(samples.goal_rewards + samples.safety_rewards, samples.rewards, atol=1e-5)  # no clipping here

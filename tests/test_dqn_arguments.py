@@ -21,7 +21,7 @@ INF, NAN = float("inf"), float("nan")
 ACCEPTED = [
     ("learning_rate", 0.0), ("learning_rate", lambda progress: 1e-3 * progress), ("buffer_size", 1),
     ("learning_starts", 0), ("batch_size", 1), ("tau", 0.0), ("tau", 0.5), ("gamma", 0.0), ("gamma", 1.0),
-    ("train_freq", 1), ("train_freq", (2, "episode")), ("train_freq", (3, "step")), ("gradient_steps", -1),
+    ("train_freq", 1), ("train_freq", (2, "episode")), ("train_freq", (3, "step")), ("gradient_steps", -1), ("n_steps", 3),
     ("gradient_steps", 2), ("target_update_interval", 1), ("exploration_fraction", 0.0),
     ("exploration_initial_eps", 0.0), ("exploration_final_eps", 1.0), ("max_grad_norm", INF), ("max_grad_norm", 0.5),
     ("stats_window_size", 1), ("verbose", 2), ("seed", None), ("seed", 2**32 - 1), ("device", "cpu"),

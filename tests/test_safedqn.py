@@ -258,7 +258,7 @@ class NoSafetyKeyEnv(SplitRewardEnv):
     "kwargs, match",
     [
         ({"bootstrap": "both"}, "bootstrap"),
-        ({"n_steps": 3}, "n_steps"),
+        ({"n_steps": 0}, "n_steps must be an int >= 1"),
         ({"safety_threshold": "avg"}, "safety_threshold"),
         ({"safety_key": ""}, "safety_key"),
         ({"exploration_final_eps": -0.1}, "exploration_final_eps"),
@@ -652,3 +652,57 @@ def test_progress_bar_prints_plain_lines_when_stdout_is_not_a_terminal(capsys):
     assert isinstance(progress_callback(), ProgressLines)  # pytest's captured stdout is no terminal
     with pytest.raises(ValueError, match="every must be a finite number > 0"):
         ProgressLines(0.0)
+
+
+
+# ----------------------------------------------------------------------------- n-step returns
+@pytest.mark.parametrize("bootstrap", ["joint", "independent"])
+def test_n_step_targets_discount_both_heads_bootstrap_by_the_windows_length(bootstrap):
+    from sb3_safedqn.common.buffers import SafetyNStepReplayBuffer
+
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=9), n_steps=3, gamma=0.9, bootstrap=bootstrap, **SMALL)
+    assert isinstance(model.replay_buffer, SafetyNStepReplayBuffer)
+    data = _batch(model)
+    assert set(np.round(data.discounts.flatten().tolist(), 6)) <= {0.9, 0.81, 0.729}
+    assert (data.discounts < 0.8).any()
+    losses = safe_td_losses(model.q_net, model.q_net_target, data, data.discounts, bootstrap)
+    with th.no_grad():
+        online_next = model.q_net.q_values(data.next_observations)
+        target_next = model.q_net_target.q_values(data.next_observations)
+        if bootstrap == "joint":
+            a_next = safe_greedy(online_next.q_goal, online_next.q_safety, model.policy.threshold_rule).actions[:, None]
+            next_goal, next_safety = target_next.q_goal.gather(1, a_next), target_next.q_safety.gather(1, a_next)
+        else:
+            next_goal = target_next.q_goal.max(dim=1, keepdim=True).values
+            next_safety = target_next.q_safety.max(dim=1, keepdim=True).values
+        goal_target = data.goal_rewards + (1 - data.dones) * data.discounts * next_goal
+        safety_target = data.safety_rewards + (1 - data.dones) * data.discounts * next_safety
+    current = model.q_net.q_values(data.observations)
+    actions = data.actions.long()
+    expected_goal = th.nn.functional.smooth_l1_loss(current.q_goal.gather(1, actions), goal_target)
+    expected_safety = th.nn.functional.smooth_l1_loss(current.q_safety.gather(1, actions), safety_target)
+    assert losses.goal_loss.item() == pytest.approx(expected_goal.item(), rel=1e-5)
+    assert losses.safety_loss.item() == pytest.approx(expected_safety.item(), rel=1e-5)
+
+
+def test_n_step_models_save_load_resume_and_take_the_other_options(tmp_path):
+    from sb3_safedqn.common.buffers import SafetyNStepReplayBuffer
+    from sb3_safedqn.robust import SARegularizer
+
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(), n_steps=4, **SMALL).learn(150)
+    model.save(tmp_path / "m")
+    model.save_replay_buffer(tmp_path / "buffer")
+    loaded = SafeDQN.load(tmp_path / "m", env=SplitRewardEnv())
+    assert loaded.n_steps == 4 and isinstance(loaded.replay_buffer, SafetyNStepReplayBuffer)
+    loaded.load_replay_buffer(tmp_path / "buffer")
+    assert loaded.replay_buffer.n_steps == 4 and loaded.replay_buffer.pos == model.replay_buffer.pos
+    loaded.learn(50, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 200
+    callable_rule = SafeDQN("MlpPolicy", SplitRewardEnv(), n_steps=2, safety_threshold=lambda q: q.mean(dim=1), **SMALL)
+    assert callable_rule.learn(100).num_timesteps == 100
+    robust = SafeDQN("MlpPolicy", SplitRewardEnv(), n_steps=2, robust=SARegularizer(0.05), **SMALL)
+    assert robust.learn(100).num_timesteps == 100
+    with pytest.raises(ValueError, match="n_steps=3 needs a Box observation space"):
+        SafeDQN("MultiInputPolicy", DictSplitRewardEnv(), n_steps=3, **SMALL)
+    with pytest.raises(ValueError, match="n_steps must be an int >= 1"):
+        SafeDQN("MlpPolicy", SplitRewardEnv(), n_steps=0, **SMALL)

@@ -7,11 +7,11 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.buffers import DictReplayBuffer, NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import TensorDict
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_safedqn._checks import check_integer
+from sb3_safedqn._checks import check_integer, check_real
 from sb3_safedqn.common.safety import check_stored_rewards, extract_safety_rewards
 
 
@@ -92,9 +92,10 @@ class SafetyRewardStorage:
     def _reward_parts(
         self, batch_inds: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(total as SB3 normalises it, goal part, safety part), each of shape (batch, 1)."""
-        total = self.rewards[batch_inds, env_indices].reshape(-1, 1)
-        safety = self.safety_rewards[batch_inds, env_indices].reshape(-1, 1)
+        """(total as SB3 normalises it, goal part, safety part) at ``(batch_inds, env_indices)``; arrays of
+        indices of any shape give arrays of that shape (one per transition: (batch, 1); a window: (batch, n))."""
+        total = self.rewards[batch_inds, env_indices]
+        safety = self.safety_rewards[batch_inds, env_indices]
         goal = total - safety
         normalized_total = ReplayBuffer._normalize_reward(total, env)
         if env is not None and env.norm_reward:
@@ -120,7 +121,7 @@ class SafetyReplayBuffer(SafetyRewardStorage, ReplayBuffer):
             next_obs = self._normalize_obs(self.observations[(batch_inds + 1) % self.buffer_size, env_indices, :], env)
         else:
             next_obs = self._normalize_obs(self.next_observations[batch_inds, env_indices, :], env)
-        total, goal, safety = self._reward_parts(batch_inds, env_indices, env)
+        total, goal, safety = self._reward_parts(batch_inds[:, None], env_indices[:, None], env)
         data = (
             self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
             self.actions[batch_inds, env_indices, :],
@@ -147,7 +148,7 @@ class SafetyDictReplayBuffer(SafetyRewardStorage, DictReplayBuffer):
             {key: obs[batch_inds, env_indices, :] for key, obs in self.next_observations.items()}, env
         )
         assert isinstance(obs_, dict) and isinstance(next_obs_, dict)
-        total, goal, safety = self._reward_parts(batch_inds, env_indices, env)
+        total, goal, safety = self._reward_parts(batch_inds[:, None], env_indices[:, None], env)
         return SafetyDictReplayBufferSamples(
             observations={key: self.to_torch(obs) for key, obs in obs_.items()},
             actions=self.to_torch(self.actions[batch_inds, env_indices]),
@@ -159,3 +160,55 @@ class SafetyDictReplayBuffer(SafetyRewardStorage, DictReplayBuffer):
             goal_rewards=self.to_torch(goal),
             safety_rewards=self.to_torch(safety),
         )
+
+
+class SafetyNStepReplayBuffer(SafetyRewardStorage, NStepReplayBuffer):
+    """SB3's :class:`~stable_baselines3.common.buffers.NStepReplayBuffer`, plus the safety reward: the
+    n-step returns of the goal part and of the safety part, each summed on its own.
+
+    For a transition at step t, the window is steps t .. t + k - 1, where k is ``n_steps`` or less: it
+    ends at the first step whose episode terminated or was truncated (and before the buffer's write
+    position), as in SB3. Each part's return is sum_i gamma^i r_{t+i} over the window, the total's is
+    their sum (VecNormalize-scaled and clipped per step, as SB3 scales it), ``next_observations`` is
+    the observation after the window, ``dones`` is 1 only where the window ends in a termination, and
+    ``discounts`` is gamma^k, by which both heads' bootstrap values at s_{t+k} are discounted.
+
+    :param n_steps: the longest window (>= 1).
+    :param gamma: the discount factor.
+    :param safety_key: the ``info`` key holding the safety part of the reward.
+    """
+
+    def __init__(self, *args: Any, n_steps: int = 3, gamma: float = 0.99, safety_key: str = "safety_reward",
+                 **kwargs: Any) -> None:  # fmt: skip
+        super().__init__(*args, safety_key=safety_key, **kwargs)
+        self.n_steps = check_integer(n_steps, "n_steps", minimum=1)
+        self.gamma = check_real(gamma, "gamma", 0.0, 1.0, meaning="the discount factor")
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> SafetyReplayBufferSamples:  # type: ignore[override]
+        # Rewrites NStepReplayBuffer._get_samples (SB3 2.x) for two reward parts: the same windows, masks and
+        # discounts, line for line, with the goal and safety returns summed beside the total's.
+        env_indices = np.random.randint(0, self.n_envs, size=batch_inds.shape)
+        # The write position's step may belong to an episode that is still running: end windows there.
+        last_valid_index = self.pos - 1
+        original_timeout_values = self.timeouts[last_valid_index].copy()
+        self.timeouts[last_valid_index] = np.logical_or(original_timeout_values, np.logical_not(self.dones[last_valid_index]))
+        try:
+            indices = (batch_inds[:, None] + np.arange(self.n_steps)[None, :]) % self.buffer_size  # (batch, n)
+            columns = env_indices[:, None]
+            ended = np.logical_or(self.dones[indices, columns], self.timeouts[indices, columns])
+            end = np.where(ended.any(axis=1), ended.argmax(axis=1), self.n_steps - 1)  # last step of each window
+            mask = np.arange(self.n_steps)[None, :] <= end[:, None]
+            weights = (self.gamma ** np.arange(self.n_steps, dtype=np.float32))[None, :] * mask
+            total, goal, safety = (
+                (part * weights).sum(axis=1, keepdims=True).astype(np.float32)
+                for part in self._reward_parts(indices, columns, env)
+            )
+            discounts = (self.gamma ** mask.sum(axis=1, keepdims=True)).astype(np.float32)
+            last = (batch_inds + end) % self.buffer_size
+            next_obs = self._normalize_obs(self.next_observations[last, env_indices], env)
+            dones = (self.dones[last, env_indices] * (1.0 - self.timeouts[last, env_indices]))[:, None].astype(np.float32)
+        finally:
+            self.timeouts[last_valid_index] = original_timeout_values
+        obs = self._normalize_obs(self.observations[batch_inds, env_indices], env)
+        data = (obs, self.actions[batch_inds, env_indices], next_obs, dones, total, goal, safety, discounts)
+        return SafetyReplayBufferSamples(*tuple(map(self.to_torch, data)))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+import warnings
 import zipfile
 from collections.abc import Iterable
 from typing import Any, ClassVar, NamedTuple, TypeVar
@@ -23,6 +24,7 @@ from torch.nn import functional as F
 from sb3_safedqn._checks import check_bool
 from sb3_safedqn.common.buffers import (
     SafetyDictReplayBuffer,
+    SafetyNStepReplayBuffer,
     SafetyReplayBuffer,
     SafetyReplayBufferSamples,
     SafetyRewardStorage,
@@ -68,6 +70,8 @@ def safe_td_losses(
     safety rule and the target networks evaluate both heads there, so that Q_goal + Q_safety is the
     value of the policy that acts; with ``"independent"`` each head bootstraps from its own max.
 
+    :param gamma: the bootstrap's discount: a number, or one per sample, shape (batch, 1) (gamma^k for
+        n-step windows of k steps, the buffer's ``discounts``).
     :param fused: evaluate the networks fused or one member at a time (None: the networks' setting).
     """
     # Both heads are computed stacked, (2, batch, n_actions) with GOAL and SAFETY first, so that
@@ -125,8 +129,10 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         :class:`~sb3_safedqn.robust.AdversarialTraining` (TD losses on perturbed observations);
         None (default) trains as before. See docs/robustness.md.
 
-    See :class:`~stable_baselines3.dqn.DQN` for the other parameters. ``n_steps > 1`` is refused:
-    n-step returns would need the two reward streams accumulated separately. SafeDQN accepts every
+    See :class:`~stable_baselines3.dqn.DQN` for the other parameters. ``n_steps > 1`` gives n-step
+    returns as DQN's do, with each reward part summed on its own over the window
+    (:class:`~sb3_safedqn.common.buffers.SafetyNStepReplayBuffer`); the joint bootstrap evaluates both
+    heads at s_{t+n}, at the action the rule picks there. SafeDQN accepts every
     value DQN gives a meaning (``tau=0``, ``gradient_steps=-1``, an infinite ``max_grad_norm``, ...)
     and refuses, with a ``ValueError`` that names it, every value DQN breaks on or silently replaces
     (:mod:`sb3_safedqn.common.dqn_arguments`).
@@ -200,8 +206,6 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
             ),
             "SafeDQN",
         )
-        if n_steps != 1:
-            raise ValueError(f"SafeDQN supports n_steps=1 only (got {n_steps}): n-step returns would mix the reward parts")
         self.safety_key = safety_key
         self.bootstrap = bootstrap
         self.safe_exploration = check_bool(safe_exploration, "safe_exploration")
@@ -245,16 +249,30 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
                 f"got {getattr(self.policy_class, '__name__', self.policy_class)!r}"
             )
         if self.replay_buffer_class is None:
-            self.replay_buffer_class = (
-                SafetyDictReplayBuffer if isinstance(self.observation_space, spaces.Dict) else SafetyReplayBuffer
-            )
+            if isinstance(self.observation_space, spaces.Dict):
+                if self.n_steps > 1:
+                    raise ValueError(
+                        f"n_steps={self.n_steps} needs a Box observation space: SB3's n-step buffer does not support "
+                        "Dict observations"
+                    )
+                self.replay_buffer_class = SafetyDictReplayBuffer
+            elif self.n_steps > 1:
+                self.replay_buffer_class = SafetyNStepReplayBuffer
+            else:
+                self.replay_buffer_class = SafetyReplayBuffer
         elif not issubclass(self.replay_buffer_class, SafetyRewardStorage):
             raise ValueError(
-                f"SafeDQN needs a replay buffer that stores the safety reward (SafetyReplayBuffer, SafetyDictReplayBuffer "
-                f"or a subclass), got {self.replay_buffer_class.__name__}"
+                f"SafeDQN needs a replay buffer that stores the safety reward (SafetyReplayBuffer, SafetyNStepReplayBuffer, "
+                f"SafetyDictReplayBuffer or a subclass), got {self.replay_buffer_class.__name__}"
             )
+        n_step = issubclass(self.replay_buffer_class, SafetyNStepReplayBuffer)
+        if n_step:  # the model's n_steps and gamma, unless the buffer's own were given (a saved model has both)
+            self.replay_buffer_kwargs = {"n_steps": self.n_steps, "gamma": self.gamma, **self.replay_buffer_kwargs}
         self.replay_buffer_kwargs = {**self.replay_buffer_kwargs, "safety_key": self.safety_key}
-        super()._setup_model()
+        with warnings.catch_warnings():
+            if n_step:  # SB3 warns that n_steps is ignored with a custom buffer class: here it is the n-step one
+                warnings.filterwarnings("ignore", message=r"`n_steps=\d+` is ignored because a custom")
+            super()._setup_model()
         self._setup_robust()
 
     @property
@@ -320,7 +338,9 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
             robust = self._robust_batch(data.observations, bounds)  # type: ignore[arg-type]
             if robust is not None:  # adversarial training trains on perturbed observations
                 data = data._replace(observations=robust.observations)
-            losses = safe_td_losses(self.q_net, self.q_net_target, data, self.gamma, self.bootstrap)  # type: ignore[arg-type]
+            # With n-step returns each sample's bootstrap is discounted by gamma^k, k the steps its window holds.
+            gamma = self.gamma if data.discounts is None else data.discounts
+            losses = safe_td_losses(self.q_net, self.q_net_target, data, gamma, self.bootstrap)  # type: ignore[arg-type]
             loss = losses.goal_loss + losses.safety_loss
             if robust is not None and robust.loss is not None:
                 loss = loss + robust.loss
