@@ -21,8 +21,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 from freeflight import scenario as sc
+from freeflight.checks import checked_int
 from freeflight.scenario import NRoutes
-from freeflight.settings import FreeFlightSettings, _positive_int
+from freeflight.settings import FreeFlightSettings
 
 #: Reset options of a multi-agent scenario: the route count and the hand placement of the aircraft.
 MULTI_AGENT_OPTIONS = ("n_routes", "starts", "goals", "speeds", "headings")
@@ -44,7 +45,7 @@ class MultiAgentSettings(FreeFlightSettings):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        object.__setattr__(self, "n_aircraft", _positive_int("n_aircraft", self.n_aircraft))
+        object.__setattr__(self, "n_aircraft", checked_int("n_aircraft", self.n_aircraft, minimum=1))
         if self.observation != "knn":
             raise ValueError(
                 f"a multi-agent env observes the k nearest other aircraft: observation must be 'knn', got {self.observation!r}"

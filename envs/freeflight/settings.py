@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
-import math
-import numbers
 from dataclasses import dataclass, fields
 from functools import cached_property
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from freeflight import scenario as sc
+from freeflight.checks import checked_bool, checked_finite, checked_int
 from freeflight.scenario import NRoutes
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 OBSERVATION_MODES = ("knn", "global")
 #: The reward settings: each must be a finite real number (not a bool).
@@ -57,30 +59,25 @@ class FreeFlightSettings:
                 f"observation='global' lists every intruder, so it needs a fixed int n_routes; got the range {self.n_routes!r}"
             )
         for name in ("k_neighbors", "action_repeat", "max_steps"):
-            set_field(self, name, _positive_int(name, getattr(self, name)))
-        set_field(self, "route_seed", _int("route_seed", self.route_seed))
-        noise = self.noise
-        if not (_is_real(noise) and math.isfinite(noise) and noise >= 0):
-            raise ValueError(f"noise must be a finite scale >= 0 (0 disables noise, 1 is the paper's), got {noise!r}")
-        set_field(self, "noise", float(noise))
+            set_field(self, name, checked_int(name, getattr(self, name), minimum=1))
+        set_field(self, "route_seed", checked_int("route_seed", self.route_seed))
+        scale = "a finite scale >= 0 (0 disables noise, 1 is the paper's)"
+        noise = checked_finite("noise", self.noise, scale)
+        if noise < 0:
+            raise ValueError(f"noise must be {scale}, got {self.noise!r}")
+        set_field(self, "noise", noise)
         for name in REWARD_SETTINGS:
-            value = getattr(self, name)
-            if not (_is_real(value) and math.isfinite(value)):
-                raise ValueError(f"{name} must be a finite number (int or float, not bool), got {value!r}")
-            set_field(self, name, float(value))
+            set_field(self, name, checked_finite(name, getattr(self, name)))
         for name in SAFETY_REWARD_SETTINGS:
             if getattr(self, name) > 0:
                 raise ValueError(
                     f"{name} is a safety reward and must be <= 0 (the reward-split protocol), got {getattr(self, name)}"
                 )
         for name in ("relative_positions", "random_routes"):
-            value = getattr(self, name)
-            if not isinstance(value, (bool, np.bool_)):
-                raise ValueError(f"{name} must be a bool, got {value!r}")
-            set_field(self, name, bool(value))
+            set_field(self, name, checked_bool(name, getattr(self, name)))
 
     @classmethod
-    def from_kwargs(cls, **kwargs: Any) -> FreeFlightSettings:
+    def from_kwargs(cls, **kwargs: Any) -> Self:
         """Build the settings from env keyword arguments; an unknown one is a ``TypeError`` that lists the known ones."""
         unknown = sorted(set(kwargs) - {f.name for f in fields(cls)})
         if unknown:
@@ -110,22 +107,6 @@ class FreeFlightSettings:
     def catalogue(self) -> np.ndarray:
         """The 25-route catalogue drawn from ``route_seed``."""
         return sc.route_catalogue(self.route_seed)
-
-
-def _is_real(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
-
-
-def _int(name: str, value: Any) -> int:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"{name} must be an int, got {value!r}")
-    return int(value)
-
-
-def _positive_int(name: str, value: Any) -> int:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-    return int(value)
 
 
 class Setting:
