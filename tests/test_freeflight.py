@@ -319,14 +319,28 @@ def test_state_before_reset_is_a_clear_error():
 
 
 def test_env_survives_pickle_and_deepcopy():
+    """A copy plays on exactly as the original does (a copy once kept stale views of its intruders' positions)."""
     import copy
     import pickle
+
+    from freeflight import FreeFlightVecEnv
 
     env = FreeFlightEnv(n_routes=5)
     env.reset(seed=3)
     env.step(KEEP)
-    for clone in (copy.deepcopy(env), pickle.loads(pickle.dumps(env))):
-        np.testing.assert_array_equal(clone.step(KEEP)[0], copy.deepcopy(env).step(KEEP)[0])
+    clones = [copy.deepcopy(env), pickle.loads(pickle.dumps(env))]
+    for _ in range(30):
+        expected = env.step(KEEP)[0]
+        for clone in clones:
+            np.testing.assert_array_equal(clone.step(KEEP)[0], expected)
+    venv = FreeFlightVecEnv(2, n_routes=5)
+    venv.seed(3)
+    venv.reset()
+    vec_clones = [copy.deepcopy(venv), pickle.loads(pickle.dumps(venv))]
+    for _ in range(30):
+        expected = venv.step(np.full(2, KEEP))[0]
+        for clone in vec_clones:
+            np.testing.assert_array_equal(clone.step(np.full(2, KEEP))[0], expected)
 
 
 @pytest.mark.parametrize("action", [9, -1, 1.5, "4", None, np.array([1, 2])])

@@ -104,3 +104,18 @@ def test_nearest_slots_is_the_stable_sort_whatever_the_shape(rows, slots, k, see
     order = np.argsort(distances, axis=1, kind="stable")
     expected = order[np.arange(rows)[:, None], np.minimum(np.arange(k)[None, :], counts[:, None] - 1)]
     np.testing.assert_array_equal(nearest_slots(distances, counts, k), expected)
+
+
+@settings(max_examples=examples(60), deadline=None)
+@given(slots=st.integers(1, 30), k=st.integers(1, 6), seed=st.integers(0, 2**32 - 1), ties=st.booleans())
+def test_nearest_of_one_is_nearest_slots_for_one_row(slots, k, seed, ties):
+    """The single env picks its neighbours in Python floats; it must pick the slots the arrays pick."""
+    from freeflight.dynamics import FAR
+    from freeflight.observation import nearest_of_one, nearest_slots
+
+    rng = np.random.default_rng(seed)
+    distances = rng.integers(0, 4, slots).astype(float) if ties else rng.random(slots) * 800
+    count = int(rng.integers(1, slots + 1))
+    distances[count:] = FAR
+    expected = nearest_slots(distances[None, :], np.array([count]), k)[0]
+    assert nearest_of_one(distances.tolist(), count, k) == expected.tolist()

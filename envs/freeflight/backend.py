@@ -58,6 +58,15 @@ class ArrayMath:
         return rows.reshape(-1)[np.arange(0, rows.size, width) + rows.argmin(axis=1)].reshape(a.shape[:-1])
 
 
+def _minimum(a: float, b: float) -> float:
+    # The builtin min(a, b), which returns a unless b < a, without its generic argument handling (5x slower).
+    return b if b < a else a
+
+
+def _maximum(a: float, b: float) -> float:
+    return b if b > a else a  # the builtin max(a, b)
+
+
 def _where(condition: bool, a: Any, b: Any) -> Any:
     return a if condition else b
 
@@ -75,14 +84,14 @@ def _identity(a: Any) -> Any:
 
 
 def _row_min(a: np.ndarray) -> float:
-    return min(a.ravel().tolist())  # for a row of a few dozen, much cheaper than NumPy's reduction
+    return min(a.tolist())  # for one row (1-D) of a few dozen, much cheaper than NumPy's reduction
 
 
 class ScalarMath:
     """The rules' operations on Python floats and bools (``xp`` for one aircraft)."""
 
-    minimum = staticmethod(min)
-    maximum = staticmethod(max)
+    minimum = staticmethod(_minimum)
+    maximum = staticmethod(_maximum)
     mod = staticmethod(operator.mod)
     cos = staticmethod(math.cos)
     sin = staticmethod(math.sin)

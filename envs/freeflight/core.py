@@ -1,28 +1,38 @@
-"""The FreeFlight core: independent airspaces, each one controlled aircraft (the ownship) among route
-traffic, and the one step loop that plays them by the rules.
+"""The FreeFlight core: the one decision loop, and the airspaces of one controlled aircraft (the ownship)
+among route traffic that it plays.
 
+:func:`play_decision` plays one decision (``action_repeat`` env steps) of any controlled aircraft
+(:mod:`freeflight.aircraft`) among any others, by the rules: the dynamics (:mod:`freeflight.dynamics`),
+the outcome and reward rules and their sums over the repeat (:mod:`freeflight.rules`).
 :class:`FreeFlightCore` holds ``n_rows`` airspaces in arrays (:class:`~freeflight.FreeFlightVecEnv`);
 :class:`SingleFlightCore` holds one, its ownship in Python floats (:class:`~freeflight.FreeFlightEnv`).
-Both run the same :meth:`FreeFlightCore.step` and observation code, on the shared pieces: the dynamics
-(:mod:`freeflight.dynamics`), the outcome and reward rules (:mod:`freeflight.rules`), the observation
+Both are composed of the same pieces: the aircraft, the route traffic, the observation writers
 (:mod:`freeflight.observation`), the info schema (:mod:`freeflight.info`) and the scenario drawing
-(:mod:`freeflight.scenario`, :func:`draw_scenario`). The random generators stay with the envs: the
-core is told which scenario each row plays.
+(:func:`draw_scenario`); the multi-agent core (:mod:`freeflight.multi_agent_core`) composes them too.
+The random generators stay with the envs: a core is told which scenario each row plays.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from freeflight import scenario as sc
-from freeflight.backend import ArrayMath, Math, ScalarMath
-from freeflight.dynamics import FAR, HEADING_CHANGE, SPEED_CHANGE, RouteTraffic, advance_aircraft, distances
+from freeflight.aircraft import HEADING_CHANGES, SPEED_CHANGES, Fleet, Ownship
+from freeflight.backend import ArrayMath, ScalarMath
+from freeflight.dynamics import FAR, HEADING_CHANGE, SPEED_CHANGE, RouteTraffic, distances
 from freeflight.info import InfoBuilder
-from freeflight.observation import nearest_slots, observation_size, own_features, write_others
+from freeflight.observation import nearest_of_one, nearest_slots, observation_size, others_of_one, write_others
 from freeflight.rules import DecisionResult, DecisionTotals, classify, goal_distance, typical_goal_part
 from freeflight.settings import FreeFlightSettings
+
+#: One env step of everything but the controlled aircraft: given the aircraft flying it (None: all), it
+#: moves the others and returns each aircraft's distance (px) to its nearest other.
+MoveOthers = Callable[[Any], Any]
+#: Told which aircraft flew an env step (None: all) and which of them fly on, when some stopped at it.
+OnStop = Callable[[Any, Any], None]
 
 
 def draw_scenario(settings: FreeFlightSettings, rng: np.random.Generator, options: dict[str, Any] | None) -> sc.Scenario:
@@ -33,138 +43,104 @@ def draw_scenario(settings: FreeFlightSettings, rng: np.random.Generator, option
     )  # fmt: skip
 
 
+def play_decision(
+    settings: FreeFlightSettings,
+    aircraft: Fleet | Ownship,
+    move_others: MoveOthers,
+    speed_change: Any,
+    heading_change: Any,
+    flying: np.ndarray | None = None,
+    on_stop: OnStop | None = None,
+) -> DecisionResult:
+    """One decision of the controlled ``aircraft``: each action's change, repeated ``action_repeat`` env steps.
+
+    Every env step flies the aircraft still flying, then the others (``move_others``), and scores the
+    step from the distances. Rewards and conflict steps are summed over the repeat; an aircraft stops at
+    a collision, at its goal or at the step limit, and flies no further env steps of this decision.
+
+    :param settings: the env settings.
+    :param aircraft: the controlled aircraft (their ``xp`` is the math the rules run in).
+    :param move_others: one env step of everything else (see :data:`MoveOthers`).
+    :param speed_change: each aircraft's speed change (px/step), from its action.
+    :param heading_change: each aircraft's heading change (radians).
+    :param flying: the aircraft that fly this decision (None: all); the others fly no env step.
+    :param on_stop: called at an env step at which some aircraft stopped (see :data:`OnStop`).
+    """
+    xp = aircraft.xp
+    totals = DecisionTotals(settings, aircraft.n, xp, flying)
+    distance_before = aircraft.goal_distance
+    for _ in range(settings.action_repeat):
+        active = totals.active
+        aircraft.fly(speed_change, heading_change, active)
+        nearest = move_others(active)
+        flies_on = totals.add(classify(nearest, aircraft.goal_distance, active, xp), aircraft.t)
+        if on_stop is not None and totals.active is not active:
+            on_stop(active, totals.active)
+        if not flies_on:
+            break
+    return totals.result(distance_before, aircraft.goal_distance, aircraft.t)
+
+
 class FreeFlightCore:
-    """The state of ``n_rows`` FreeFlight airspaces, in arrays, and the rules that step them.
+    """``n_rows`` FreeFlight airspaces, each one ownship among route traffic, in arrays, and the rules that step them.
 
     Every row must be loaded (:meth:`load`) before the first :meth:`step`. A row whose episode ended
-    keeps its final state until it is loaded again.
+    keeps its final state until it is loaded again: its traffic stops with it, so what it sees after
+    the decision is its final observation.
 
     :param settings: the env settings.
     :param n_rows: number of airspaces.
     """
 
-    xp: Math = ArrayMath
-    #: The rows whose aircraft fly at the start of a decision (None: every row). Here every row flies
-    #: until it is loaded again; a multi-agent core keeps aircraft that have finished out of the air.
-    flying: np.ndarray | None = None
-
     def __init__(self, settings: FreeFlightSettings, n_rows: int) -> None:
         self.settings = settings
         self.n_rows = n = n_rows
         self.rows = np.arange(n)
+        self.aircraft = Fleet(n, settings.max_steps)
         self.traffic = RouteTraffic(n, settings.n_routes_range[1])
-        self.distances = np.full((n, self.traffic.n_slots), FAR)  # ownship to each route slot, after the last step
+        #: Each ownship's distance to each route slot, and to the nearest intruder, after the last env step.
+        self.distances = np.full((n, self.traffic.n_slots), FAR)
+        self.intruder_distance = np.zeros(n)
         self.scenarios: list[sc.Scenario | None] = [None] * n
         self._m = settings.n_observed
         self._relative = settings.relative_positions
         self._knn = settings.observation == "knn"
         self._clock = 0
-        self._speed_change, self._heading_change = SPEED_CHANGE, HEADING_CHANGE
         self._info = InfoBuilder(n, typical_goal_part(settings), settings.action_repeat, settings.progress_reward != 0.0)
-        self._init_ownship()
 
-    def _init_ownship(self) -> None:
-        n = self.n_rows
-        self.x, self.y, self.speed, self.heading = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
-        self.cos, self.sin = np.ones(n), np.zeros(n)  # of the heading: the dynamics compute them, the observation reuses them
-        self.goal_x, self.goal_y = np.zeros(n), np.zeros(n)
-        self.goal_distance, self.intruder_distance = np.zeros(n), np.zeros(n)
-        self.t = np.zeros(n, dtype=np.int64)  # env steps in the episode
-        steps = self.settings.max_steps + 1  # one spare step: a row that has stopped may read it, harmlessly
-        # The episode's noise, (row, step) flattened: one gather per step.
-        self._speed_noise, self._heading_noise = np.zeros(n * steps), np.zeros(n * steps)
-        self._noise_base = self.rows * steps
-
-    # ------------------------------------------------------------------ scenarios
     def load(self, row: int, scenario: sc.Scenario) -> None:
         """Start ``row`` on ``scenario``."""
         self.scenarios[row] = scenario
-        self._load_traffic(row, scenario)
-        self.x[row], self.y[row] = scenario.ownship_position
-        self.speed[row], self.heading[row] = scenario.ownship_speed, scenario.ownship_heading
-        self.cos[row], self.sin[row] = np.cos(self.heading[row]), np.sin(self.heading[row])
-        self.goal_x[row], self.goal_y[row] = scenario.goal
-        self.t[row] = 0
-        start = row * (self.settings.max_steps + 1)
-        self._speed_noise[start : start + self.settings.max_steps] = scenario.noise[:, 0]
-        self._heading_noise[start : start + self.settings.max_steps] = scenario.noise[:, 1]
-        self.distances[row] = distances(self.x[row] + 1j * self.y[row], self.traffic.position[row])
-        self.intruder_distance[row] = self.distances[row].min()
-        self.goal_distance[row] = goal_distance(self.x[row], self.y[row], self.goal_x[row], self.goal_y[row])
-
-    def _load_traffic(self, row: int, scenario: sc.Scenario) -> None:
-        self.traffic.load(row, scenario.routes, scenario.intruder_position, scenario.intruder_velocity)
-        if self.distances.shape[1] != self.traffic.n_slots:  # a scenario with more routes than any before
-            extra = np.full((self.n_rows, self.traffic.n_slots - self.distances.shape[1]), FAR)
+        traffic, aircraft = self.traffic, self.aircraft
+        traffic.load(row, scenario.routes, scenario.intruder_position, scenario.intruder_velocity)
+        if self.distances.shape[1] != traffic.n_slots:  # a scenario with more routes than any before
+            extra = np.full((self.n_rows, traffic.n_slots - self.distances.shape[1]), FAR)
             self.distances = np.concatenate([self.distances, extra], axis=1)
         self._info.set_route_count(row, scenario.n_routes)
+        aircraft.start(row, scenario.ownship_position, scenario.ownship_speed, scenario.ownship_heading, scenario.goal,
+                       scenario.noise)  # fmt: skip
+        self.distances[row] = distances(aircraft.x[row] + 1j * aircraft.y[row], traffic.position[row])
+        self.intruder_distance[row] = self.distances[row].min()
+        x, y = aircraft.x[row], aircraft.y[row]
+        aircraft.goal_distance[row] = goal_distance(x, y, aircraft.goal_x[row], aircraft.goal_y[row])
 
-    def _noise_at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        index = self._noise_base + t
-        return self._speed_noise[index], self._heading_noise[index]
-
-    # ------------------------------------------------------------------ dynamics
     def step(self, actions: np.ndarray) -> DecisionResult:
-        """One decision of every row: ``actions`` (n_rows,) ints in 0..8, each repeated ``action_repeat`` env steps.
+        """One decision of every row: ``actions`` (n_rows,) ints in 0..8 (see :func:`play_decision`)."""
+        return play_decision(self.settings, self.aircraft, self._move_traffic, SPEED_CHANGE[actions], HEADING_CHANGE[actions])
 
-        Rewards and conflict steps are summed over the repeat; a row stops at a collision, at its
-        goal or at the step limit, and flies no further env steps of this decision.
-        """
-        settings, xp = self.settings, self.xp
-        speed_change, heading_change = self._speed_change[actions], self._heading_change[actions]
-        totals = DecisionTotals(settings, self.n_rows, xp, self.flying)
-        distance_before = self.goal_distance
-        for _ in range(settings.action_repeat):
-            active = totals.active
-            self._fly(speed_change, heading_change, active)
-            self._clock += 1
-            nearest = self._move_others(active)
-            self.goal_distance = goal_distance(self.x, self.y, self.goal_x, self.goal_y, xp)
-            self._record_trail(active)
-            flies_on = totals.add(classify(nearest, self.goal_distance, active, xp), self.t)
-            if totals.active is not active:  # some rows stopped at this env step
-                self._rows_stopped(active, totals.active)
-            if not flies_on:
-                break
-        return totals.result(distance_before, self.goal_distance, self.t)
-
-    def _rows_stopped(self, before: np.ndarray | None, after: np.ndarray) -> None:
-        """Rows that flew this env step (``before``; None: all) and stopped at it (not in ``after``). A row's
-        own traffic stops with it here, so its final state is simply its state after the decision."""
-
-    def _move_others(self, active: np.ndarray | None) -> np.ndarray:
-        """One env step of everything but the rows' own aircraft (the route traffic of every ``active`` row),
-        then each row's distances to them; returns the distance to the nearest."""
-        self.traffic.advance(self.t, self._clock, active)
-        self.distances = distances(self.x + 1j * self.y, self.traffic.position, self.xp)
-        self.intruder_distance = nearest = self.xp.row_min(self.distances)
+    def _move_traffic(self, active: np.ndarray | None) -> np.ndarray:
+        """One env step of the route traffic of every ``active`` row; returns each ownship's nearest distance."""
+        self._clock += 1
+        aircraft = self.aircraft
+        self.traffic.advance(aircraft.t, self._clock, active)
+        self.distances = distances(aircraft.x + 1j * aircraft.y, self.traffic.position)
+        self.intruder_distance = nearest = ArrayMath.row_min(self.distances)
         return nearest
 
-    def _fly(self, speed_change: np.ndarray, heading_change: np.ndarray, active: np.ndarray | None) -> None:
-        """One env step of the ownship of every ``active`` row (all when None)."""
-        xp = self.xp
-        speed_noise, heading_noise = self._noise_at(self.t)
-        moved = advance_aircraft(
-            self.x, self.y, self.speed, self.heading, speed_change, heading_change, speed_noise, heading_noise, xp
-        )
-        if active is None:
-            self.x, self.y, self.speed, self.heading, self.cos, self.sin = moved
-            self.t += 1
-        else:
-            old = (self.x, self.y, self.speed, self.heading, self.cos, self.sin)
-            self.x, self.y, self.speed, self.heading, self.cos, self.sin = (
-                xp.where(active, new, before) for new, before in zip(moved, old, strict=True)
-            )
-            self.t += active
-
-    def _record_trail(self, active: np.ndarray | None) -> None:
-        """Keep the positions of this env step (only the single env keeps a trail)."""
-
-    # ------------------------------------------------------------------ observations and infos
     def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
         """Observations (len(rows), 4m + 8) float32 of every row, or of ``rows``."""
         index = self.rows if rows is None else rows
-        m, traffic = self._m, self.traffic
+        m, traffic, aircraft = self._m, self.traffic, self.aircraft
         obs = np.empty((len(index), observation_size(m)), dtype=np.float32)
         if self._knn:
             counts = traffic.counts if rows is None else traffic.counts[index]
@@ -177,116 +153,130 @@ class FreeFlightCore:
         else:
             positions = traffic.position[index, :m]
             velocity = traffic.velocity_features[index, :m]
-        origin = self._own_position(index) if self._relative else None
-        write_others(obs[:, : 4 * m].reshape(len(index), m, 4), positions, velocity, origin, self.xp)
-        self._write_own(obs[:, 4 * m :], index)
+        origin = aircraft.x[index] + 1j * aircraft.y[index] if self._relative else None
+        write_others(obs[:, : 4 * m].reshape(len(index), m, 4), positions, velocity, origin)
+        aircraft.write_features(obs[:, 4 * m :], index, self._relative)
         return obs
-
-    def _own_position(self, index: np.ndarray) -> np.ndarray:
-        return self.x[index] + 1j * self.y[index]
-
-    def _write_own(self, out: np.ndarray, index: np.ndarray) -> None:
-        features = own_features(
-            self.x[index], self.y[index], self.speed[index], self.heading[index], self.cos[index], self.sin[index],
-            self.goal_x[index], self.goal_y[index], self._relative,
-        )  # fmt: skip
-        for column, feature in enumerate(features):
-            out[:, column] = feature
 
     def infos(self, result: DecisionResult) -> list[dict[str, Any]]:
         """The info dict of every row after ``result``'s decision."""
-        return self._info.build(result, self.t, self.goal_distance, self.intruder_distance)
+        aircraft = self.aircraft
+        return self._info.build(result, aircraft.t, aircraft.goal_distance, self.intruder_distance)
 
     def reset_info(self, row: int) -> dict[str, Any]:
         """The info of ``row`` right after it was loaded."""
         return self._info.reset_info(
-            float(self.goal_distance[row]), float(self.intruder_distance[row]), int(self.traffic.counts[row])
+            float(self.aircraft.goal_distance[row]), float(self.intruder_distance[row]), int(self.traffic.counts[row])
         )
 
     # ------------------------------------------------------------------ per-row state, for rendering and explanation
     def ownship_state(self, row: int) -> dict[str, float]:
-        """The ownship's x, y (px), speed (px/step) and heading (radians)."""
-        return {
-            "x": float(self.x[row]),
-            "y": float(self.y[row]),
-            "speed": float(self.speed[row]),
-            "heading": float(self.heading[row]),
-        }
+        """Row ``row``'s ownship: x, y (px), speed (px/step) and heading (radians)."""
+        return self.aircraft.state(row)
 
     def intruder_positions(self, row: int) -> np.ndarray:
-        """(n, 2) intruder positions in px."""
-        position = self.traffic.position[row, : self.traffic.counts[row]]
-        return np.stack([position.real, position.imag], axis=1)
+        """(n, 2) positions (px) of row ``row``'s route intruders."""
+        return self.traffic.positions(row)
 
     def goal(self, row: int) -> np.ndarray:
-        return np.array([self.goal_x[row], self.goal_y[row]])
+        return self.aircraft.goal(row)
 
     def ownship_steps(self, row: int) -> int:
-        return int(self.t[row])
+        return int(self.aircraft.t[row])
 
 
-class SingleFlightCore(FreeFlightCore):
-    """One FreeFlight airspace, its ownship held in Python floats: the same rules and step loop as
-    :class:`FreeFlightCore`, without the cost of arrays of one element. It also keeps the ownship's trail.
+class SingleFlightCore:
+    """One FreeFlight airspace, its ownship held in Python floats: the decision loop, rules and observation
+    layout of :class:`FreeFlightCore`, without the cost of arrays of one element (the observation is
+    assembled in Python floats, :func:`~freeflight.observation.others_of_one`). It also keeps the
+    ownship's trail.
+
+    :param settings: the env settings.
     """
 
-    xp = ScalarMath
-
     def __init__(self, settings: FreeFlightSettings) -> None:
-        super().__init__(settings, 1)
-        self._speed_change, self._heading_change = SPEED_CHANGE.tolist(), HEADING_CHANGE.tolist()
+        self.settings = settings
+        self.aircraft = Ownship(settings.max_steps)
+        self.traffic = RouteTraffic(1, settings.n_routes_range[1])
+        self.scenario: sc.Scenario | None = None
         #: The ownship's position after every env step of the episode, the start first.
         self.trail: list[tuple[float, float]] = []
+        #: The distance (px) to each route slot, and to the nearest intruder, after the last env step.
+        self.distances: list[float] = []
+        self.intruder_distance = 0.0
+        self._m = settings.n_observed
+        self._relative = settings.relative_positions
+        self._knn = settings.observation == "knn"
+        self._clock = 0
+        self._info = InfoBuilder(1, typical_goal_part(settings), settings.action_repeat, settings.progress_reward != 0.0)
+        self._velocity: list[complex] = []
+        self._count = 0
+        self._row_view()
 
-    def _init_ownship(self) -> None:
-        self.x = self.y = self.speed = self.heading = self.sin = self.goal_x = self.goal_y = 0.0
-        self.cos = 1.0
-        self.goal_distance = self.intruder_distance = 0.0
-        self.t = 0
-        self._noise_steps: list[list[float]] = []
+    def __getstate__(self) -> dict[str, Any]:
+        return {key: value for key, value in self.__dict__.items() if key != "_positions"}
 
-    def load(self, row: int, scenario: sc.Scenario) -> None:
-        xp = self.xp
-        self.scenarios[0] = scenario
-        self._load_traffic(0, scenario)
-        self.x, self.y = float(scenario.ownship_position[0]), float(scenario.ownship_position[1])
-        self.speed, self.heading = float(scenario.ownship_speed), float(scenario.ownship_heading)
-        self.cos, self.sin = xp.cos(self.heading), xp.sin(self.heading)
-        self.goal_x, self.goal_y = float(scenario.goal[0]), float(scenario.goal[1])
-        self.t = 0
-        self._noise_steps = scenario.noise.tolist()
-        self.distances = distances(complex(self.x, self.y), self.traffic.position, xp)
-        self.intruder_distance = xp.row_min(self.distances)
-        self.goal_distance = goal_distance(self.x, self.y, self.goal_x, self.goal_y, xp)
-        self.trail = [(self.x, self.y)]
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)  # the row view is rebuilt, as RouteTraffic rebuilds its own
+        self._row_view()
 
-    def _noise_at(self, t: int) -> tuple[float, float]:  # type: ignore[override]
-        speed_noise, heading_noise = self._noise_steps[t]
-        return speed_noise, heading_noise
+    def _row_view(self) -> None:
+        # The traffic's one row: RouteTraffic moves its intruders in place, and replaces its arrays only
+        # when a scenario needs more route slots (at a load).
+        self._positions = self.traffic.position[0]
 
-    def _record_trail(self, active: Any) -> None:
-        self.trail.append((self.x, self.y))
+    def load(self, scenario: sc.Scenario) -> None:
+        """Start on ``scenario``."""
+        self.scenario = scenario
+        traffic = self.traffic
+        traffic.load(0, scenario.routes, scenario.intruder_position, scenario.intruder_velocity)
+        self._row_view()
+        self._velocity = traffic.velocity_features[0].tolist()  # constant through the episode
+        self._count = int(traffic.counts[0])
+        self._info.set_route_count(0, scenario.n_routes)
+        own = self.aircraft
+        own.start(scenario.ownship_position, scenario.ownship_speed, scenario.ownship_heading, scenario.goal, scenario.noise)
+        self._measure()
+        self.trail = [(own.x, own.y)]
 
-    def _own_position(self, index: np.ndarray) -> complex:  # type: ignore[override]
-        return complex(self.x, self.y)
+    def step(self, action: int) -> DecisionResult:
+        """One decision: ``action`` an int in 0..8 (see :func:`play_decision`)."""
+        return play_decision(self.settings, self.aircraft, self._move_traffic, SPEED_CHANGES[action], HEADING_CHANGES[action])
 
-    def _write_own(self, out: np.ndarray, index: np.ndarray) -> None:
-        out[0] = own_features(
-            self.x, self.y, self.speed, self.heading, self.cos, self.sin, self.goal_x, self.goal_y, self._relative
-        )
+    def _move_traffic(self, active: Any) -> float:
+        own = self.aircraft
+        self._clock += 1
+        self.traffic.advance(own.t, self._clock)
+        self.trail.append((own.x, own.y))
+        return self._measure()
+
+    def _measure(self) -> float:
+        own = self.aircraft
+        # Python's min over a list of a few dozen is much cheaper than NumPy's reduction; the list also
+        # feeds the observation.
+        self.distances = distances(complex(own.x, own.y), self._positions, ScalarMath).tolist()
+        self.intruder_distance = nearest = min(self.distances)
+        return nearest
+
+    def observe(self) -> np.ndarray:
+        """The observation (4m + 8,) float32."""
+        own, m = self.aircraft, self._m
+        slots = nearest_of_one(self.distances, self._count, m) if self._knn else range(m)
+        origin = complex(own.x, own.y) if self._relative else None
+        values = others_of_one(self._positions.tolist(), self._velocity, slots, origin)
+        values += own.features(self._relative)
+        return np.array(values, dtype=np.float32)
 
     def info(self, result: DecisionResult) -> dict[str, Any]:
         """The info dict after ``result``'s decision."""
-        return self._info.build_one(result, self.t, self.goal_distance, self.intruder_distance)
+        own = self.aircraft
+        return self._info.build_one(result, own.t, own.goal_distance, self.intruder_distance)
 
-    def reset_info(self, row: int = 0) -> dict[str, Any]:
-        return self._info.reset_info(self.goal_distance, self.intruder_distance, int(self.traffic.counts[0]))
+    def reset_info(self) -> dict[str, Any]:
+        """The info right after a load."""
+        own = self.aircraft
+        return self._info.reset_info(own.goal_distance, self.intruder_distance, self._count)
 
-    def ownship_state(self, row: int = 0) -> dict[str, float]:
-        return {"x": self.x, "y": self.y, "speed": self.speed, "heading": self.heading}
-
-    def goal(self, row: int = 0) -> np.ndarray:
-        return np.array([self.goal_x, self.goal_y])
-
-    def ownship_steps(self, row: int = 0) -> int:
-        return self.t
+    def intruder_positions(self) -> np.ndarray:
+        """(n, 2) intruder positions in px."""
+        return self.traffic.positions(0)

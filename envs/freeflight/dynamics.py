@@ -10,6 +10,7 @@ differences or measures them all.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -121,11 +122,25 @@ class RouteTraffic:
         self.exit_step, self.velocity_features = pad(self.exit_step, NEVER), pad(self.velocity_features, 0.0)
         self._flat_views()
 
+    def __getstate__(self) -> dict[str, Any]:
+        # The views are rebuilt on unpickling: a copied view would no longer see the arrays it was cut from.
+        views = ("flat_position", "flat_velocity_features")
+        return {key: value for key, value in self.__dict__.items() if key not in views}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._flat_views()
+
     def _flat_views(self) -> None:
         #: Flat views of the per-slot arrays, for gathering by flat (row * n_slots + slot) indices.
         self.flat_position = self.position.reshape(-1)
         self.flat_velocity_features = self.velocity_features.reshape(-1)
         self.row_offsets = (np.arange(len(self.counts)) * self.n_slots)[:, None]
+
+    def positions(self, row: int) -> np.ndarray:
+        """(n, 2) positions (px) of row ``row``'s intruders."""
+        position = self.position[row, : self.counts[row]]
+        return np.stack([position.real, position.imag], axis=1)
 
     def load(self, row: int, routes: np.ndarray, positions: np.ndarray, velocity: np.ndarray) -> None:
         """Put a scenario's traffic into ``row``: ``routes`` (n, 2, 2), ``positions`` (n, 2), ``velocity`` (n, 2), px."""

@@ -9,8 +9,10 @@ import numpy as np
 from gymnasium import spaces
 
 from freeflight import scenario as sc
+from freeflight.checks import check_action, check_render_mode
 from freeflight.core import SingleFlightCore, draw_scenario
 from freeflight.observation import observation_bounds
+from freeflight.rendering import AirspaceRenderer, FlightMark, Frame, RouteMarks
 from freeflight.scenario import NRoutes
 from freeflight.settings import OBSERVATION_MODES, FreeFlightSettings, Setting
 
@@ -156,26 +158,25 @@ class FreeFlightEnv(gym.Env):
             conflict_penalty=conflict_penalty, step_penalty=step_penalty, progress_reward=progress_reward,
             relative_positions=relative_positions, route_seed=route_seed, random_routes=random_routes,
         )  # fmt: skip
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
         low, high = observation_bounds(self.n_observed, self.relative_positions)
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.action_space = spaces.Discrete(sc.N_ACTIONS)
         self._core = SingleFlightCore(self.settings)
-        self._episode_over = False
-        self._renderer: Any = None
+        self._episode_over = True  # no episode yet
+        self._renderer: AirspaceRenderer | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        self._core.load(0, draw_scenario(self.settings, self.np_random, options))
+        self._core.load(draw_scenario(self.settings, self.np_random, options))
         self._episode_over = False
-        return self._core.observe()[0], self._core.reset_info(0)
+        return self._core.observe(), self._core.reset_info()
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
-        if self.scenario is None:
-            raise RuntimeError("call reset() before step()")
-        if self._episode_over:
+        if self._episode_over:  # True before the first reset too
+            if self.scenario is None:
+                raise RuntimeError("call reset() before step()")
             raise RuntimeError("the episode has ended (terminated or truncated); call reset() before step()")
         core = self._core
         result = core.step(check_action(action))
@@ -184,13 +185,13 @@ class FreeFlightEnv(gym.Env):
         reward = result.goal_part + result.safety_part
         if self.render_mode == "human":
             self.render()
-        return core.observe()[0], reward, terminated, truncated, core.info(result)
+        return core.observe(), reward, terminated, truncated, core.info(result)
 
     # ------------------------------------------------------------------ state for rendering and explanation
     @property
     def scenario(self) -> sc.Scenario | None:
         """The scenario of the current episode (None before the first reset)."""
-        return self._core.scenarios[0]
+        return self._core.scenario
 
     @property
     def trail(self) -> list[tuple[float, float]]:
@@ -201,54 +202,49 @@ class FreeFlightEnv(gym.Env):
     def ownship_state(self) -> dict[str, float]:
         """The ownship's x, y (px), speed (px/step) and heading (radians)."""
         self._require_reset("ownship_state")
-        return self._core.ownship_state()
+        return self._core.aircraft.state()
 
     @property
     def intruder_positions(self) -> np.ndarray:
         """(n, 2) intruder positions in px."""
         self._require_reset("intruder_positions")
-        return self._core.intruder_positions(0)
+        return self._core.intruder_positions()
 
     @property
     def ownship_steps(self) -> int:
         """Env steps taken in this episode."""
-        return self._core.ownship_steps()
+        return self._core.aircraft.t
 
     @property
     def goal(self) -> np.ndarray:
         self._require_reset("goal")
-        return self._core.goal()
+        return self._core.aircraft.goal()
 
     def _require_reset(self, name: str) -> None:
         if self.scenario is None:  # an AttributeError, so that hasattr stays an honest yes/no
             raise AttributeError(f"{name} is the state of an episode; call reset() first")
 
+    def frame(self) -> Frame:
+        """What the renderer draws of the current state: the routes and intruders, the ownship with its trail and goal."""
+        scenario = self.scenario
+        if scenario is None:
+            raise RuntimeError("call reset() before render()")
+        own = self.ownship_state
+        ownship = FlightMark(own["x"], own["y"], own["heading"], self.goal, np.asarray(self.trail), alive=True)
+        routes = RouteMarks(scenario.routes, scenario.intruder_velocity, self.intruder_positions)
+        return Frame(routes, [ownship], caption=f"step {self.ownship_steps}", multi_agent=False)
+
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human' to the env")
             return None
-        if self.scenario is None:
-            raise RuntimeError("call reset() before render()")
-        from freeflight.rendering import AirspaceRenderer
-
+        frame = self.frame()
         if self._renderer is None:
             self._renderer = AirspaceRenderer(human=self.render_mode == "human")
-        return self._renderer.draw(self)
+        return self._renderer.draw(frame)
 
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
 
-
-def check_action(action: Any) -> int:
-    """Return the action as an int in 0..8, or raise a ValueError that says what was given."""
-    if isinstance(action, (int, np.integer)) and not isinstance(action, bool):
-        value = int(action)
-    elif isinstance(action, np.ndarray) and action.size == 1 and np.issubdtype(action.dtype, np.integer):
-        value = int(action.reshape(()))
-    else:
-        raise ValueError(f"action must be an int in Discrete({sc.N_ACTIONS}) (0..{sc.N_ACTIONS - 1}), got {action!r}")
-    if not 0 <= value < sc.N_ACTIONS:
-        raise ValueError(f"action must lie in Discrete({sc.N_ACTIONS}) (0..{sc.N_ACTIONS - 1}), got {value}")
-    return value

@@ -11,7 +11,7 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from freeflight import scenario as sc
-from freeflight.env import check_action
+from freeflight.checks import check_action, check_render_mode
 from freeflight.multi_agent_core import MultiAgentCore
 from freeflight.multi_agent_scenario import (
     AirspaceScenario,
@@ -20,6 +20,7 @@ from freeflight.multi_agent_scenario import (
     draw_airspace_scenario,
 )
 from freeflight.observation import observation_bounds
+from freeflight.rendering import AirspaceRenderer, FlightMark, Frame, RouteMarks
 
 AGENT_PREFIX = "aircraft_"
 
@@ -91,8 +92,7 @@ class FreeFlightParallelEnv(ParallelEnv):
     def __init__(self, n_aircraft: int = 10, n_routes: int | tuple[int, int] = 0, render_mode: str | None = None,
                  **kwargs: Any) -> None:  # fmt: skip
         self.settings = MultiAgentSettings.from_kwargs(n_aircraft=n_aircraft, n_routes=n_routes, **kwargs)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
         n = self.settings.n_aircraft
         self.possible_agents = [f"{AGENT_PREFIX}{i}" for i in range(n)]
@@ -104,7 +104,7 @@ class FreeFlightParallelEnv(ParallelEnv):
         self.np_random: np.random.Generator | None = None
         self._core = MultiAgentCore(self.settings, 1, keep_trails=True)
         self._loaded = False
-        self._renderer: Any = None
+        self._renderer: AirspaceRenderer | None = None
 
     def observation_space(self, agent: str) -> spaces.Box:
         return self._observation_spaces[self._checked_agent(agent)]
@@ -219,17 +219,29 @@ class FreeFlightParallelEnv(ParallelEnv):
         """The most controlled aircraft in one connected group of pairwise losses of separation at any env step so far."""
         return max(1, int(self._core.largest_cluster[0]))
 
+    def frame(self) -> Frame:
+        """What the renderer draws of the current state: the routes and intruders, every aircraft with its trail and goal."""
+        scenario = self.scenario
+        if scenario is None:
+            raise RuntimeError("call reset() before render()")
+        fleet = [
+            FlightMark(
+                state["x"], state["y"], state["heading"], state["goal"], np.asarray(trail).reshape(-1, 2), state["alive"]
+            )
+            for state, trail in zip(self.aircraft_states, self.trails, strict=True)
+        ]
+        routes = RouteMarks(scenario.routes, scenario.intruder_velocity, self.intruder_positions)
+        caption = f"step {self.env_steps}, {len(self.agents)} of {len(self.possible_agents)} aircraft flying"
+        return Frame(routes, fleet, caption=caption, multi_agent=True)
+
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human' to the env")
             return None
-        if not self._loaded:
-            raise RuntimeError("call reset() before render()")
-        from freeflight.rendering import AirspaceRenderer, draw_flights
-
+        frame = self.frame()
         if self._renderer is None:
-            self._renderer = AirspaceRenderer(human=self.render_mode == "human", draw=draw_flights)
-        return self._renderer.draw(self)
+            self._renderer = AirspaceRenderer(human=self.render_mode == "human")
+        return self._renderer.draw(frame)
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -1,9 +1,10 @@
 """The multi-agent FreeFlight core: ``n_airspaces`` airspaces, each with ``n_aircraft`` controlled
 aircraft (one row each, airspace by airspace) and optional route traffic.
 
-It is :class:`~freeflight.core.FreeFlightCore` with the aircraft as its rows: the same step loop,
-dynamics, outcome and reward rules, decision totals, observation writers and info builder. What it
-adds is who the *others* are. Each aircraft's candidates are the other controlled aircraft of its
+It is composed of the single-agent core's pieces, with the aircraft as its rows: the same decision
+loop (:func:`~freeflight.core.play_decision`), aircraft state (:class:`~freeflight.aircraft.Fleet`),
+route traffic, outcome and reward rules, observation writers and info builder. What it adds is who
+the *others* are. Each aircraft's candidates are the other controlled aircraft of its
 airspace (slots ``0 .. n_aircraft - 1``, its own slot and those of aircraft that are not in the
 air at :data:`~freeflight.dynamics.FAR`) followed by the airspace's route intruders; the nearest of
 them decides a collision or a conflict, so an NMAC between two controlled aircraft shows in both
@@ -20,11 +21,14 @@ from typing import Any
 import numpy as np
 
 from freeflight import scenario as sc
-from freeflight.core import FreeFlightCore
-from freeflight.dynamics import FAR, RouteTraffic, distances, velocity_features
+from freeflight.aircraft import Fleet
+from freeflight.backend import ArrayMath
+from freeflight.core import play_decision
+from freeflight.dynamics import FAR, HEADING_CHANGE, SPEED_CHANGE, RouteTraffic, distances, velocity_features
+from freeflight.info import InfoBuilder
 from freeflight.multi_agent_scenario import AirspaceScenario, Flight, MultiAgentSettings
 from freeflight.observation import nearest_slots, observation_size, write_others
-from freeflight.rules import goal_distance
+from freeflight.rules import DecisionResult, typical_goal_part
 
 #: An aircraft alone in its airspace (no other aircraft in the air, no routes) sees in every slot of
 #: its observation a stationary phantom at the airspace corner farthest from it: at least 400 * sqrt(2)
@@ -34,7 +38,7 @@ CORNERS = np.array([0.0, sc.AIRSPACE_SIZE, 1j * sc.AIRSPACE_SIZE, sc.AIRSPACE_SI
 STILL = complex(velocity_features(np.zeros(2)))
 
 
-class MultiAgentCore(FreeFlightCore):
+class MultiAgentCore:
     """The state of ``n_airspaces`` multi-agent airspaces and the rules that step them.
 
     Row ``s * n_aircraft + i`` is aircraft ``i`` of airspace ``s``. Every airspace must be loaded
@@ -46,13 +50,18 @@ class MultiAgentCore(FreeFlightCore):
     """
 
     def __init__(self, settings: MultiAgentSettings, n_airspaces: int, keep_trails: bool = False) -> None:
+        self.settings = settings
         self.n_airspaces = n_airspaces
         self.n_aircraft = n = settings.n_aircraft
-        super().__init__(settings, n_airspaces * n)
+        self.n_rows = n_airspaces * n
+        self.rows = np.arange(self.n_rows)
+        self.aircraft = Fleet(self.n_rows, settings.max_steps)
         self.traffic = RouteTraffic(n_airspaces, settings.n_routes_range[1])
         self.airspace_of_row = np.repeat(np.arange(n_airspaces), n)
         #: Aircraft in the air: flying, or loaded and not yet flown; False once landed (goal, NMAC, truncation).
         self.alive = np.zeros(self.n_rows, dtype=bool)
+        #: The aircraft that fly the next decision (None: every one), from :attr:`alive`.
+        self.flying: np.ndarray | None = None
         #: Aircraft that were in the air at the last env step (whose positions the others' distances saw).
         self.present = np.zeros(self.n_rows, dtype=bool)
         self.airspace_t = np.zeros(n_airspaces, dtype=np.int64)  # env steps since the airspace was loaded
@@ -62,9 +71,18 @@ class MultiAgentCore(FreeFlightCore):
         self.airspace_scenarios: list[AirspaceScenario | None] = [None] * n_airspaces
         self.keep_trails = keep_trails
         self.trails: list[list[tuple[float, float]]] = [[] for _ in range(self.n_rows)]
+        #: Each aircraft's distance to its candidates (the aircraft of its airspace, then its route slots),
+        #: and to the nearest of them, after the last env step.
         self._candidates = n + self.traffic.n_slots
         self.distances = np.full((self.n_rows, self._candidates), FAR)
-        self._final_observation = np.zeros((self.n_rows, observation_size(self._m)), dtype=np.float32)
+        self.intruder_distance = np.zeros(self.n_rows)
+        self._final_observation = np.zeros((self.n_rows, observation_size(settings.n_observed)), dtype=np.float32)
+        self._m = settings.n_observed
+        self._relative = settings.relative_positions
+        self._clock = 0
+        self._info = InfoBuilder(
+            self.n_rows, typical_goal_part(settings), settings.action_repeat, settings.progress_reward != 0.0
+        )
         self._update_flying()
 
     # ------------------------------------------------------------------ loading and landing
@@ -92,17 +110,10 @@ class MultiAgentCore(FreeFlightCore):
         self._start_flight(row, flight)
 
     def _start_flight(self, row: int, flight: Flight) -> None:
-        self.x[row], self.y[row] = flight.start
-        self.speed[row], self.heading[row] = flight.speed, flight.heading
-        self.cos[row], self.sin[row] = np.cos(self.heading[row]), np.sin(self.heading[row])
-        self.goal_x[row], self.goal_y[row] = flight.goal
-        self.t[row] = 0
-        start = row * (self.settings.max_steps + 1)
-        self._speed_noise[start : start + self.settings.max_steps] = flight.noise[:, 0]
-        self._heading_noise[start : start + self.settings.max_steps] = flight.noise[:, 1]
+        self.aircraft.start(row, flight.start, flight.speed, flight.heading, flight.goal, flight.noise)
         self.alive[row] = True
         if self.keep_trails:
-            self.trails[row] = [(float(self.x[row]), float(self.y[row]))]
+            self.trails[row] = [(float(self.aircraft.x[row]), float(self.aircraft.y[row]))]
         self._update_flying()
 
     def land(self, rows: np.ndarray) -> None:
@@ -116,33 +127,49 @@ class MultiAgentCore(FreeFlightCore):
     def measure(self) -> None:
         """Distances between the aircraft in the air as they are now (after loads, landings and respawns)."""
         self._measure(self.alive)
-        self.goal_distance = goal_distance(self.x, self.y, self.goal_x, self.goal_y, self.xp)
+        self.aircraft.measure_goal()
 
     def airspace_alive(self) -> np.ndarray:
         """(n_airspaces,) how many aircraft of each airspace are in the air."""
         return self.alive.reshape(self.n_airspaces, self.n_aircraft).sum(axis=1)
 
-    # ------------------------------------------------------------------ the others
+    # ------------------------------------------------------------------ the decision
+    def step(self, actions: np.ndarray) -> DecisionResult:
+        """One decision of every aircraft in the air: ``actions`` (n_rows,) ints in 0..8 (a landed aircraft's is
+        ignored; see :func:`~freeflight.core.play_decision`)."""
+        return play_decision(
+            self.settings, self.aircraft, self._move_others, SPEED_CHANGE[actions], HEADING_CHANGE[actions],
+            self.flying, self._rows_stopped,
+        )  # fmt: skip
+
     def _move_others(self, active: np.ndarray | None) -> np.ndarray:
+        """One env step of the route traffic of every airspace with an ``active`` aircraft, then each aircraft's
+        distances to the others in the air; returns the distance to the nearest."""
+        self._clock += 1
         airspaces_active = None if active is None else active.reshape(self.n_airspaces, self.n_aircraft).any(axis=1)
         self.airspace_t += 1 if airspaces_active is None else airspaces_active
         if self.traffic.n_slots:
             self.traffic.advance(self.airspace_t, self._clock, airspaces_active)
         if active is None:
-            return self._measure(self.alive)
-        before = self.intruder_distance
-        nearest = self._measure(active)
-        # A row that stopped earlier in this decision (a collision at its third of five env steps, say) keeps
-        # the distance of its last env step, as a single env's row does: the others flying on in its
-        # airspace, or nobody (a sentinel 1e9 px), are not what its info reports.
-        self.intruder_distance = np.where(active, nearest, before)
+            nearest = self._measure(self.alive)
+        else:
+            before = self.intruder_distance
+            nearest = self._measure(active)
+            # A row that stopped earlier in this decision (a collision at its third of five env steps, say) keeps
+            # the distance of its last env step, as a single env's row does: the others flying on in its
+            # airspace, or nobody (a sentinel 1e9 px), are not what its info reports.
+            self.intruder_distance = np.where(active, nearest, before)
+        if self.keep_trails:
+            x, y = self.aircraft.x, self.aircraft.y
+            for row in np.flatnonzero(self.alive if active is None else active).tolist():
+                self.trails[row].append((float(x[row]), float(y[row])))
         return nearest
 
     def _measure(self, present: np.ndarray) -> np.ndarray:
         """Each aircraft's distances to its candidates, with the aircraft not ``present`` out of the air."""
         s, n = self.n_airspaces, self.n_aircraft
         self.present = present.copy()
-        own = self.x + 1j * self.y
+        own = self.aircraft.x + 1j * self.aircraft.y
         in_air = np.where(present, own, FAR).reshape(s, n)
         grid = self.distances.reshape(s, n, self._candidates)
         # From each aircraft's true position (an aircraft that has just landed sees the others from
@@ -151,7 +178,7 @@ class MultiAgentCore(FreeFlightCore):
         grid.reshape(s, n * self._candidates)[:, np.arange(n) * (self._candidates + 1)] = FAR  # oneself
         if self.traffic.n_slots:
             grid[:, :, n:] = distances(own.reshape(s, n), self.traffic.position[:, None, :])
-        self.intruder_distance = nearest = self.xp.row_min(self.distances)
+        self.intruder_distance = nearest = ArrayMath.row_min(self.distances)
         self._track_clusters(grid[:, :, :n], present.reshape(s, n))
         return nearest
 
@@ -178,52 +205,65 @@ class MultiAgentCore(FreeFlightCore):
         """What the aircraft of ``rows``, which stopped in the last decision, saw at their last env step."""
         return self._final_observation[rows].copy()
 
-    def _record_trail(self, active: np.ndarray | None) -> None:
-        if self.keep_trails:
-            for row in np.flatnonzero(self.alive if active is None else active).tolist():
-                self.trails[row].append((float(self.x[row]), float(self.y[row])))
-
-    # ------------------------------------------------------------------ observations
+    # ------------------------------------------------------------------ observations and infos
     def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
         """Observations (len(rows), 4k + 8) float32 of every aircraft, or of ``rows``: the k nearest of
         the aircraft in the air at the last env step (and the route intruders), controlled or not."""
         index = self.rows if rows is None else np.asarray(rows)
         s, n, k = self.n_airspaces, self.n_aircraft, self._m
+        aircraft = self.aircraft
         airspace = self.airspace_of_row[index]
         others = self.present.reshape(s, n).sum(axis=1)[airspace] - self.present[index] + self.traffic.counts[airspace]
         alone = others == 0
         near = self.distances if rows is None else self.distances[index]
         slots = nearest_slots(near, np.maximum(others, 1), k, may_pad=bool((others < k).any()))
         flat = slots + (airspace * self._candidates)[:, None]
-        velocity = velocity_features(np.stack([self.speed * self.cos, self.speed * self.sin], axis=-1))
-        positions = np.concatenate([(self.x + 1j * self.y).reshape(s, n), self.traffic.position], axis=1).reshape(-1)[flat]
+        velocity = velocity_features(np.stack([aircraft.speed * aircraft.cos, aircraft.speed * aircraft.sin], axis=-1))
+        own = aircraft.x + 1j * aircraft.y
+        positions = np.concatenate([own.reshape(s, n), self.traffic.position], axis=1).reshape(-1)[flat]
         velocities = np.concatenate([velocity.reshape(s, n), self.traffic.velocity_features], axis=1).reshape(-1)[flat]
         if alone.any():
-            own = self.x[index[alone]] + 1j * self.y[index[alone]]
-            farthest = CORNERS[np.abs(CORNERS[None, :] - own[:, None]).argmax(axis=1)]
+            lonely = own[index[alone]]
+            farthest = CORNERS[np.abs(CORNERS[None, :] - lonely[:, None]).argmax(axis=1)]
             positions[alone] = farthest[:, None]
             velocities[alone] = STILL
         obs = np.empty((len(index), observation_size(k)), dtype=np.float32)
-        origin = self._own_position(index) if self._relative else None
-        write_others(obs[:, : 4 * k].reshape(len(index), k, 4), positions, velocities, origin, self.xp)
-        self._write_own(obs[:, 4 * k :], index)
+        origin = own[index] if self._relative else None
+        write_others(obs[:, : 4 * k].reshape(len(index), k, 4), positions, velocities, origin)
+        aircraft.write_features(obs[:, 4 * k :], index, self._relative)
         return obs
+
+    def infos(self, result: DecisionResult) -> list[dict[str, Any]]:
+        """The info dict of every row after ``result``'s decision."""
+        return self._info.build(result, self.aircraft.t, self.aircraft.goal_distance, self.intruder_distance)
 
     def reset_info(self, row: int) -> dict[str, Any]:
         """The info of ``row`` right after its flight started (and :meth:`measure`)."""
         return self._info.reset_info(
-            float(self.goal_distance[row]), float(self.intruder_distance[row]),
+            float(self.aircraft.goal_distance[row]), float(self.intruder_distance[row]),
             int(self.traffic.counts[self.airspace_of_row[row]]),
         )  # fmt: skip
 
-    def load(self, row: int, scenario: sc.Scenario) -> None:
-        raise TypeError("a multi-agent core loads whole airspaces: use load_airspace(airspace, scenario)")
+    # ------------------------------------------------------------------ per-aircraft and per-airspace state
+    def ownship_state(self, row: int) -> dict[str, float]:
+        """Row ``row``'s aircraft: x, y (px), speed (px/step) and heading (radians)."""
+        return self.aircraft.state(row)
 
-    # ------------------------------------------------------------------ per-aircraft state
+    def goal(self, row: int) -> np.ndarray:
+        """Row ``row``'s goal (2,) px."""
+        return self.aircraft.goal(row)
+
+    def ownship_steps(self, row: int) -> int:
+        """Env steps of row ``row``'s current flight."""
+        return int(self.aircraft.t[row])
+
     def aircraft_positions(self, airspace: int) -> np.ndarray:
         """(n, 2) positions of ``airspace``'s controlled aircraft in px (landed ones where they stopped)."""
-        rows = slice(airspace * self.n_aircraft, (airspace + 1) * self.n_aircraft)
-        return np.stack([self.x[rows], self.y[rows]], axis=1)
+        return self.aircraft.positions(slice(airspace * self.n_aircraft, (airspace + 1) * self.n_aircraft))
+
+    def intruder_positions(self, airspace: int) -> np.ndarray:
+        """(r, 2) positions of ``airspace``'s route intruders in px."""
+        return self.traffic.positions(airspace)
 
     def describe(self, row: int) -> dict[str, Any]:
         """Row ``row``'s aircraft: its state, goal, env steps and whether it is in the air."""

@@ -3,22 +3,17 @@ one shared model (SafeDQN, DQN, PPO) flies every aircraft."""
 
 from __future__ import annotations
 
-from collections import deque
-from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
-from gymnasium.utils import seeding
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from freeflight import scenario as sc
+from freeflight.checks import checked_bool, checked_int
 from freeflight.multi_agent_core import MultiAgentCore
 from freeflight.multi_agent_scenario import MultiAgentSettings, draw_airspace_scenario, draw_flight, flight_seed
-from freeflight.observation import observation_bounds
 from freeflight.settings import Setting
-from freeflight.vec_env import NoEnvObjects, checked_actions, checked_queue
+from freeflight.vec_base import FreeFlightRows
 
 #: Per-row state that ``get_attr`` reads: the aircraft's, or its airspace's.
 PER_ROW_ATTRIBUTES = (
@@ -49,7 +44,7 @@ class ScenarioSummary:
     largest_cluster: int
 
 
-class FreeFlightMultiAgentVecEnv(NoEnvObjects, VecEnv):
+class FreeFlightMultiAgentVecEnv(FreeFlightRows):
     """``n_scenarios`` airspaces of ``n_aircraft`` controlled aircraft each, as an SB3 VecEnv with one
     row per aircraft: row ``s * n_aircraft + i`` is aircraft ``i`` of airspace ``s``. Every aircraft
     has the single env's dynamics, actions (``Discrete(9)``), action repeat, rewards (the
@@ -96,72 +91,36 @@ class FreeFlightMultiAgentVecEnv(NoEnvObjects, VecEnv):
     """
 
     row_name = "per-row"
+    rows_name = "rows"
+    queue_noun = "flight"
+    action_rows = " (one per aircraft)"
+    per_row_attributes = PER_ROW_ATTRIBUTES
+    shared_attributes = SHARED_ATTRIBUTES
+    own_attributes = ("settings", "observation_space", "action_space", "n_scenarios")
+    render_hint = "render freeflight.parallel_env with the same seed"
 
     action_repeat = Setting()
     max_steps = Setting()
     n_aircraft = Setting()
 
     def __init__(self, n_scenarios: int, n_aircraft: int = 10, respawn: bool = True, **env_kwargs: Any) -> None:
-        if not isinstance(n_scenarios, (int, np.integer)) or isinstance(n_scenarios, (bool, np.bool_)) or n_scenarios < 1:
-            raise ValueError(f"n_scenarios must be an int >= 1, got {n_scenarios!r}")
-        if not isinstance(respawn, (bool, np.bool_)):
-            raise ValueError(f"respawn must be a bool, got {respawn!r}")
-        if env_kwargs.get("render_mode") is not None:
-            raise ValueError("FreeFlightMultiAgentVecEnv does not render; render freeflight.parallel_env with the same seed")
-        env_kwargs.pop("render_mode", None)
-        self.settings = MultiAgentSettings.from_kwargs(n_aircraft=n_aircraft, **env_kwargs)
-        self.env_kwargs = {"n_aircraft": n_aircraft, **env_kwargs}
-        self.n_scenarios = s = int(n_scenarios)
-        self.respawn = bool(respawn)
-        n = self.settings.n_aircraft
-        low, high = observation_bounds(self.settings.n_observed, self.settings.relative_positions)
-        self._core = MultiAgentCore(self.settings, s)
-        super().__init__(s * n, spaces.Box(low, high, dtype=np.float32), spaces.Discrete(sc.N_ACTIONS))
-        self._rngs: list[np.random.Generator | None] = [None] * s
+        s = checked_int("n_scenarios", n_scenarios, minimum=1)
+        self.respawn = checked_bool("respawn", respawn)
+        kwargs = self._checked_kwargs(env_kwargs)
+        settings = MultiAgentSettings.from_kwargs(n_aircraft=n_aircraft, **kwargs)
+        self.n_scenarios = s
+        n = settings.n_aircraft
+        self._core = MultiAgentCore(settings, s)
+        super().__init__(s, n, settings, {"n_aircraft": n_aircraft, **kwargs})
         self.airspace_seeds: list[int | None] = [None] * s
-        #: The flight seed of each row's flight (None: not from a seed).
-        self.episode_seeds: list[int | None] = [None] * (s * n)
-        #: The queue's tag of each row's flight (None: not queued, or the row waits).
-        self.episode_tags: list[Any] = [None] * (s * n)
         self.completed_scenarios: list[ScenarioSummary] = []
         self._airspace_tags: list[list[Any]] = [[None] * n for _ in range(s)]
         self._playing_out = np.zeros(s, dtype=bool)
         #: Continuous airspaces that stopped respawning because flights were queued: they start the queue's
         #: next scenario once their last aircraft has landed (and are not summarised).
         self._draining = np.zeros(s, dtype=bool)
-        self._queue: deque[tuple[int | None, dict[str, Any] | None, Any]] = deque()
-        self._actions = np.zeros(s * n, dtype=np.int64)
-        self._started = False
 
-    # ------------------------------------------------------------------ seeds, options and the queue
-    def seed(self, seed: int | None = None) -> Sequence[int | None]:
-        """Airspace ``j`` gets ``seed + j`` at the next reset; returns each row's airspace seed."""
-        if seed is None:
-            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))
-        n = self.settings.n_aircraft
-        self._seeds = [seed + row // n for row in range(self.num_envs)]
-        return self._seeds
-
-    def queue_scenarios(
-        self, scenarios: Iterable[tuple[int | None, dict[str, Any] | None]], tags: Iterable[Any] | None = None
-    ) -> None:
-        """Line up flights ``(flight seed, options)`` for the coming airspace starts, first come first served.
-
-        :param scenarios: the flights: flight seed ``f`` is aircraft ``f % n_aircraft`` of airspace
-            scenario ``f // n_aircraft``; seed None flies the next aircraft of an unseeded airspace.
-        :param tags: optional label of each flight; ``episode_tags[row]`` tells which one a row flies.
-        """
-        self._queue.extend(checked_queue(scenarios, tags, noun="flight"))  # all or nothing: a bad flight queues none
-
-    def clear_queue(self) -> None:
-        """Drop the flights still waiting in the queue."""
-        self._queue.clear()
-
-    @property
-    def queued(self) -> int:
-        """Flights still waiting in the queue."""
-        return len(self._queue)
-
+    # ------------------------------------------------------------------ the queue
     def _pop_airspace(self) -> tuple[int | None, dict[str, Any] | None, list[tuple[int, Any]]]:
         """The queue's next airspace: its seed, options, and the (aircraft, tag) of its queued flights."""
         n = self.settings.n_aircraft
@@ -182,11 +141,7 @@ class FreeFlightMultiAgentVecEnv(NoEnvObjects, VecEnv):
     def _start_airspace(
         self, airspace: int, seed: int | None, options: dict[str, Any] | None, group: list[tuple[int, Any]] | None = None
     ) -> None:
-        if seed is not None or self._rngs[airspace] is None:
-            self._rngs[airspace] = seeding.np_random(seed)[0]
-        rng = self._rngs[airspace]
-        assert rng is not None
-        self._core.load_airspace(airspace, draw_airspace_scenario(self.settings, rng, options))
+        self._core.load_airspace(airspace, draw_airspace_scenario(self.settings, self._generator(airspace, seed), options))
         n = self.settings.n_aircraft
         self.airspace_seeds[airspace] = seed
         tags: list[Any] = [None] * n
@@ -199,32 +154,20 @@ class FreeFlightMultiAgentVecEnv(NoEnvObjects, VecEnv):
             self.episode_seeds[airspace * n + i] = None if seed is None else flight_seed(seed, i, n)
             self.episode_tags[airspace * n + i] = tags[i]
 
-    def _next_airspace(self, airspace: int) -> None:
-        if self._queue:
-            self._start_airspace(airspace, *self._pop_airspace())
-        else:
-            self._start_airspace(airspace, None, None)
+    def _start_unit(self, unit: int, seed: int | None, options: dict[str, Any] | None) -> None:
+        self._start_airspace(unit, seed, options)
 
-    def reset(self) -> VecEnvObs:
-        n = self.settings.n_aircraft
-        for airspace in range(self.n_scenarios):
-            seed, options = self._seeds[airspace * n], self._options[airspace * n]
-            if seed is not None or options or not self._queue:
-                self._start_airspace(airspace, seed, options or None)
-            else:
-                self._next_airspace(airspace)
-        self._reset_seeds()
-        self._reset_options()
+    def _start_next(self, unit: int) -> None:
+        if self._queue:
+            self._start_airspace(unit, *self._pop_airspace())
+        else:
+            self._start_airspace(unit, None, None)
+
+    def _first_observations(self) -> np.ndarray:
         self._core.measure()
-        self._started = True
         return self._core.observe()
 
     # ------------------------------------------------------------------ stepping
-    def step_async(self, actions: np.ndarray) -> None:
-        if not self._started:
-            raise RuntimeError("call reset() before step(): the airspaces have no scenario yet")
-        self._actions = checked_actions(actions, self.num_envs, " (one per aircraft)")
-
     def step_wait(self) -> VecEnvStepReturn:
         core = self._core
         flying = core.alive.copy()
@@ -234,11 +177,7 @@ class FreeFlightMultiAgentVecEnv(NoEnvObjects, VecEnv):
         rewards = (result.goal_part + result.safety_part).astype(np.float32)
         rows = np.flatnonzero(ended)
         if len(rows):
-            terminal = core.final_observations(rows)
-            truncated = result.truncated
-            for j, row in enumerate(rows.tolist()):
-                infos[row]["terminal_observation"] = terminal[j]
-                infos[row]["TimeLimit.truncated"] = bool(truncated[row])
+            self._end_episodes(infos, rows, core.final_observations(rows), result.truncated)
             core.land(rows)
             self._after_landing(rows)
             core.measure()
@@ -256,7 +195,7 @@ class FreeFlightMultiAgentVecEnv(NoEnvObjects, VecEnv):
                 for row in landed:
                     self.episode_tags[row] = None
                 if alive[airspace] == 0 and self._draining[airspace]:
-                    self._next_airspace(airspace)
+                    self._start_next(airspace)
                 elif alive[airspace] == 0:
                     self.completed_scenarios.append(
                         ScenarioSummary(
@@ -264,7 +203,7 @@ class FreeFlightMultiAgentVecEnv(NoEnvObjects, VecEnv):
                             int(core.airspace_t[airspace]), max(1, int(core.largest_cluster[airspace])),
                         )  # fmt: skip
                     )
-                    self._next_airspace(airspace)
+                    self._start_next(airspace)
                 continue
             rng = self._rngs[airspace]
             assert rng is not None
@@ -281,47 +220,21 @@ class FreeFlightMultiAgentVecEnv(NoEnvObjects, VecEnv):
         """(num_envs,) whether each row's aircraft is in the air (False: it waits for its airspace's next scenario)."""
         return self._core.alive.copy()
 
-    def close(self) -> None:
-        return None
+    def _row_attribute(self, attr_name: str, rows: list[int]) -> list[Any]:
+        core, n = self._core, self.settings.n_aircraft
+        if attr_name == "scenario":
+            return [core.airspace_scenarios[row // n] for row in rows]
+        if attr_name == "np_random":
+            return [self._rngs[row // n] for row in rows]
+        if attr_name == "alive":
+            return [bool(core.alive[row]) for row in rows]
+        if attr_name in ("intruder_positions", "aircraft_positions"):  # the state of the row's airspace
+            return [getattr(core, attr_name)(row // n) for row in rows]
+        return [getattr(core, attr_name)(row) for row in rows]
 
-    def _rows(self, indices: VecEnvIndices) -> list[int]:
-        rows = []
-        for index in self._get_indices(indices):
-            if not isinstance(index, (int, np.integer)) or isinstance(index, (bool, np.bool_)):
-                raise TypeError(f"env indices must be ints, got {index!r}")
-            if not -self.num_envs <= index < self.num_envs:
-                raise IndexError(f"env index {index} is out of range for {self.num_envs} rows (0..{self.num_envs - 1})")
-            rows.append(int(index) % self.num_envs)
-        return rows
-
-    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        """An attribute of each row: a shared setting or space (see :data:`SHARED_ATTRIBUTES`), or the state
-        of the row's aircraft or airspace (see :data:`PER_ROW_ATTRIBUTES`)."""
-        rows = self._rows(indices)
-        n = self.settings.n_aircraft
-        if attr_name in PER_ROW_ATTRIBUTES:
-            if not self._started:
-                raise AttributeError(f"{attr_name!r} is the state of an episode; call reset() first")
-            core = self._core
-            if attr_name == "scenario":
-                return [core.airspace_scenarios[row // n] for row in rows]
-            if attr_name == "np_random":
-                return [self._rngs[row // n] for row in rows]
-            if attr_name == "alive":
-                return [bool(core.alive[row]) for row in rows]
-            if attr_name in ("intruder_positions", "aircraft_positions"):
-                return [getattr(core, attr_name)(row // n) for row in rows]
-            return [getattr(core, attr_name)(row) for row in rows]
-        if attr_name in SHARED_ATTRIBUTES:
-            if attr_name == "render_mode":
-                return [None for _ in rows]
-            source = self if attr_name in ("settings", "observation_space", "action_space", "n_scenarios") else self.settings
-            return [getattr(source, attr_name) for _ in rows]
-        raise AttributeError(
-            f"FreeFlightMultiAgentVecEnv.get_attr has no {attr_name!r}; it reads the shared settings and spaces "
-            f"{list(SHARED_ATTRIBUTES)} and the per-row state {list(PER_ROW_ATTRIBUTES)}"
-        )
-
+    def _missing_hint(self, attr_name: str) -> str:
+        hint = " (the VecEnv does not record trails: replay the seed in freeflight.parallel_env)"
+        return hint if attr_name == "trail" else ""
 
 
 def _same_options(a: dict[str, Any] | None, b: dict[str, Any] | None) -> bool:

@@ -14,7 +14,6 @@ import math
 import numpy as np
 
 from freeflight import scenario as sc
-from freeflight.backend import ArrayMath, Math
 
 POSITION_SCALE = 1.0 / sc.AIRSPACE_SIZE
 VELOCITY_SCALE = 1.0 / (2 * sc.MAX_SPEED)
@@ -41,7 +40,8 @@ def nearest_slots(distances: np.ndarray, counts: np.ndarray, k: int, may_pad: bo
     """The slots of the ``k`` nearest of each row's ``counts`` candidates, nearest first (ties by slot).
 
     ``distances`` is (rows, slots) with each row's unused slots farther than every used one. A row
-    with fewer than ``k`` candidates repeats its farthest one.
+    with fewer than ``k`` candidates repeats its farthest one. :func:`nearest_of_one` is the same rule
+    for one row in Python floats.
 
     :param may_pad: False when the caller knows that every row has at least ``k`` candidates.
     """
@@ -64,25 +64,47 @@ def nearest_slots(distances: np.ndarray, counts: np.ndarray, k: int, may_pad: bo
     return order[:, :k]
 
 
+def nearest_of_one(distances: list[float], count: int, k: int) -> list[int]:
+    """:func:`nearest_slots` for one row held in a Python list: the slots of the ``k`` nearest of the
+    ``count`` candidates (Python's sort is stable: ties by slot), the farthest repeated past ``count``."""
+    order = sorted(range(len(distances)), key=distances.__getitem__)
+    if count < k:
+        return [order[min(j, count - 1)] for j in range(k)]
+    return order[:k]
+
+
 def write_others(
     out: np.ndarray,
     positions: np.ndarray,
     velocity_features: np.ndarray,
-    origin: np.ndarray | complex | None = None,
-    xp: Math = ArrayMath,
+    origin: np.ndarray | None = None,
 ) -> None:
     """Write the other-aircraft block ``out`` (rows, m, 4) from complex ``positions`` (rows, m) and their
-    complex scaled velocities (rows, m); ``origin`` (rows,) makes the positions relative to it."""
+    complex scaled velocities (rows, m), both gathers (C-contiguous); ``origin`` (rows,) complex makes the
+    positions relative to it. :func:`others_of_one` is the same layout for one aircraft in Python floats."""
     if origin is not None:
-        positions = positions - xp.column(origin)
-    out[..., :2] = _pairs(positions) * POSITION_SCALE
-    out[..., 2:] = _pairs(velocity_features)
+        positions = positions - origin[:, None]
+    out[..., :2] = complex_pairs(positions) * POSITION_SCALE
+    out[..., 2:] = complex_pairs(velocity_features)
 
 
-def _pairs(z: np.ndarray) -> np.ndarray:
-    """A complex array's (real, imag) as a trailing axis of two floats, without a copy where it can."""
-    if not z.flags.c_contiguous:
-        z = z.copy()
+def others_of_one(
+    positions: list[complex], velocity_features: list[complex], slots: list[int] | range, origin: complex | None
+) -> list[float]:
+    """:func:`write_others` for one aircraft in Python floats: the x, y, vx, vy of each slot of ``slots``,
+    from the complex ``positions`` and scaled velocities of every slot; ``origin`` makes the positions
+    relative to it. IEEE double arithmetic, value for value what the arrays compute."""
+    values: list[float] = []
+    for slot in slots:
+        position, velocity = positions[slot], velocity_features[slot]
+        if origin is not None:
+            position = position - origin
+        values += (position.real * POSITION_SCALE, position.imag * POSITION_SCALE, velocity.real, velocity.imag)
+    return values
+
+
+def complex_pairs(z: np.ndarray) -> np.ndarray:
+    """A C-contiguous complex array's (real, imag) as a trailing axis of two floats: a view, no copy."""
     return z.view(np.float64).reshape(z.shape + (2,))
 
 

@@ -1,59 +1,132 @@
-"""Matplotlib drawing of the airspace: routes, intruders with separation circles, ownship and trail, goal;
-or, for the multi-agent env, every controlled aircraft with its trail and goal."""
+"""Matplotlib drawing of an airspace from a plain :class:`Frame`: routes, intruders with separation
+circles, and the controlled aircraft with their trails and goals (one ownship, or every aircraft of a
+multi-agent airspace). Each env builds its own frame (``env.frame()``); this module imports no env.
+"""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
 from freeflight import scenario as sc
 
-if TYPE_CHECKING:
-    from freeflight.env import FreeFlightEnv
-    from freeflight.multi_agent import FreeFlightParallelEnv
+
+@dataclass(frozen=True)
+class RouteMarks:
+    """The route traffic of a frame.
+
+    :param routes: (r, 2, 2) each route's start and end (px).
+    :param velocity: (r, 2) each route's intruder velocity (px/step): a route is drawn up to where its
+        intruder leaves the airspace.
+    :param intruders: (r, 2) the intruders' positions (px).
+    """
+
+    routes: np.ndarray
+    velocity: np.ndarray
+    intruders: np.ndarray
+
+
+@dataclass(frozen=True)
+class FlightMark:
+    """One controlled aircraft of a frame.
+
+    :param x: position (px).
+    :param y: position (px).
+    :param heading: radians, counter-clockwise from +x.
+    :param goal: (2,) its goal (px).
+    :param trail: (n, 2) its positions (px) after every env step it flew, its start first.
+    :param alive: in the air (False: landed where it is, at its goal, in an NMAC or at the step limit).
+    """
+
+    x: float
+    y: float
+    heading: float
+    goal: np.ndarray
+    trail: np.ndarray
+    alive: bool = True
+
+
+@dataclass(frozen=True)
+class Frame:
+    """Everything the renderer draws of one moment of an airspace.
+
+    :param routes: the route traffic.
+    :param aircraft: the controlled aircraft: one ownship, or every aircraft of a multi-agent airspace.
+    :param caption: the text at the top left of a rendered frame.
+    :param multi_agent: draw every aircraft in its own colour with its number (True), or one ownship with
+        its goal circle (False).
+    """
+
+    routes: RouteMarks
+    aircraft: list[FlightMark]
+    caption: str = ""
+    multi_agent: bool = False
+
+
+class HasFrame(Protocol):
+    """An env that can say what to draw (:class:`~freeflight.FreeFlightEnv`, ``freeflight.parallel_env``)."""
+
+    def frame(self) -> Frame: ...
+
+
+TrailValues = np.ndarray | Sequence[np.ndarray]
+
+
+def draw_frame(
+    ax: Any, frame: Frame, trail_values: TrailValues | None = None, trail_label: str = "", legend: bool = True
+) -> None:
+    """Draw ``frame`` on a matplotlib axes (cleared by the caller).
+
+    :param ax: the axes to draw on.
+    :param frame: what to draw.
+    :param trail_values: optional values along the trails, shown as colour (for instance the safety value):
+        one value per trail point of the ownship, or, for a multi-agent frame, one such array per aircraft.
+    :param trail_label: colour-bar label for ``trail_values``.
+    :param legend: draw the key of the markers and the scale (:func:`draw_key`).
+    """
+    _draw_background(ax)
+    _draw_routes(ax, frame.routes)
+    if frame.multi_agent:
+        _draw_fleet(ax, frame.aircraft, trail_values, trail_label)
+    else:
+        (ownship,) = frame.aircraft
+        _draw_ownship(ax, ownship, None if trail_values is None else np.asarray(trail_values), trail_label)
+    if legend:
+        draw_key(ax, multi_agent=frame.multi_agent)
 
 
 def draw_airspace(
-    ax: Any, env: FreeFlightEnv, trail_values: np.ndarray | None = None, trail_label: str = "", legend: bool = True
+    ax: Any, env: HasFrame, trail_values: np.ndarray | None = None, trail_label: str = "", legend: bool = True
 ) -> None:
-    """Draw the env's current state on a matplotlib axes.
+    """Draw a single env's current state (:func:`draw_frame` of ``env.frame()``).
 
     :param ax: the axes to draw on (cleared by the caller).
-    :param env: an env after ``reset``.
+    :param env: a :class:`~freeflight.FreeFlightEnv` after ``reset``.
     :param trail_values: optional value per trail point (for instance the safety value), shown as colour.
     :param trail_label: colour-bar label for ``trail_values``.
     :param legend: draw the key of the markers and the scale (:func:`draw_key`).
     """
-    scenario = env.scenario
-    assert scenario is not None
-    _draw_frame(ax)
-    _draw_routes(ax, scenario.routes, scenario.intruder_velocity, env.intruder_positions)
-    trail = np.asarray(env.trail)
-    if trail_values is not None and len(trail_values) == len(trail):
-        points = ax.scatter(trail[:, 0], trail[:, 1], c=trail_values, s=4, cmap="RdYlGn", zorder=2)
-        ax.figure.colorbar(points, ax=ax, fraction=0.046, pad=0.02, label=trail_label)
-    else:
-        ax.plot(trail[:, 0], trail[:, 1], color="#e0a800", lw=1.2, zorder=2)
-    own = env.ownship_state
-    ax.add_patch(_circle((own["x"], own["y"]), sc.CONFLICT_DISTANCE, "#e0a800", fill=False, lw=0.8))
-    ax.scatter(
-        [own["x"]],
-        [own["y"]],
-        s=90,
-        color="#ffd700",
-        edgecolor="k",
-        zorder=4,
-        marker=(3, 0, math.degrees(own["heading"]) - 90),
-        label="ownship",
-    )
-    goal = env.goal
-    ax.add_patch(_circle(tuple(goal), sc.GOAL_RADIUS, "#2ca02c", fill=False, lw=0.8))
-    ax.scatter([goal[0]], [goal[1]], s=120, color="#2ca02c", marker="*", zorder=4, label="goal")
-    if legend:
-        draw_key(ax, multi_agent=False)
+    draw_frame(ax, env.frame(), trail_values, trail_label, legend)
+
+
+def draw_flights(
+    ax: Any, env: HasFrame, trail_values: Sequence[np.ndarray] | None = None, trail_label: str = "", legend: bool = True
+) -> None:
+    """Draw a multi-agent env's current state (:func:`draw_frame` of ``env.frame()``): routes and intruders,
+    and every controlled aircraft with its trail, its goal and (while it flies) its separation circle.
+
+    :param ax: the axes to draw on (cleared by the caller).
+    :param env: a :class:`~freeflight.multi_agent.FreeFlightParallelEnv` after ``reset``.
+    :param trail_values: optional values along each aircraft's trail (one array per aircraft, one
+        value per trail point, for instance the safety value), shown on one colour scale.
+    :param trail_label: colour-bar label for ``trail_values``.
+    :param legend: draw the key of the markers and the scale (:func:`draw_key`).
+    """
+    draw_frame(ax, env.frame(), trail_values, trail_label, legend)
 
 
 def draw_key(ax: Any, multi_agent: bool) -> None:
@@ -79,7 +152,7 @@ def draw_key(ax: Any, multi_agent: bool) -> None:
     ax.text(x1, y0 + 8, f"100 px = 3 km; NMAC < {sc.NMAC_DISTANCE:g} px", ha="right", va="bottom", fontsize=6, zorder=6)
 
 
-def _draw_frame(ax: Any) -> None:
+def _draw_background(ax: Any) -> None:
     size = sc.AIRSPACE_SIZE
     ax.set_xlim(0, size)
     ax.set_ylim(0, size)
@@ -89,8 +162,9 @@ def _draw_frame(ax: Any) -> None:
     ax.set_facecolor("#f4f6fa")
 
 
-def _draw_routes(ax: Any, routes: np.ndarray, velocity: np.ndarray, intruders: np.ndarray) -> None:
+def _draw_routes(ax: Any, marks: RouteMarks) -> None:
     """The routes up to where their intruders leave the airspace, and the intruders with their separation circles."""
+    routes, velocity, intruders = marks.routes, marks.velocity, marks.intruders
     exits = routes[:, 0] + velocity / sc.INTRUDER_SPEED * sc.exit_distance(routes[:, 0], velocity)[:, None]
     for start, end in zip(routes[:, 0], exits, strict=False):
         ax.plot([start[0], end[0]], [start[1], end[1]], color="#7a8fb5", lw=0.8, zorder=1)
@@ -99,52 +173,49 @@ def _draw_routes(ax: Any, routes: np.ndarray, velocity: np.ndarray, intruders: n
     ax.scatter(intruders[:, 0], intruders[:, 1], s=18, color="#d62728", marker="o", zorder=3, label="intruders")
 
 
-def draw_flights(
-    ax: Any, env: FreeFlightParallelEnv, trail_values: Sequence[np.ndarray] | None = None, trail_label: str = "",
-    legend: bool = True,
-) -> None:
-    """Draw a multi-agent env's current state: routes and intruders as :func:`draw_airspace` does, and
-    every controlled aircraft with its trail, its goal and (while it flies) its separation circle.
+def _draw_ownship(ax: Any, own: FlightMark, trail_values: np.ndarray | None, trail_label: str) -> None:
+    trail = own.trail
+    if trail_values is not None and len(trail_values) == len(trail):
+        points = ax.scatter(trail[:, 0], trail[:, 1], c=trail_values, s=4, cmap="RdYlGn", zorder=2)
+        ax.figure.colorbar(points, ax=ax, fraction=0.046, pad=0.02, label=trail_label)
+    else:
+        ax.plot(trail[:, 0], trail[:, 1], color="#e0a800", lw=1.2, zorder=2)
+    ax.add_patch(_circle((own.x, own.y), sc.CONFLICT_DISTANCE, "#e0a800", fill=False, lw=0.8))
+    ax.scatter([own.x], [own.y], s=90, color="#ffd700", edgecolor="k", zorder=4,
+               marker=(3, 0, math.degrees(own.heading) - 90), label="ownship")  # fmt: skip
+    goal = own.goal
+    ax.add_patch(_circle(tuple(goal), sc.GOAL_RADIUS, "#2ca02c", fill=False, lw=0.8))
+    ax.scatter([goal[0]], [goal[1]], s=120, color="#2ca02c", marker="*", zorder=4, label="goal")
 
-    :param ax: the axes to draw on (cleared by the caller).
-    :param env: a :class:`~freeflight.multi_agent.FreeFlightParallelEnv` after ``reset``.
-    :param trail_values: optional values along each aircraft's trail (one array per aircraft, one
-        value per trail point, for instance the safety value), shown on one colour scale.
-    :param trail_label: colour-bar label for ``trail_values``.
-    :param legend: draw the key of the markers and the scale (:func:`draw_key`).
-    """
-    scenario = env.scenario
-    assert scenario is not None
-    _draw_frame(ax)
-    _draw_routes(ax, scenario.routes, scenario.intruder_velocity, env.intruder_positions)
-    colours = _aircraft_colours(len(env.trails))
+
+def _draw_fleet(ax: Any, fleet: list[FlightMark], trail_values: TrailValues | None, trail_label: str) -> None:
+    colours = _aircraft_colours(len(fleet))
     points = None
+    low, high = 0.0, 1.0
     if trail_values is not None:
         values = [np.asarray(v, dtype=float) for v in trail_values]
         finite = np.concatenate([v[np.isfinite(v)] for v in values] + [np.zeros(0)])
         low, high = (float(finite.min()), float(finite.max())) if len(finite) else (0.0, 1.0)
-    for i, (trail_points, state) in enumerate(zip(env.trails, env.aircraft_states, strict=True)):
-        trail, colour = np.asarray(trail_points).reshape(-1, 2), colours[i]
+    for i, aircraft in enumerate(fleet):
+        trail, colour = aircraft.trail.reshape(-1, 2), colours[i]
         if trail_values is not None and len(trail_values[i]) == len(trail):
             ax.plot(trail[:, 0], trail[:, 1], color=colour, lw=0.6, alpha=0.5, zorder=2)
             points = ax.scatter(trail[:, 0], trail[:, 1], c=trail_values[i], s=5, cmap="RdYlGn", vmin=low, vmax=high, zorder=2)
         else:
             ax.plot(trail[:, 0], trail[:, 1], color=colour, lw=1.2, zorder=2)
-        goal = state["goal"]
+        goal = aircraft.goal
         ax.plot([trail[-1, 0], goal[0]], [trail[-1, 1], goal[1]], color=colour, lw=0.5, ls=":", zorder=1)
         ax.scatter([goal[0]], [goal[1]], s=70, color=colour, edgecolor="k", linewidths=0.4, marker="*", zorder=4)
-        if state["alive"]:
-            ax.add_patch(_circle((state["x"], state["y"]), sc.CONFLICT_DISTANCE, colour, fill=False, lw=0.8))
-        marker = (3, 0, math.degrees(state["heading"]) - 90)
-        if state["alive"]:
-            ax.scatter([state["x"]], [state["y"]], s=60, color=colour, edgecolor="k", zorder=5, marker=marker)
+        if aircraft.alive:
+            ax.add_patch(_circle((aircraft.x, aircraft.y), sc.CONFLICT_DISTANCE, colour, fill=False, lw=0.8))
+        marker = (3, 0, math.degrees(aircraft.heading) - 90)
+        if aircraft.alive:
+            ax.scatter([aircraft.x], [aircraft.y], s=60, color=colour, edgecolor="k", zorder=5, marker=marker)
         else:  # landed (goal, NMAC or step limit) where it stopped
-            ax.scatter([state["x"]], [state["y"]], s=25, color=colour, zorder=5, marker="x")
+            ax.scatter([aircraft.x], [aircraft.y], s=25, color=colour, zorder=5, marker="x")
         ax.annotate(str(i), (trail[0, 0], trail[0, 1]), fontsize=6, ha="center", va="center", zorder=6)
     if points is not None:
         ax.figure.colorbar(points, ax=ax, fraction=0.046, pad=0.02, label=trail_label)
-    if legend:
-        draw_key(ax, multi_agent=True)
 
 
 def _aircraft_colours(n: int) -> list[Any]:
@@ -154,18 +225,10 @@ def _aircraft_colours(n: int) -> list[Any]:
     return [cmap(i % cmap.N) for i in range(n)]
 
 
-def _circle(center: Any, radius: float, color: str, **kwargs: Any) -> Any:
+def _circle(center: Any, radius: float, color: str | Any, **kwargs: Any) -> Any:
     from matplotlib.patches import Circle
 
     return Circle(center, radius, edgecolor=color, facecolor="none", **kwargs)
-
-
-def _step_caption(env: Any) -> str:
-    return f"step {env.ownship_steps}"
-
-
-def _multi_agent_caption(env: Any) -> str:
-    return f"step {env.env_steps}, {len(env.agents)} of {len(env.possible_agents)} aircraft flying"
 
 
 class AirspaceRenderer:
@@ -173,12 +236,9 @@ class AirspaceRenderer:
 
     :param human: draw in a matplotlib window instead of returning RGB frames.
     :param size_px: frame size.
-    :param draw: the drawing function, :func:`draw_airspace` (one ownship) or :func:`draw_flights` (multi-agent).
     """
 
-    def __init__(self, human: bool = False, size_px: int = 600, draw: Callable[[Any, Any], None] | None = None) -> None:
-        self._draw = draw_airspace if draw is None else draw
-        self._caption = _multi_agent_caption if draw is draw_flights else _step_caption
+    def __init__(self, human: bool = False, size_px: int = 600) -> None:
         if not human:
             from matplotlib.backends.backend_agg import FigureCanvasAgg
             from matplotlib.figure import Figure
@@ -192,17 +252,18 @@ class AirspaceRenderer:
         self.human = human
         self.axes = self.figure.add_axes((0, 0, 1, 1))
 
-    def draw(self, env: FreeFlightEnv) -> np.ndarray | None:
+    def draw(self, frame: Frame) -> np.ndarray | None:
+        """Draw ``frame`` with its caption: an RGB array (size_px, size_px, 3), or None in a window."""
         self.axes.clear()
-        self._draw(self.axes, env)
-        self.axes.text(10, 780, self._caption(env), fontsize=8, va="top")
+        draw_frame(self.axes, frame)
+        self.axes.text(10, 780, frame.caption, fontsize=8, va="top")
         self.figure.canvas.draw()
         if self.human:
             import matplotlib.pyplot as plt
 
             plt.pause(1 / 30)
             return None
-        rgba = np.asarray(self.figure.canvas.buffer_rgba())
+        rgba = np.asarray(self.figure.canvas.buffer_rgba())  # type: ignore[attr-defined]  # Agg's canvas has it; the base class does not declare it
         return rgba[..., :3].copy()
 
     def close(self) -> None:

@@ -53,8 +53,9 @@ def reward_parts(settings: FreeFlightSettings, outcome: StepOutcome) -> tuple[np
     reward that step). Conflict: ``conflict_penalty`` (safety part). Any other step: ``step_penalty``
     (goal part).
     """
-    safety = settings.collision_penalty * outcome.collision + settings.conflict_penalty * outcome.conflict
-    goal = settings.goal_reward * outcome.reach + settings.step_penalty * outcome.plain
+    collision, conflict, reach, plain = outcome
+    safety = settings.collision_penalty * collision + settings.conflict_penalty * conflict
+    goal = settings.goal_reward * reach + settings.step_penalty * plain
     return goal, safety
 
 
@@ -104,20 +105,21 @@ class DecisionTotals:
 
     def add(self, outcome: StepOutcome, t: np.ndarray) -> bool:
         """Count one env step that ended at episode step ``t``; return whether any aircraft still flies."""
-        xp = self.xp
+        xp, active = self.xp, self.active
+        collision, conflict, reach, plain = outcome
         goal, safety = reward_parts(self.settings, outcome)
         self.goal_part += goal
         self.safety_part += safety
-        self.conflict_steps += outcome.collision | outcome.conflict
-        self.env_steps += 1 if self.active is None else self.active
-        self.collided |= outcome.collision
-        self.reached |= outcome.reach
-        self.irregular |= xp.logical_not(outcome.plain)
-        stopped = outcome.collision | outcome.reach | (t >= self.settings.max_steps)
+        self.conflict_steps += collision | conflict
+        self.env_steps += 1 if active is None else active
+        self.collided |= collision
+        self.reached |= reach
+        self.irregular |= xp.logical_not(plain)
+        stopped = collision | reach | (t >= self.settings.max_steps)
         if not xp.any(stopped):
             return True
         flying = xp.logical_not(stopped)
-        self.active = flying if self.active is None else self.active & flying
+        self.active = flying if active is None else active & flying
         return xp.any(self.active)
 
     def result(self, distance_before: np.ndarray, distance_after: np.ndarray, t: np.ndarray) -> DecisionResult:
