@@ -17,6 +17,11 @@ from typing import Any
 
 import numpy as np
 
+#: Values of the rules, one per aircraft: a NumPy array (with :class:`ArrayMath`) or a Python scalar (with
+#: :class:`ScalarMath`). The namespace passed beside them decides which; a static type cannot tie the two
+#: (the namespaces are classes, not instances of one generic protocol), so values are typed ``Any``.
+Values = Any
+
 
 class ArrayMath:
     """The rules' operations on NumPy arrays (``xp`` for a batch)."""
@@ -32,7 +37,7 @@ class ArrayMath:
     zeros = staticmethod(np.zeros)
 
     @staticmethod
-    def any(a: np.ndarray) -> bool:
+    def any(a: Values) -> bool:
         return bool(a.any())
 
     @staticmethod
@@ -58,12 +63,12 @@ class ArrayMath:
         return rows.reshape(-1)[np.arange(0, rows.size, width) + rows.argmin(axis=1)].reshape(a.shape[:-1])
 
 
-def _minimum(a: float, b: float) -> float:
+def _minimum(a: Values, b: Values) -> Values:
     # The builtin min(a, b), which returns a unless b < a, without its generic argument handling (5x slower).
     return b if b < a else a
 
 
-def _maximum(a: float, b: float) -> float:
+def _maximum(a: Values, b: Values) -> Values:
     return b if b > a else a  # the builtin max(a, b)
 
 
@@ -83,7 +88,7 @@ def _identity(a: Any) -> Any:
     return a
 
 
-def _row_min(a: np.ndarray) -> float:
+def _row_min(a: np.ndarray) -> Values:
     return min(a.tolist())  # for one row (1-D) of a few dozen, much cheaper than NumPy's reduction
 
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from freeflight import scenario as sc
-from freeflight.backend import ArrayMath, Math
+from freeflight.backend import ArrayMath, Math, Values
 
 TWO_PI = 2 * math.pi
 #: Where an unused route slot sits: never near anything, never the nearest.
@@ -28,16 +28,16 @@ HEADING_CHANGE = np.tile(np.array(sc.HEADING_CHANGES, dtype=np.float64) * sc.HEA
 
 
 def advance_aircraft(
-    x: np.ndarray,
-    y: np.ndarray,
-    speed: np.ndarray,
-    heading: np.ndarray,
-    speed_change: np.ndarray,
-    heading_change: np.ndarray,
-    speed_noise: np.ndarray,
-    heading_noise: np.ndarray,
+    x: Values,
+    y: Values,
+    speed: Values,
+    heading: Values,
+    speed_change: Values,
+    heading_change: Values,
+    speed_noise: Values,
+    heading_noise: Values,
     xp: Math = ArrayMath,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[Values, Values, Values, Values, Values, Values]:
     """One env step of controlled aircraft: the action's change plus noise, speed kept in its range,
     heading wrapped to [0, 2 pi), position kept inside the airspace.
 
@@ -51,7 +51,7 @@ def advance_aircraft(
     return x, y, speed, heading, cos, sin
 
 
-def distances(own: np.ndarray, others: np.ndarray, xp: Math = ArrayMath) -> np.ndarray:
+def distances(own: Values, others: np.ndarray, xp: Math = ArrayMath) -> np.ndarray:
     """Distances (px) from each aircraft at complex positions ``own`` (shape ``s``) to ``others`` (shape ``s + (m,)``)."""
     return np.abs(others - xp.column(own))
 

@@ -87,7 +87,7 @@ class FreeFlightParallelEnv(ParallelEnv):
         must be ``"knn"``.
     """
 
-    metadata = {"render_modes": ["human", "rgb_array"], "name": "freeflight_multi_agent_v0", "render_fps": 10}
+    metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "name": "freeflight_multi_agent_v0", "render_fps": 10}
 
     def __init__(self, n_aircraft: int = 10, n_routes: int | tuple[int, int] = 0, render_mode: str | None = None,
                  **kwargs: Any) -> None:  # fmt: skip

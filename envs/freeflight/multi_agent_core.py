@@ -146,7 +146,7 @@ class MultiAgentCore:
         """One env step of the route traffic of every airspace with an ``active`` aircraft, then each aircraft's
         distances to the others in the air; returns the distance to the nearest."""
         self._clock += 1
-        airspaces_active = None if active is None else active.reshape(self.n_airspaces, self.n_aircraft).any(axis=1)
+        airspaces_active = None if active is None else np.any(active.reshape(self.n_airspaces, self.n_aircraft), axis=1)
         self.airspace_t += 1 if airspaces_active is None else airspaces_active
         if self.traffic.n_slots:
             self.traffic.advance(self.airspace_t, self._clock, airspaces_active)

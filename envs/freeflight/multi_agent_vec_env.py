@@ -44,7 +44,7 @@ class ScenarioSummary:
     largest_cluster: int
 
 
-class FreeFlightMultiAgentVecEnv(FreeFlightRows):
+class FreeFlightMultiAgentVecEnv(FreeFlightRows[MultiAgentSettings]):
     """``n_scenarios`` airspaces of ``n_aircraft`` controlled aircraft each, as an SB3 VecEnv with one
     row per aircraft: row ``s * n_aircraft + i`` is aircraft ``i`` of airspace ``s``. Every aircraft
     has the single env's dynamics, actions (``Discrete(9)``), action repeat, rewards (the

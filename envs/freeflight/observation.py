@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from freeflight import scenario as sc
+from freeflight.backend import Values
 
 POSITION_SCALE = 1.0 / sc.AIRSPACE_SIZE
 VELOCITY_SCALE = 1.0 / (2 * sc.MAX_SPEED)
@@ -109,16 +110,16 @@ def complex_pairs(z: np.ndarray) -> np.ndarray:
 
 
 def own_features(
-    x: np.ndarray,
-    y: np.ndarray,
-    speed: np.ndarray,
-    heading: np.ndarray,
-    cos: np.ndarray,
-    sin: np.ndarray,
-    goal_x: np.ndarray,
-    goal_y: np.ndarray,
+    x: Values,
+    y: Values,
+    speed: Values,
+    heading: Values,
+    cos: Values,
+    sin: Values,
+    goal_x: Values,
+    goal_y: Values,
     relative_positions: bool,
-) -> tuple[np.ndarray, ...]:
+) -> tuple[Values, ...]:
     """The aircraft's own 8 features (arrays, or floats for one aircraft); ``cos`` and ``sin`` are those of ``heading``."""
     if relative_positions:
         goal_x, goal_y = goal_x - x, goal_y - y

@@ -8,11 +8,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from freeflight import scenario as sc
+
+if TYPE_CHECKING:  # matplotlib is imported when a frame is first drawn
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
 
 
 @dataclass(frozen=True)
@@ -239,12 +242,13 @@ class AirspaceRenderer:
     """
 
     def __init__(self, human: bool = False, size_px: int = 600) -> None:
+        self._canvas: FigureCanvasAgg | None = None
         if not human:
             from matplotlib.backends.backend_agg import FigureCanvasAgg
             from matplotlib.figure import Figure
 
             self.figure = Figure(figsize=(size_px / 100, size_px / 100), dpi=100)
-            FigureCanvasAgg(self.figure)
+            self._canvas = FigureCanvasAgg(self.figure)
         else:
             import matplotlib.pyplot as plt
 
@@ -263,7 +267,8 @@ class AirspaceRenderer:
 
             plt.pause(1 / 30)
             return None
-        rgba = np.asarray(self.figure.canvas.buffer_rgba())  # type: ignore[attr-defined]  # Agg's canvas has it; the base class does not declare it
+        assert self._canvas is not None  # not human: an Agg canvas
+        rgba = np.asarray(self._canvas.buffer_rgba())
         return rgba[..., :3].copy()
 
     def close(self) -> None:

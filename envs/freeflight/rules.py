@@ -14,23 +14,21 @@ from typing import NamedTuple
 import numpy as np
 
 from freeflight import scenario as sc
-from freeflight.backend import ArrayMath, Math
+from freeflight.backend import ArrayMath, Math, Values
 from freeflight.dynamics import FAR
 from freeflight.settings import FreeFlightSettings
 
 
 class StepOutcome(NamedTuple):
-    """What happened to each aircraft in one env step (bool arrays; an inactive aircraft has none of them)."""
+    """What happened to each aircraft in one env step (bools, one per aircraft; an inactive aircraft has none of them)."""
 
-    collision: np.ndarray  # NMAC: terminal
-    conflict: np.ndarray  # loss of separation, no collision
-    reach: np.ndarray  # at the goal, no collision (it may be in conflict too)
-    plain: np.ndarray  # none of the above: the step penalty applies
+    collision: Values  # NMAC: terminal
+    conflict: Values  # loss of separation, no collision
+    reach: Values  # at the goal, no collision (it may be in conflict too)
+    plain: Values  # none of the above: the step penalty applies
 
 
-def classify(
-    nearest: np.ndarray, goal_distance: np.ndarray, active: np.ndarray | None = None, xp: Math = ArrayMath
-) -> StepOutcome:
+def classify(nearest: Values, goal_distance: Values, active: Values | None = None, xp: Math = ArrayMath) -> StepOutcome:
     """The outcome of an env step from each aircraft's distance (px) to its nearest other aircraft and to its goal.
 
     :param active: aircraft that flew this step (None: all of them).
@@ -46,7 +44,7 @@ def classify(
     return StepOutcome(collision, conflict, reach, plain)
 
 
-def reward_parts(settings: FreeFlightSettings, outcome: StepOutcome) -> tuple[np.ndarray, np.ndarray]:
+def reward_parts(settings: FreeFlightSettings, outcome: StepOutcome) -> tuple[Values, Values]:
     """The goal and safety parts of one env step's reward (the reward-split protocol: total = goal + safety).
 
     Goal reached: ``goal_reward`` (goal part). Collision: ``collision_penalty`` (safety part, and no goal
@@ -59,14 +57,12 @@ def reward_parts(settings: FreeFlightSettings, outcome: StepOutcome) -> tuple[np
     return goal, safety
 
 
-def progress_shaping(settings: FreeFlightSettings, distance_before: np.ndarray, distance_after: np.ndarray) -> np.ndarray:
+def progress_shaping(settings: FreeFlightSettings, distance_before: Values, distance_after: Values) -> Values:
     """Potential-based shaping of the goal part for one decision (Ng et al., 1999): it telescopes over an episode."""
     return settings.progress_reward * (distance_before - distance_after) / sc.AIRSPACE_SIZE
 
 
-def goal_distance(
-    x: np.ndarray, y: np.ndarray, goal_x: np.ndarray, goal_y: np.ndarray, xp: Math = ArrayMath
-) -> np.ndarray:
+def goal_distance(x: Values, y: Values, goal_x: Values, goal_y: Values, xp: Math = ArrayMath) -> Values:
     """Distance (px) from each aircraft to its goal."""
     return xp.hypot(x - goal_x, y - goal_y)
 
@@ -74,16 +70,16 @@ def goal_distance(
 class DecisionResult(NamedTuple):
     """What one decision gave each aircraft: arrays of shape (rows,), or scalars for one aircraft."""
 
-    goal_part: np.ndarray
-    safety_part: np.ndarray
-    collided: np.ndarray
-    reached: np.ndarray
-    conflict_steps: np.ndarray  # env steps in conflict (a collision step counts)
-    env_steps: np.ndarray  # env steps flown in this decision
-    terminated: np.ndarray  # collided or reached
-    truncated: np.ndarray  # at the step limit, not terminated
+    goal_part: Values
+    safety_part: Values
+    collided: Values
+    reached: Values
+    conflict_steps: Values  # env steps in conflict (a collision step counts)
+    env_steps: Values  # env steps flown in this decision
+    terminated: Values  # collided or reached
+    truncated: Values  # at the step limit, not terminated
     #: Not the common case (every env step flown, none in conflict, no collision, goal not reached).
-    irregular: np.ndarray
+    irregular: Values
 
 
 class DecisionTotals:
@@ -96,14 +92,23 @@ class DecisionTotals:
     :param active: the aircraft that fly this decision (None: all of them); the others fly no env step.
     """
 
-    def __init__(self, settings: FreeFlightSettings, n: int, xp: Math = ArrayMath, active: np.ndarray | None = None) -> None:
+    goal_part: Values
+    safety_part: Values
+    conflict_steps: Values
+    env_steps: Values
+    collided: Values
+    reached: Values
+    irregular: Values
+    #: The aircraft still flying this decision (None: all of them).
+    active: Values | None
+
+    def __init__(self, settings: FreeFlightSettings, n: int, xp: Math = ArrayMath, active: Values | None = None) -> None:
         self.settings, self.xp = settings, xp
         (self.goal_part, self.safety_part, self.conflict_steps, self.env_steps, self.collided, self.reached,
          self.irregular) = xp.decision_totals(n)  # fmt: skip
-        #: The aircraft still flying this decision (None: all of them).
-        self.active: np.ndarray | None = active
+        self.active = active
 
-    def add(self, outcome: StepOutcome, t: np.ndarray) -> bool:
+    def add(self, outcome: StepOutcome, t: Values) -> bool:
         """Count one env step that ended at episode step ``t``; return whether any aircraft still flies."""
         xp, active = self.xp, self.active
         collision, conflict, reach, plain = outcome
@@ -122,7 +127,7 @@ class DecisionTotals:
         self.active = flying if active is None else active & flying
         return xp.any(self.active)
 
-    def result(self, distance_before: np.ndarray, distance_after: np.ndarray, t: np.ndarray) -> DecisionResult:
+    def result(self, distance_before: Values, distance_after: Values, t: Values) -> DecisionResult:
         """The decision's result, with the progress shaping from the goal distances before and after it."""
         settings, xp = self.settings, self.xp
         if settings.action_repeat > 1:  # an aircraft that stopped early flew fewer env steps than the common case

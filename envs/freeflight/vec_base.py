@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterable, Sequence
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Generic, TypeVar
 
 import numpy as np
 from gymnasium import spaces
@@ -24,8 +24,11 @@ from freeflight.checks import QueueEntry, checked_actions, checked_int, checked_
 from freeflight.observation import observation_bounds
 from freeflight.settings import FreeFlightSettings
 
+#: The settings class of a VecEnv's rows.
+SettingsType = TypeVar("SettingsType", bound=FreeFlightSettings)
 
-class FreeFlightRows(VecEnv):
+
+class FreeFlightRows(VecEnv, Generic[SettingsType]):
     """An SB3 VecEnv whose rows are the rows of one FreeFlight core.
 
     :param n_units: the units (sub-envs or airspaces), each started by one seed.
@@ -50,8 +53,8 @@ class FreeFlightRows(VecEnv):
     #: What to say instead of rendering.
     render_hint: ClassVar[str] = ""
 
-    def __init__(self, n_units: int, rows_per_unit: int, settings: FreeFlightSettings, env_kwargs: dict[str, Any]) -> None:
-        self.settings = settings
+    def __init__(self, n_units: int, rows_per_unit: int, settings: SettingsType, env_kwargs: dict[str, Any]) -> None:
+        self.settings: SettingsType = settings
         self.env_kwargs = dict(env_kwargs)
         self.n_units, self.rows_per_unit = n_units, rows_per_unit
         n_rows = n_units * rows_per_unit

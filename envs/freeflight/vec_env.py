@@ -25,7 +25,7 @@ SHARED_ATTRIBUTES = (
 )  # fmt: skip
 
 
-class FreeFlightVecEnv(FreeFlightRows):
+class FreeFlightVecEnv(FreeFlightRows[FreeFlightSettings]):
     """``n_envs`` FreeFlight envs with the dynamics, rewards, info protocol and auto-reset of
     :class:`~freeflight.FreeFlightEnv`, stepped together with NumPy array operations.
 
