@@ -610,3 +610,93 @@ def test_a_refused_queue_queues_nothing():
     with pytest.raises(ValueError, match="seed"):
         venv.queue_scenarios([(0, None), (-1, None)])
     assert venv.queued == 0
+
+
+# ----------------------------------------------------------------------------- the FreeFlight envs' public surface
+# (freeflight's own block: its env constructors, resets, queues, plans, the pilot and the drawing entry points)
+from freeflight.pilots import HeuristicPilot  # noqa: E402
+from freeflight.rendering import draw_airspace, draw_flights  # noqa: E402
+
+flights = freeflight.multi_agent_flights
+
+
+def _axes() -> Any:
+    from matplotlib.figure import Figure
+
+    return Figure().add_subplot()
+
+
+def _reset_single(**kwargs: Any) -> Any:
+    return FreeFlightEnv(n_routes=3).reset(**kwargs)
+
+
+def _reset_parallel(**kwargs: Any) -> Any:
+    return freeflight.parallel_env(n_aircraft=2).reset(**kwargs)
+
+
+def _after_reset(env: Any) -> Any:
+    env.reset(seed=0)
+    return env
+
+
+FREEFLIGHT_CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
+    ("ff-flights-no-scenarios", lambda: flights(0, 10), ValueError, "n_scenarios must be an int >= 1"),
+    ("ff-flights-bool-scenarios", lambda: flights(True, 3), ValueError, "n_scenarios must be an int >= 1"),
+    ("ff-flights-no-aircraft", lambda: flights(3, 0), ValueError, "n_aircraft must be an int >= 1"),
+    ("ff-flights-too-many-aircraft", lambda: flights(3, 73), ValueError, "n_aircraft must be at most 72"),
+    ("ff-flights-negative-seed", lambda: flights(2, 3, -1), ValueError, "base_seed must be an int >= 0"),
+    ("ff-flights-float-seed", lambda: flights(2, 3, 1.5), ValueError, "base_seed must be an int >= 0"),
+    ("ff-flights-routes", lambda: flights(2, 3, 0, 30), ValueError, "n_routes must lie within 0..25"),
+    ("ff-flights-route-range", lambda: flights(2, 3, 0, (1, 2)), ValueError, "n_routes must be one int"),
+    ("ff-parallel-capacity", lambda: freeflight.parallel_env(n_aircraft=100), ValueError, "n_aircraft must be at most 72"),
+    ("ff-vec-capacity", lambda: freeflight.FreeFlightMultiAgentVecEnv(2, 1000), ValueError, "n_aircraft must be at most 72"),
+    ("ff-route-seed-negative", lambda: FreeFlightEnv(route_seed=-1), ValueError, "route_seed must be an int >= 0"),
+    ("ff-catalogue-seed", lambda: freeflight.route_catalogue("a"), ValueError, "route_seed must be an int >= 0"),
+    ("ff-observation-array", lambda: FreeFlightEnv(observation=np.array("knn")), ValueError, "observation must be one of"),
+    ("ff-parallel-reset-seed", lambda: _reset_parallel(seed="a"), gym.error.Error, "Seed must be a python integer"),
+    ("ff-heading-nan", lambda: _reset_single(seed=0, options={"ownship_heading": float("nan")}), ValueError,
+     "options['ownship_heading'] must be a finite number"),
+    ("ff-heading-text", lambda: _reset_single(seed=0, options={"ownship_heading": "north"}), ValueError,
+     "options['ownship_heading'] must be a finite number"),
+    ("ff-speed-list", lambda: _reset_single(seed=0, options={"ownship_speed": [2.0]}), ValueError,
+     "options['ownship_speed'] must be a finite number"),
+    ("ff-routes-text", lambda: _reset_single(seed=0, options={"routes": "abc"}), ValueError,
+     "options['routes'] must be numbers of shape"),
+    ("ff-routes-outside", lambda: _reset_single(seed=0, options={"routes": [[[-100, 0], [400, 400]]]}), ValueError,
+     "must run between points of the airspace"),
+    ("ff-parallel-starts-text", lambda: _reset_parallel(seed=0, options={"starts": [["a", "b"], [1, 2]]}), ValueError,
+     "options['starts'] must be numbers of shape (2, 2)"),
+    ("ff-vec-seed-text", lambda: FreeFlightVecEnv(2).seed("a"), ValueError, "seed must be an int >= 0"),
+    ("ff-vec-options-count", lambda: FreeFlightVecEnv(2).set_options([{}]), ValueError,
+     "set_options takes one dict or a list of 2"),
+    ("ff-vec-options-text", lambda: FreeFlightVecEnv(2).set_options("x"), TypeError, "set_options takes a dict"),
+    ("ff-vec-indices-float", lambda: FreeFlightVecEnv(2).get_attr("max_steps", 1.0), TypeError,
+     "env indices must be None, an int or a sequence of ints"),
+    ("ff-vec-wrapper-text", lambda: FreeFlightVecEnv(2).env_is_wrapped("Monitor"), TypeError, "wrapper_class must be a class"),
+    ("ff-vec-queue-text", lambda: FreeFlightVecEnv(2).queue_scenarios("ab"), TypeError, "scenarios must be an iterable"),
+    ("ff-vec-queue-tags-text", lambda: FreeFlightVecEnv(2).queue_scenarios([(0, None), (1, None)], tags="ab"), TypeError,
+     "tags must be an iterable"),
+    ("ff-multi-queue-int", lambda: freeflight.FreeFlightMultiAgentVecEnv(1, 2).queue_scenarios(5), TypeError,
+     "flights must be an iterable"),
+    ("ff-parallel-agent-list", lambda: freeflight.parallel_env(n_aircraft=2).observation_space(["a"]), KeyError,
+     "unknown agent"),
+    ("ff-pilot-k", lambda: HeuristicPilot(k_neighbors=0), ValueError, "k_neighbors must be an int >= 1"),
+    ("ff-pilot-distance", lambda: HeuristicPilot(avoid_distance=float("nan")), ValueError, "avoid_distance must be"),
+    ("ff-pilot-shape", lambda: HeuristicPilot().predict(np.zeros(5)), ValueError, "observation must have shape (20,)"),
+    ("ff-pilot-nan", lambda: HeuristicPilot().predict(np.full(20, np.nan)), ValueError, "observation must be finite"),
+    ("ff-draw-not-env", lambda: draw_airspace(_axes(), "env"), TypeError, "env must be a FreeFlight env"),
+    ("ff-draw-values", lambda: draw_airspace(_axes(), _after_reset(FreeFlightEnv()), trail_values=[1, 2]), ValueError,
+     "trail_values must hold one value per trail point (1)"),
+    ("ff-draw-flights-values", lambda: draw_flights(_axes(), _after_reset(freeflight.parallel_env(n_aircraft=2)), [[1.0]]),
+     ValueError, "trail_values must hold one value per trail point of each aircraft"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("call, error, fragment", [pytest.param(c, e, f, id=i) for i, c, e, f in FREEFLIGHT_CASES])
+def test_freeflight_bad_input_raises_a_clear_error(call, error, fragment):
+    test_bad_input_raises_a_clear_error(call, error, fragment)
+
+
+def test_the_freeflight_case_ids_are_unique():
+    ids = [case[0] for case in CASES + FREEFLIGHT_CASES]
+    assert len(ids) == len(set(ids))

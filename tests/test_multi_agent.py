@@ -7,11 +7,17 @@ import warnings
 import freeflight
 import numpy as np
 import pytest
+from freeflight import boundary
 from freeflight import scenario as sc
 from freeflight.info import INFO_KEYS
-from freeflight.multi_agent_scenario import MultiAgentSettings, draw_airspace_scenario
+from freeflight.multi_agent_scenario import BoundaryFull as MultiAgentBoundaryFull
+from freeflight.multi_agent_scenario import MultiAgentSettings, draw_airspace_scenario, draw_flight
 from freeflight.observation import observation_bounds
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+from tests.profiles import examples
 
 
 def keep(env):
@@ -68,6 +74,67 @@ def test_starts_and_goals_are_drawn_as_routes_are():
         assert gaps[~np.eye(20, dtype=bool)].min() >= sc.MIN_START_SEPARATION
         towards = np.mod(np.arctan2(*(scenario.goal - scenario.start).T[::-1]), 2 * math.pi)
         assert np.allclose(scenario.heading, towards)
+
+
+def _starts_keep_their_separation(scenario):
+    on_side = np.isclose(scenario.start, sc.SPAWN_MARGIN) | np.isclose(scenario.start, sc.AIRSPACE_SIZE - sc.SPAWN_MARGIN)
+    assert on_side.any(axis=1).all()
+    assert (np.hypot(*(scenario.goal - scenario.start).T) >= sc.MIN_ROUTE_LENGTH).all()
+    gaps = np.hypot(*(scenario.start[:, None] - scenario.start[None]).transpose(2, 0, 1))
+    return gaps[~np.eye(len(gaps), dtype=bool)].min() >= sc.MIN_START_SEPARATION
+
+
+@pytest.mark.parametrize("n_aircraft", [40, 55, boundary.MAX_AIRCRAFT])
+def test_every_count_the_boundary_holds_starts_37_px_apart(n_aircraft):
+    """Up to 72 aircraft every start keeps 37 px (random starts jam above about 50: the draw then falls
+    back to the free part of the boundary, and to the 72-point lattice)."""
+    settings = MultiAgentSettings(n_aircraft=n_aircraft)
+    for seed in range(8):
+        assert _starts_keep_their_separation(draw_airspace_scenario(settings, np.random.default_rng(seed)))
+
+
+def test_the_boundary_capacity_is_its_geometry():
+    assert boundary.MAX_AIRCRAFT == 4 * int((sc.AIRSPACE_SIZE - 2 * sc.SPAWN_MARGIN) // sc.MIN_START_SEPARATION) == 72
+    gaps = np.hypot(*(boundary.START_LATTICE[:, None] - boundary.START_LATTICE[None]).transpose(2, 0, 1))
+    assert len(boundary.START_LATTICE) == 72 and gaps[~np.eye(72, dtype=bool)].min() >= sc.MIN_START_SEPARATION
+    with pytest.raises(ValueError, match="n_aircraft must be at most 72"):
+        MultiAgentSettings(n_aircraft=73)
+    with pytest.raises(ValueError, match="n_aircraft must be at most 72"):
+        freeflight.FreeFlightMultiAgentVecEnv(1, 100)  # once accepted: 33 of 100 aircraft gone after the first decision
+
+
+def test_a_full_boundary_respawns_at_its_farthest_point_or_refuses():
+    full, rng = boundary.START_LATTICE, np.random.default_rng(0)
+    assert boundary.free_point(rng, full) is None  # 72 starts 38.9 px apart leave no gap of 37 px
+    side, farthest = boundary.farthest_point(full)
+    flight = draw_flight(rng, full, 10, 1.0)  # a respawn into a full boundary: as far from everyone as it can
+    assert np.array_equal(flight.start, farthest)
+    assert np.hypot(*(full - farthest).T).min() == pytest.approx(700 / 18 / 2)  # midway between two lattice points
+    with pytest.raises(MultiAgentBoundaryFull):
+        draw_flight(rng, full, 10, 1.0, when_full="raise")
+
+
+@settings(max_examples=examples(40), deadline=None)
+@given(
+    points=st.lists(st.tuples(st.floats(0, 800), st.floats(0, 800)), min_size=1, max_size=60),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_free_points_of_the_boundary_clear_everyone(points, seed):
+    avoid = np.array(points)
+    rng = np.random.default_rng(seed)
+    found = boundary.free_point(rng, avoid)
+    grid = np.concatenate([np.stack([boundary.point(side, t) for t in np.linspace(50, 750, 701)]) for side in range(4)])
+    clear = np.hypot(*(grid[:, None] - avoid[None]).transpose(2, 0, 1)).min(axis=1) >= sc.MIN_START_SEPARATION + 1e-3
+    if found is None:
+        assert not clear.any()  # nothing was missed
+        side, start = boundary.farthest_point(avoid)
+    else:
+        side, start = found
+        assert np.hypot(*(avoid - start).T).min() >= sc.MIN_START_SEPARATION
+    assert np.isclose(start[[1, 0, 1, 0][side]], [50, 750, 750, 50][side])  # on the side it names
+    flight = draw_flight(rng, avoid, 10, 1.0)
+    assert np.hypot(*(avoid - flight.start).T).min() >= sc.MIN_START_SEPARATION or not clear.any()
+    assert np.hypot(*(flight.goal - flight.start)) >= sc.MIN_ROUTE_LENGTH
 
 
 HEAD_ON = {"starts": [[300, 400], [330, 400], [100, 100]], "goals": [[700, 400], [10, 400], [100, 700]]}

@@ -6,9 +6,9 @@ with k = 3 (20 values), a decision every 5 env steps.
 
 from typing import Any
 
-import numpy as np
 from gymnasium.envs.registration import register
 
+from freeflight.checks import checked_int
 from freeflight.env import FreeFlightEnv
 from freeflight.multi_agent_scenario import MultiAgentSettings, multi_agent_flights
 from freeflight.multi_agent_vec_env import FreeFlightMultiAgentVecEnv
@@ -39,12 +39,12 @@ def parallel_env(n_aircraft: int = 10, n_routes: int | tuple[int, int] = 0, **kw
     :param n_routes: non-cooperative route intruders (0: none), or an inclusive range drawn at each reset.
     :param kwargs: the single env's other settings (:class:`~freeflight.FreeFlightEnv`), and ``render_mode``.
     """
-    from freeflight.multi_agent import FreeFlightParallelEnv
+    from freeflight.multi_agent import FreeFlightParallelEnv  # PettingZoo is an optional extra: imported on first use
 
     return FreeFlightParallelEnv(n_aircraft=n_aircraft, n_routes=n_routes, **kwargs)
 
 
-def paired_scenarios(n: int, n_routes: int, base_seed: int = 0):
+def paired_scenarios(n: int, n_routes: int, base_seed: int = 0) -> list[tuple[int, dict[str, Any]]]:
     """The ``(seed, options)`` pairs of a paired evaluation set: every model that resets with them meets the same ``n`` cases.
 
     :param n: number of scenarios.
@@ -54,15 +54,12 @@ def paired_scenarios(n: int, n_routes: int, base_seed: int = 0):
     :raises ValueError: for ``n`` not an int >= 1, ``n_routes`` not an int within 1..25, or
         ``base_seed`` not an int >= 0 (a reset seed).
     """
-    if not isinstance(n, (int, np.integer)) or isinstance(n, (bool, np.bool_)) or n < 1:
-        raise ValueError(f"n must be an int >= 1 (the number of scenarios), got {n!r}")
+    n = checked_int("n", n, minimum=1, what=" (the number of scenarios)")
     low, high = validate_n_routes(n_routes)
     if low != high:
         raise ValueError(f"n_routes must be one int (the route count of every scenario), got the range {n_routes!r}")
-    if not isinstance(base_seed, (int, np.integer)) or isinstance(base_seed, (bool, np.bool_)) or base_seed < 0:
-        raise ValueError(f"base_seed must be an int >= 0 (reset seeds are non-negative), got {base_seed!r}")
-    n, n_routes, base_seed = int(n), low, int(base_seed)
-    return [(base_seed + i, {"n_routes": n_routes}) for i in range(n)]
+    base_seed = checked_int("base_seed", base_seed, minimum=0, what=" (reset seeds are non-negative)")
+    return [(base_seed + i, {"n_routes": low}) for i in range(n)]
 
 
 register(id="freeflight/FreeFlight-v0", entry_point="freeflight.env:FreeFlightEnv", kwargs={"n_routes": (3, 25)})

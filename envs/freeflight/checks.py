@@ -1,7 +1,8 @@
 """The argument checks of every FreeFlight env: one check, and one message, for each kind of mistake.
 
 Each raises a ``ValueError`` (or a ``TypeError`` for a value of the wrong kind of thing) that names the
-argument, says what was expected and shows what was given, before the value can reach NumPy.
+argument, says what was expected and shows what was given, before the value can reach NumPy. The module
+imports nothing of ``freeflight``: every other module may use it.
 """
 
 from __future__ import annotations
@@ -12,8 +13,6 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
-
-from freeflight import scenario as sc
 
 #: A scenario queue's entry after its check: ``(seed, options, tag)``.
 QueueEntry = tuple[int | None, dict[str, Any] | None, Any]
@@ -55,29 +54,53 @@ def checked_finite(name: str, value: Any, what: str = "a finite number (int or f
     return float(value)
 
 
+def checked_seed(name: str, value: Any) -> int | None:
+    """A reset seed: None, or an int >= 0 (a NumPy integer becomes an int), or a ValueError naming ``name``."""
+    if value is None:
+        return None
+    return checked_int(name, value, minimum=0, what=" (reset seeds are non-negative) or None")
+
+
+def checked_array(value: Any, name: str, shape: Sequence[int], what: str = " (-1: any)") -> np.ndarray:
+    """``value`` as a finite float64 array of ``shape`` (-1: any length), or a ValueError naming ``name``.
+
+    :param what: what the shape means, for the message.
+    """
+    expected = tuple(shape)
+    try:
+        array = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be numbers of shape {expected}{what}, got {value!r}") from None
+    if array.ndim != len(expected) or any(e not in (-1, s) for e, s in zip(expected, array.shape, strict=False)):
+        raise ValueError(f"{name} must have shape {expected}{what}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite, got {array.tolist()}")
+    return array
+
+
 def check_render_mode(render_mode: Any, modes: Sequence[str]) -> None:
     """``render_mode`` must be None or one of ``modes``."""
     if render_mode is not None and render_mode not in modes:
         raise ValueError(f"render_mode must be None or one of {list(modes)}, got {render_mode!r}")
 
 
-def check_action(action: Any) -> int:
-    """Return the action as an int in 0..8, or raise a ValueError that says what was given."""
-    if type(action) is int and 0 <= action < sc.N_ACTIONS:  # the common case, first: a step's cost counts
+def check_action(action: Any, n_actions: int) -> int:
+    """Return the action as an int in ``0 .. n_actions - 1``, or raise a ValueError that says what was given."""
+    if type(action) is int and 0 <= action < n_actions:  # the common case, first: a step's cost counts
         return action
     if is_int(action):
         value = int(action)
     elif isinstance(action, np.ndarray) and action.size == 1 and np.issubdtype(action.dtype, np.integer):
         value = int(action.reshape(()))
     else:
-        raise ValueError(f"action must be an int in Discrete({sc.N_ACTIONS}) (0..{sc.N_ACTIONS - 1}), got {action!r}")
-    if not 0 <= value < sc.N_ACTIONS:
-        raise ValueError(f"action must lie in Discrete({sc.N_ACTIONS}) (0..{sc.N_ACTIONS - 1}), got {value}")
+        raise ValueError(f"action must be an int in Discrete({n_actions}) (0..{n_actions - 1}), got {action!r}")
+    if not 0 <= value < n_actions:
+        raise ValueError(f"action must lie in Discrete({n_actions}) (0..{n_actions - 1}), got {value}")
     return value
 
 
-def checked_actions(actions: Any, n_rows: int, rows: str = "") -> np.ndarray:
-    """``actions`` as ``n_rows`` ints in ``Discrete(N_ACTIONS)``, or a ValueError saying what they are.
+def checked_actions(actions: Any, n_rows: int, n_actions: int, rows: str = "") -> np.ndarray:
+    """``actions`` as ``n_rows`` ints in ``Discrete(n_actions)``, or a ValueError saying what they are.
 
     :param actions: shape (n_rows,) or (n_rows, 1), an integer dtype.
     :param n_rows: the VecEnv's rows.
@@ -86,13 +109,13 @@ def checked_actions(actions: Any, n_rows: int, rows: str = "") -> np.ndarray:
     actions = np.asarray(actions)
     if actions.shape not in ((n_rows,), (n_rows, 1)) or not np.issubdtype(actions.dtype, np.integer):
         raise ValueError(
-            f"actions must be {n_rows} ints in Discrete({sc.N_ACTIONS}){rows}, "
+            f"actions must be {n_rows} ints in Discrete({n_actions}){rows}, "
             f"got shape {actions.shape} and dtype {actions.dtype}"
         )
     actions = actions.reshape(n_rows)
-    bad = (actions < 0) | (actions >= sc.N_ACTIONS)
+    bad = (actions < 0) | (actions >= n_actions)
     if bad.any():
-        raise ValueError(f"actions must lie in Discrete({sc.N_ACTIONS}) (0..{sc.N_ACTIONS - 1}); got {actions[bad].tolist()}")
+        raise ValueError(f"actions must lie in Discrete({n_actions}) (0..{n_actions - 1}); got {actions[bad].tolist()}")
     return actions
 
 
@@ -128,11 +151,14 @@ def checked_queue(
     return checked
 
 
-def checked_rows(indices: Iterable[Any], n_rows: int, noun: str = "envs") -> list[int]:
-    """The row indices that ``indices`` names, checked (negative ones count from the end, as in a list).
+def checked_rows(indices: Any, n_rows: int, noun: str = "envs") -> list[int]:
+    """The row indices that ``indices`` (an iterable of ints) names, checked (negative ones count from the
+    end, as in a list).
 
     :param noun: what a row is, for the message ("envs", "rows").
     """
+    if isinstance(indices, (str, bytes)) or not isinstance(indices, Iterable):
+        raise TypeError(f"env indices must be None, an int or a sequence of ints, got {indices!r}")
     rows = []
     for index in indices:
         if not is_int(index):

@@ -16,7 +16,7 @@ from freeflight.rendering import AirspaceRenderer, FlightMark, Frame, RouteMarks
 from freeflight.scenario import NRoutes
 from freeflight.settings import OBSERVATION_MODES, FreeFlightSettings, Setting
 
-__all__ = ["OBSERVATION_MODES", "FreeFlightEnv", "check_action"]
+__all__ = ["OBSERVATION_MODES", "FreeFlightEnv"]
 
 _DEFAULTS = FreeFlightSettings()
 
@@ -168,7 +168,7 @@ class FreeFlightEnv(gym.Env):
         self._renderer: AirspaceRenderer | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
-        super().reset(seed=seed)
+        super().reset(seed=seed)  # Gymnasium checks the seed (gymnasium.error.Error), as for every env
         self._core.load(draw_scenario(self.settings, self.np_random, options))
         self._episode_over = False
         return self._core.observe(), self._core.reset_info()
@@ -179,7 +179,7 @@ class FreeFlightEnv(gym.Env):
                 raise RuntimeError("call reset() before step()")
             raise RuntimeError("the episode has ended (terminated or truncated); call reset() before step()")
         core = self._core
-        result = core.step(check_action(action))
+        result = core.step(check_action(action, sc.N_ACTIONS))
         terminated, truncated = result.terminated, result.truncated
         self._episode_over = terminated or truncated
         reward = result.goal_part + result.safety_part

@@ -113,13 +113,13 @@ class FreeFlightParallelEnv(ParallelEnv):
         return self._action_spaces[self._checked_agent(agent)]
 
     def _checked_agent(self, agent: Any) -> str:
-        if agent not in self._index:
+        if not isinstance(agent, str) or agent not in self._index:
             raise KeyError(f"unknown agent {agent!r}; the agents are {self.possible_agents}")
         return agent
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
         if seed is not None or self.np_random is None:
-            self.np_random, _ = seeding.np_random(seed)
+            self.np_random, _ = seeding.np_random(seed)  # Gymnasium checks the seed, as for its own envs
         options = check_multi_agent_options(options, unknown="warn")
         core = self._core
         core.load_airspace(0, draw_airspace_scenario(self.settings, self.np_random, options))
@@ -149,7 +149,7 @@ class FreeFlightParallelEnv(ParallelEnv):
         core = self._core
         chosen = np.full(core.n_rows, 4, dtype=np.int64)  # the finished aircraft fly no env step
         for agent, action in actions.items():
-            chosen[self._index[agent]] = check_action(action)
+            chosen[self._index[agent]] = check_action(action, sc.N_ACTIONS)
         flying = core.alive.copy()
         result = core.step(chosen)
         ended = (result.terminated | result.truncated) & flying

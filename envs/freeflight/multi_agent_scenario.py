@@ -4,7 +4,8 @@ optional route traffic, drawn with the single env's pieces (:mod:`freeflight.sce
 A flight is drawn as a route is (:func:`freeflight.scenario.generate_routes`): its start on one side
 of the [50, 750]^2 square, its goal on another side, at least 300 px apart. The aircraft starts at
 a uniform speed, heading straight for its goal. Starts keep :data:`~freeflight.scenario.MIN_START_SEPARATION`
-(37 px) from the aircraft already there, as route intruders keep it from the single env's ownship.
+(37 px) from the aircraft already there, as route intruders keep it from the single env's ownship; the
+boundary holds at most :data:`~freeflight.boundary.MAX_AIRCRAFT` (72) such starts (:mod:`freeflight.boundary`).
 
 Seeds: ``reset(seed=a)`` of the PettingZoo env plays *airspace scenario* ``a``. Evaluation counts
 flights, so the VecEnv's scenario queue takes *flight seeds*: flight ``f`` is aircraft
@@ -20,8 +21,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from freeflight import boundary
 from freeflight import scenario as sc
-from freeflight.checks import checked_int
+from freeflight.checks import checked_array, checked_int
 from freeflight.scenario import NRoutes
 from freeflight.settings import FreeFlightSettings
 
@@ -35,7 +37,8 @@ class MultiAgentSettings(FreeFlightSettings):
     dynamics, rewards and observation) plus the number of controlled aircraft.
 
     ``n_routes`` counts the non-cooperative route intruders, 0 (the default) for none. The
-    observation must be ``"knn"``: the k nearest other aircraft, controlled or not.
+    observation must be ``"knn"``: the k nearest other aircraft, controlled or not. ``n_aircraft`` is at
+    most :data:`~freeflight.boundary.MAX_AIRCRAFT` (72), the starts the boundary holds 37 px apart.
     """
 
     n_routes: NRoutes = 0
@@ -45,7 +48,13 @@ class MultiAgentSettings(FreeFlightSettings):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        object.__setattr__(self, "n_aircraft", checked_int("n_aircraft", self.n_aircraft, minimum=1))
+        n = checked_int("n_aircraft", self.n_aircraft, minimum=1)
+        if n > boundary.MAX_AIRCRAFT:
+            raise ValueError(
+                f"n_aircraft must be at most {boundary.MAX_AIRCRAFT}, the starts 37 px apart that the boundary of the "
+                f"[50, 750]^2 square holds (18 to each 700 px side); got {n}"
+            )
+        object.__setattr__(self, "n_aircraft", n)
         if self.observation != "knn":
             raise ValueError(
                 f"a multi-agent env observes the k nearest other aircraft: observation must be 'knn', got {self.observation!r}"
@@ -91,25 +100,57 @@ def heading_to(start: np.ndarray, goal: np.ndarray) -> np.ndarray | float:
     return np.mod(np.arctan2(delta[..., 1], delta[..., 0]), 2 * math.pi)
 
 
-def draw_flight(rng: np.random.Generator, avoid: np.ndarray, max_steps: int, noise_scale: float) -> Flight:
-    """Draw one flight: a start and goal as a route is drawn (redrawn, up to 100 times, while the
-    start is within :data:`~freeflight.scenario.MIN_START_SEPARATION` of a position in ``avoid``
-    (m, 2)), a uniform speed, and the noise of every env step. The order of the draws is part of the seeding contract.
+class BoundaryFull(Exception):
+    """No part of the boundary is 37 px clear of the aircraft already there."""
+
+
+def draw_flight(
+    rng: np.random.Generator, avoid: np.ndarray, max_steps: int, noise_scale: float, when_full: str = "farthest"
+) -> Flight:
+    """Draw one flight: a start and goal as a route is drawn, redrawn (up to 100 times) while the start is
+    within :data:`~freeflight.scenario.MIN_START_SEPARATION` of a position in ``avoid`` (m, 2); a uniform
+    speed; and the noise of every env step. The order of the draws is part of the seeding contract.
+
+    Where 100 draws find no clear start, the start is drawn uniformly from the part of the boundary that is
+    clear (:func:`freeflight.boundary.free_point`) and its goal anew. Where no part is clear, ``when_full``
+    decides: ``"farthest"`` starts at the boundary point farthest from everyone (a respawn into crowded
+    traffic), ``"raise"`` raises :class:`BoundaryFull`.
     """
+    clear = len(avoid) == 0
     for _ in range(100):
         start, goal = sc.generate_routes(rng, 1)[0]
-        if len(avoid) == 0 or np.hypot(*(avoid - start).T).min() >= sc.MIN_START_SEPARATION:
+        if clear or np.hypot(*(avoid - start).T).min() >= sc.MIN_START_SEPARATION:
+            clear = True
             break
+    if not clear:
+        found = boundary.free_point(rng, avoid)
+        if found is None and when_full == "raise":
+            raise BoundaryFull
+        side, start = boundary.farthest_point(avoid) if found is None else found
+        goal = boundary.goal_for(rng, side, start)
     speed = float(rng.uniform(sc.MIN_SPEED, sc.MAX_SPEED))
     noise = sc.draw_noise(rng, max_steps, noise_scale)
     return Flight(start, goal, speed, float(heading_to(start, goal)), noise)
+
+
+def _lattice_flights(rng: np.random.Generator, n: int, max_steps: int, noise_scale: float) -> list[Flight]:
+    """``n`` flights from distinct points of :data:`freeflight.boundary.START_LATTICE`, which any count up to
+    its 72 points takes 37 px apart."""
+    flights = []
+    for index in rng.choice(len(boundary.START_LATTICE), size=n, replace=False).tolist():
+        start = boundary.START_LATTICE[index].copy()
+        goal = boundary.goal_for(rng, int(boundary.LATTICE_SIDES[index]), start)
+        speed = float(rng.uniform(sc.MIN_SPEED, sc.MAX_SPEED))
+        flights.append(Flight(start, goal, speed, float(heading_to(start, goal)), sc.draw_noise(rng, max_steps, noise_scale)))
+    return flights
 
 
 def draw_airspace_scenario(
     settings: MultiAgentSettings, rng: np.random.Generator, options: dict[str, Any] | None = None
 ) -> AirspaceScenario:
     """What ``reset(options=...)`` draws from an airspace's generator: the route count, the routes,
-    each aircraft's flight in turn (each start kept clear of the earlier ones), the intruders'
+    each aircraft's flight in turn (each start kept clear of the earlier ones; should the random starts
+    leave no room, every flight anew from :data:`freeflight.boundary.START_LATTICE`), the intruders'
     starting points (kept clear of every start), then any hand placement.
     """
     options = check_multi_agent_options(options)
@@ -121,9 +162,12 @@ def draw_airspace_scenario(
     routes = sc.generate_routes(rng, n_routes) if settings.random_routes else settings.catalogue[:n_routes].copy()
     n = settings.n_aircraft
     flights: list[Flight] = []
-    for _ in range(n):
-        avoid = np.array([f.start for f in flights]).reshape(-1, 2)
-        flights.append(draw_flight(rng, avoid, settings.max_steps, settings.noise))
+    try:
+        for _ in range(n):
+            avoid = np.array([f.start for f in flights]).reshape(-1, 2)
+            flights.append(draw_flight(rng, avoid, settings.max_steps, settings.noise, when_full="raise"))
+    except BoundaryFull:  # the random starts jammed the boundary (possible above 32 aircraft): start again on the lattice
+        flights = _lattice_flights(rng, n, settings.max_steps, settings.noise)
     start = np.array([f.start for f in flights])
     velocity = sc.route_velocities(routes)
     scenario = AirspaceScenario(
@@ -167,12 +211,7 @@ def place_aircraft(scenario: AirspaceScenario, options: dict[str, Any]) -> Airsp
 
 
 def _array(value: object, name: str, shape: tuple[int, ...]) -> np.ndarray:
-    array = np.asarray(value, dtype=np.float64)
-    if array.shape != shape:
-        raise ValueError(f"options[{name!r}] must have shape {shape} (one entry per aircraft), got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"options[{name!r}] must be finite, got {array.tolist()}")
-    return array.copy()
+    return checked_array(value, f"options[{name!r}]", shape, " (one entry per aircraft)")
 
 
 def check_multi_agent_options(options: dict[str, Any] | None, unknown: str = "raise") -> dict[str, Any]:
@@ -209,11 +248,24 @@ def multi_agent_flights(
     It equals ``freeflight.paired_scenarios(n_scenarios * n_aircraft, n_routes, base_seed * n_aircraft)``
     when ``n_routes`` is given.
 
-    :param n_scenarios: airspace scenarios.
-    :param n_aircraft: controlled aircraft in each.
-    :param base_seed: the first airspace scenario's seed.
-    :param n_routes: route count of every scenario (None: the env's own).
+    :param n_scenarios: airspace scenarios, an int >= 1.
+    :param n_aircraft: controlled aircraft in each, 1 .. :data:`~freeflight.boundary.MAX_AIRCRAFT`.
+    :param base_seed: the first airspace scenario's seed, an int >= 0.
+    :param n_routes: route count of every scenario (one int within 0..25), or None: the env's own.
+    :raises ValueError: for anything else.
     """
+    n_scenarios = checked_int("n_scenarios", n_scenarios, minimum=1, what=" (the number of airspace scenarios)")
+    n_aircraft = checked_int("n_aircraft", n_aircraft, minimum=1, what=" (the aircraft of each scenario)")
+    if n_aircraft > boundary.MAX_AIRCRAFT:
+        raise ValueError(f"n_aircraft must be at most {boundary.MAX_AIRCRAFT} (what the boundary holds), got {n_aircraft}")
+    base_seed = checked_int("base_seed", base_seed, minimum=0, what=" (reset seeds are non-negative)")
+    if n_routes is not None:
+        low, high = sc.validate_n_routes(n_routes, minimum=MultiAgentSettings.MIN_ROUTES)
+        if low != high:
+            raise ValueError(
+                f"n_routes must be one int (the route count of every scenario) or None, got the range {n_routes!r}"
+            )
+        n_routes = low
     options = None if n_routes is None else {"n_routes": n_routes}
     return [
         (flight_seed(base_seed + s, i, n_aircraft), None if options is None else dict(options))

@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 
 from freeflight import scenario as sc
+from freeflight.checks import checked_finite, checked_int
+from freeflight.observation import observation_size
 
 
 class HeuristicPilot:
@@ -21,8 +23,10 @@ class HeuristicPilot:
     """
 
     def __init__(self, k_neighbors: int = 3, avoid_distance: float = 60.0) -> None:
-        self.k_neighbors = k_neighbors
-        self.avoid_distance = avoid_distance
+        self.k_neighbors = checked_int("k_neighbors", k_neighbors, minimum=1)
+        self.avoid_distance = checked_finite("avoid_distance", avoid_distance, "a finite distance >= 0 (px)")
+        if self.avoid_distance < 0:
+            raise ValueError(f"avoid_distance must be a finite distance >= 0 (px), got {avoid_distance!r}")
 
     def act(self, obs: np.ndarray) -> int:
         k = self.k_neighbors
@@ -43,8 +47,22 @@ class HeuristicPilot:
     def predict(
         self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
     ) -> tuple[np.ndarray, Any | None]:
-        """SB3-style prediction for one observation or a batch."""
-        obs = np.asarray(observation)
+        """SB3-style prediction for one observation or a batch.
+
+        :param observation: one ``"knn"`` observation (4k + 8,) or a batch (n, 4k + 8), finite.
+        """
+        size = observation_size(self.k_neighbors)
+        try:
+            obs = np.asarray(observation, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"observation must be numbers of shape ({size},) or (n, {size}), got {observation!r}") from None
+        if obs.ndim not in (1, 2) or obs.shape[-1] != size:
+            raise ValueError(
+                f"observation must have shape ({size},) or (n, {size}) (a 'knn' observation with k_neighbors="
+                f"{self.k_neighbors}), got {obs.shape}"
+            )
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("observation must be finite, got non-finite values")
         if obs.ndim == 1:
             return np.array(self.act(obs)), None
         return np.array([self.act(o) for o in obs]), None

@@ -88,16 +88,29 @@ def draw_frame(
     :param frame: what to draw.
     :param trail_values: optional values along the trails, shown as colour (for instance the safety value):
         one value per trail point of the ownship, or, for a multi-agent frame, one such array per aircraft.
+    :raises ValueError: for trail values that do not match the trails.
     :param trail_label: colour-bar label for ``trail_values``.
     :param legend: draw the key of the markers and the scale (:func:`draw_key`).
     """
     _draw_background(ax)
     _draw_routes(ax, frame.routes)
     if frame.multi_agent:
+        if trail_values is not None:
+            lengths = [len(values) for values in trail_values]
+            if lengths != [len(aircraft.trail) for aircraft in frame.aircraft]:
+                raise ValueError(
+                    f"trail_values must hold one value per trail point of each aircraft "
+                    f"({[len(aircraft.trail) for aircraft in frame.aircraft]}), got lengths {lengths}"
+                )
         _draw_fleet(ax, frame.aircraft, trail_values, trail_label)
     else:
         (ownship,) = frame.aircraft
-        _draw_ownship(ax, ownship, None if trail_values is None else np.asarray(trail_values), trail_label)
+        values = None if trail_values is None else np.asarray(trail_values, dtype=float)
+        if values is not None and values.shape != (len(ownship.trail),):
+            raise ValueError(
+                f"trail_values must hold one value per trail point ({len(ownship.trail)}), got shape {values.shape}"
+            )
+        _draw_ownship(ax, ownship, values, trail_label)
     if legend:
         draw_key(ax, multi_agent=frame.multi_agent)
 
@@ -113,7 +126,7 @@ def draw_airspace(
     :param trail_label: colour-bar label for ``trail_values``.
     :param legend: draw the key of the markers and the scale (:func:`draw_key`).
     """
-    draw_frame(ax, env.frame(), trail_values, trail_label, legend)
+    draw_frame(ax, _frame_of(env), trail_values, trail_label, legend)
 
 
 def draw_flights(
@@ -129,7 +142,14 @@ def draw_flights(
     :param trail_label: colour-bar label for ``trail_values``.
     :param legend: draw the key of the markers and the scale (:func:`draw_key`).
     """
-    draw_frame(ax, env.frame(), trail_values, trail_label, legend)
+    draw_frame(ax, _frame_of(env), trail_values, trail_label, legend)
+
+
+def _frame_of(env: HasFrame) -> Frame:
+    frame = getattr(env, "frame", None)
+    if not callable(frame):
+        raise TypeError(f"env must be a FreeFlight env (one with frame()), got {env!r}")
+    return frame()
 
 
 def draw_key(ax: Any, multi_agent: bool) -> None:
@@ -178,7 +198,7 @@ def _draw_routes(ax: Any, marks: RouteMarks) -> None:
 
 def _draw_ownship(ax: Any, own: FlightMark, trail_values: np.ndarray | None, trail_label: str) -> None:
     trail = own.trail
-    if trail_values is not None and len(trail_values) == len(trail):
+    if trail_values is not None:
         points = ax.scatter(trail[:, 0], trail[:, 1], c=trail_values, s=4, cmap="RdYlGn", zorder=2)
         ax.figure.colorbar(points, ax=ax, fraction=0.046, pad=0.02, label=trail_label)
     else:
@@ -201,7 +221,7 @@ def _draw_fleet(ax: Any, fleet: list[FlightMark], trail_values: TrailValues | No
         low, high = (float(finite.min()), float(finite.max())) if len(finite) else (0.0, 1.0)
     for i, aircraft in enumerate(fleet):
         trail, colour = aircraft.trail.reshape(-1, 2), colours[i]
-        if trail_values is not None and len(trail_values[i]) == len(trail):
+        if trail_values is not None:
             ax.plot(trail[:, 0], trail[:, 1], color=colour, lw=0.6, alpha=0.5, zorder=2)
             points = ax.scatter(trail[:, 0], trail[:, 1], c=trail_values[i], s=5, cmap="RdYlGn", vmin=low, vmax=high, zorder=2)
         else:

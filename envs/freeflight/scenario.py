@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from freeflight.checks import checked_array, checked_finite, checked_int
+
 # --- airspace and separation (px) -----------------------------------------------------------
 AIRSPACE_SIZE = 800.0
 SPAWN_MARGIN = 50.0  # corners, goals and route ends lie in [50, 750]^2
@@ -113,8 +115,12 @@ def generate_routes(rng: np.random.Generator, n_routes: int) -> np.ndarray:
 
 
 def route_catalogue(route_seed: int = 0) -> np.ndarray:
-    """The fixed set of 25 routes: an episode with ``n`` routes flies the first ``n`` of them."""
-    return generate_routes(np.random.default_rng(route_seed), MAX_ROUTES)
+    """The fixed set of 25 routes: an episode with ``n`` routes flies the first ``n`` of them.
+
+    :param route_seed: an int >= 0.
+    """
+    seed = checked_int("route_seed", route_seed, minimum=0, what=" (a generator seed)")
+    return generate_routes(np.random.default_rng(seed), MAX_ROUTES)
 
 
 def route_velocities(routes: np.ndarray) -> np.ndarray:
@@ -247,6 +253,10 @@ def apply_placement(scenario: Scenario, options: dict) -> Scenario:
         routes = _as_array(options["routes"], "routes", (-1, 2, 2))
         if not 1 <= len(routes) <= MAX_ROUTES:
             raise ValueError(f"options['routes'] must hold 1..{MAX_ROUTES} routes, got {len(routes)}")
+        if np.any(routes < 0) or np.any(routes > AIRSPACE_SIZE):
+            raise ValueError(
+                f"options['routes'] must run between points of the airspace [0, {AIRSPACE_SIZE:g}]^2, got {routes.tolist()}"
+            )
         if np.any(np.hypot(*(routes[:, 1] - routes[:, 0]).T) == 0):
             raise ValueError("options['routes'] holds a route whose start equals its end")
         scenario.routes = routes
@@ -263,9 +273,10 @@ def apply_placement(scenario: Scenario, options: dict) -> Scenario:
         scenario.ownship_position = _as_array(options["ownship_position"], "ownship_position", (2,))
         scenario.corner = -1
     if "ownship_heading" in options:
-        scenario.ownship_heading = float(options["ownship_heading"]) % (2 * math.pi)
+        heading = checked_finite("options['ownship_heading']", options["ownship_heading"], "a finite number (radians)")
+        scenario.ownship_heading = heading % (2 * math.pi)
     if "ownship_speed" in options:
-        speed = float(options["ownship_speed"])
+        speed = checked_finite("options['ownship_speed']", options["ownship_speed"], "a finite number (px/step)")
         if not MIN_SPEED <= speed <= MAX_SPEED:
             raise ValueError(f"options['ownship_speed'] must lie in [{MIN_SPEED:.4f}, {MAX_SPEED:.4f}] px/step, got {speed}")
         scenario.ownship_speed = speed
@@ -282,13 +293,7 @@ def apply_placement(scenario: Scenario, options: dict) -> Scenario:
 
 
 def _as_array(value: object, name: str, shape: Sequence[int]) -> np.ndarray:
-    array = np.asarray(value, dtype=np.float64)
-    expected = tuple(shape)
-    if array.ndim != len(expected) or any(e not in (-1, s) for e, s in zip(expected, array.shape, strict=False)):
-        raise ValueError(f"options[{name!r}] must have shape {expected} (-1: any), got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"options[{name!r}] must be finite, got {array.tolist()}")
-    return array.copy()
+    return checked_array(value, f"options[{name!r}]", shape)
 
 
 def placement_keys() -> tuple[str, ...]:

@@ -52,7 +52,7 @@ class FreeFlightSettings:
         set_field = object.__setattr__  # frozen: normalise the validated values once, here
         low, high = sc.validate_n_routes(self.n_routes, minimum=self.MIN_ROUTES)
         set_field(self, "n_routes", low if low == high else (low, high))
-        if self.observation not in OBSERVATION_MODES:
+        if not isinstance(self.observation, str) or self.observation not in OBSERVATION_MODES:
             raise ValueError(f"observation must be one of {OBSERVATION_MODES}, got {self.observation!r}")
         if self.observation == "global" and low != high:
             raise ValueError(
@@ -60,7 +60,10 @@ class FreeFlightSettings:
             )
         for name in ("k_neighbors", "action_repeat", "max_steps"):
             set_field(self, name, checked_int(name, getattr(self, name), minimum=1))
-        set_field(self, "route_seed", checked_int("route_seed", self.route_seed))
+        route_seed = checked_int("route_seed", self.route_seed)
+        if route_seed < 0:
+            raise ValueError(f"route_seed must be an int >= 0 (a generator seed), got {route_seed}")
+        set_field(self, "route_seed", route_seed)
         scale = "a finite scale >= 0 (0 disables noise, 1 is the paper's)"
         noise = checked_finite("noise", self.noise, scale)
         if noise < 0:

@@ -20,7 +20,7 @@ from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs
 
 from freeflight import scenario as sc
-from freeflight.checks import QueueEntry, checked_actions, checked_int, checked_queue, checked_rows
+from freeflight.checks import QueueEntry, checked_actions, checked_queue, checked_rows, checked_seed
 from freeflight.observation import observation_bounds
 from freeflight.settings import FreeFlightSettings
 
@@ -84,7 +84,8 @@ class FreeFlightRows(VecEnv, Generic[SettingsType]):
         """
         if seed is None:
             seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))
-        seed = checked_int("seed", seed, minimum=0, what=" (reset seeds are non-negative) or None")
+        seed = checked_seed("seed", seed)
+        assert seed is not None
         self._seeds = [seed + row // self.rows_per_unit for row in range(self.num_envs)]
         return self._seeds
 
@@ -158,7 +159,7 @@ class FreeFlightRows(VecEnv, Generic[SettingsType]):
     def step_async(self, actions: np.ndarray) -> None:
         if not self._started:
             raise RuntimeError(f"call reset() before step(): the {self.rows_name} have no scenario yet")
-        self._actions = checked_actions(actions, self.num_envs, self.action_rows)
+        self._actions = checked_actions(actions, self.num_envs, sc.N_ACTIONS, self.action_rows)
 
     @staticmethod
     def _end_episodes(infos: list[dict[str, Any]], rows: np.ndarray, terminal: np.ndarray, truncated: np.ndarray) -> None:
@@ -213,6 +214,8 @@ class FreeFlightRows(VecEnv, Generic[SettingsType]):
         raise AttributeError(f"{type(self).__name__} has no {self.row_name} Env objects to call {method_name!r} on")
 
     def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        if not isinstance(wrapper_class, type):
+            raise TypeError(f"wrapper_class must be a class (a gymnasium.Wrapper), got {wrapper_class!r}")
         return [False for _ in self._rows(indices)]
 
     def get_images(self) -> Sequence[np.ndarray | None]:

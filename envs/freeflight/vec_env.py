@@ -8,12 +8,12 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from freeflight.checks import checked_actions, checked_int, checked_queue
+from freeflight.checks import checked_int
 from freeflight.core import FreeFlightCore, draw_scenario
 from freeflight.settings import FreeFlightSettings, Setting
 from freeflight.vec_base import FreeFlightRows
 
-__all__ = ["PER_ENV_ATTRIBUTES", "SHARED_ATTRIBUTES", "FreeFlightVecEnv", "checked_actions", "checked_queue"]
+__all__ = ["PER_ENV_ATTRIBUTES", "SHARED_ATTRIBUTES", "FreeFlightVecEnv"]
 
 #: Per-env state that ``get_attr`` reads from each sub-env, as :class:`~freeflight.FreeFlightEnv` exposes it.
 PER_ENV_ATTRIBUTES = ("ownship_state", "intruder_positions", "ownship_steps", "goal", "scenario", "np_random")
