@@ -1,6 +1,8 @@
 """FreeFlightMultiAgentVecEnv: the same trajectories as the PettingZoo env, seed for seed; continuous
 traffic as valid single-agent streams; the scenario queue and per-flight evaluation."""
 
+import warnings
+
 import freeflight
 import numpy as np
 import pytest
@@ -284,3 +286,30 @@ def test_seeding_options_get_attr_and_bad_input():
         venv.set_attr("noise", 0.0)
     infos = venv.step(np.full(6, 4))[3]
     assert all(list(info)[: len(INFO_KEYS)] == list(INFO_KEYS) for info in infos)
+
+
+def test_respawn_false_warns_that_it_is_no_training_stream_and_alive_masks_the_waiting_rows():
+    """respawn=False plays scenarios out: a landed aircraft's row waits (reward 0, no done) and then jumps to
+    the next scenario without a done. SB3's learners cannot skip rows, so the VecEnv says so where it is
+    built; ``alive``, read before a step, marks exactly the rows whose transitions that step are flown."""
+    from freeflight.multi_agent_vec_env import WaitingRowsWarning
+
+    with pytest.warns(WaitingRowsWarning, match="not a training stream"):
+        venv = freeflight.FreeFlightMultiAgentVecEnv(2, 4, respawn=False, max_steps=400, action_repeat=5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", WaitingRowsWarning)
+        freeflight.FreeFlightMultiAgentVecEnv(2, 4)  # continuous traffic: every row a valid stream, no warning
+    venv.seed(3)
+    obs = venv.reset()
+    rng = np.random.default_rng(0)
+    waited = restarted = 0
+    for _ in range(120):
+        flying = venv.alive
+        actions = np.where(rng.random(venv.num_envs) < 0.3, rng.integers(9, size=venv.num_envs), seek(obs, 3, False))
+        obs, rewards, dones, infos = venv.step(actions)
+        steps = np.array([info["env_steps"] for info in infos])
+        assert (steps[flying] > 0).all()  # every row in the air flew the decision
+        assert (steps[~flying] == 0).all() and (rewards[~flying] == 0).all() and not dones[~flying].any()
+        waited += int((~flying).sum())
+        restarted += int((~flying & venv.alive).sum())  # waited, and now flies the next scenario: no done between
+    assert waited > 50 and restarted > 0

@@ -3,6 +3,7 @@ one shared model (SafeDQN, DQN, PPO) flies every aircraft."""
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -14,6 +15,22 @@ from freeflight.multi_agent_core import MultiAgentCore
 from freeflight.multi_agent_scenario import MultiAgentSettings, draw_airspace_scenario, draw_flight, flight_seed
 from freeflight.settings import Setting
 from freeflight.vec_base import FreeFlightRows
+
+
+class WaitingRowsWarning(UserWarning):
+    """A VecEnv whose rows wait for their airspace's next scenario (``respawn=False``): not a training stream."""
+
+
+#: Why ``respawn=False`` is refused as training data, said once where the VecEnv is built.
+WAITING_ROWS = (
+    "FreeFlightMultiAgentVecEnv(respawn=False) plays each airspace's scenario out, for evaluation: a row whose "
+    "aircraft has landed waits (alive False, reward 0, dones False, env_steps 0) until its airspace's last aircraft "
+    "has landed, and then starts the next scenario's flight without a done. Those rows are not a training stream: "
+    "an SB3 learner would store their transitions as if they were flown. Train with respawn=True (every row a valid "
+    "stream), evaluate with evaluate_safety(model, venv, scenarios=freeflight.multi_agent_flights(...)), or mask "
+    "the waiting rows with venv.alive (read before each step)."
+)
+
 
 #: Per-row state that ``get_attr`` reads: the aircraft's, or its airspace's.
 PER_ROW_ATTRIBUTES = (
@@ -68,6 +85,8 @@ class FreeFlightMultiAgentVecEnv(FreeFlightRows[MultiAgentSettings]):
     out of the air (``alive`` False, ``episode_tags`` None, reward 0, ``dones`` False, every outcome
     flag False, ``env_steps`` 0), until the airspace's last flight has ended; then the airspace starts
     its next scenario on every row (without a new ``dones``: a waiting row is not a training stream).
+    ``alive`` (read before a step) is the mask of the rows that fly it. SB3's learners cannot skip rows,
+    so ``respawn=False`` warns (:class:`WaitingRowsWarning`) that it is no training env.
     Finished scenarios are summarised in ``completed_scenarios`` (:class:`ScenarioSummary`).
 
     **Paired evaluation**: ``queue_scenarios`` takes *flights*, ``(flight seed, options)``, as
@@ -106,6 +125,8 @@ class FreeFlightMultiAgentVecEnv(FreeFlightRows[MultiAgentSettings]):
     def __init__(self, n_scenarios: int, n_aircraft: int = 10, respawn: bool = True, **env_kwargs: Any) -> None:
         s = checked_int("n_scenarios", n_scenarios, minimum=1)
         self.respawn = checked_bool("respawn", respawn)
+        if not self.respawn:
+            warnings.warn(WAITING_ROWS, WaitingRowsWarning, stacklevel=2)
         kwargs = self._checked_kwargs(env_kwargs)
         settings = MultiAgentSettings.from_kwargs(n_aircraft=n_aircraft, **kwargs)
         self.n_scenarios = s
@@ -217,7 +238,10 @@ class FreeFlightMultiAgentVecEnv(FreeFlightRows[MultiAgentSettings]):
     # ------------------------------------------------------------------ the rest of the VecEnv API
     @property
     def alive(self) -> np.ndarray:
-        """(num_envs,) whether each row's aircraft is in the air (False: it waits for its airspace's next scenario)."""
+        """(num_envs,) whether each row's aircraft is in the air (False: it waits for its airspace's next scenario).
+
+        Read before a step, it is the mask of the rows whose transitions that step are flown: the others
+        report reward 0, no done and ``env_steps`` 0, and are no training data."""
         return self._core.alive.copy()
 
     def _row_attribute(self, attr_name: str, rows: list[int]) -> list[Any]:
