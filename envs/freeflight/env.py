@@ -12,7 +12,7 @@ from freeflight import scenario as sc
 from freeflight.checks import check_action, check_render_mode
 from freeflight.core import SingleFlightCore, draw_scenario
 from freeflight.observation import observation_bounds
-from freeflight.rendering import AirspaceRenderer, FlightMark, Frame, RouteMarks
+from freeflight.rendering import FlightMark, Frame, RendersFrames, RouteMarks
 from freeflight.scenario import NRoutes
 from freeflight.settings import OBSERVATION_MODES, FreeFlightSettings, Setting
 
@@ -21,7 +21,7 @@ __all__ = ["OBSERVATION_MODES", "FreeFlightEnv"]
 _DEFAULTS = FreeFlightSettings()
 
 
-class FreeFlightEnv(gym.Env):
+class FreeFlightEnv(RendersFrames, gym.Env):
     """
     ## Description
 
@@ -165,7 +165,6 @@ class FreeFlightEnv(gym.Env):
         self.action_space = spaces.Discrete(sc.N_ACTIONS)
         self._core = SingleFlightCore(self.settings)
         self._episode_over = True  # no episode yet
-        self._renderer: AirspaceRenderer | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)  # Gymnasium checks the seed (gymnasium.error.Error), as for every env
@@ -233,18 +232,4 @@ class FreeFlightEnv(gym.Env):
         ownship = FlightMark(own["x"], own["y"], own["heading"], self.goal, np.asarray(self.trail), alive=True)
         routes = RouteMarks(scenario.routes, scenario.intruder_velocity, self.intruder_positions)
         return Frame(routes, [ownship], caption=f"step {self.ownship_steps}", multi_agent=False)
-
-    def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human' to the env")
-            return None
-        frame = self.frame()
-        if self._renderer is None:
-            self._renderer = AirspaceRenderer(human=self.render_mode == "human")
-        return self._renderer.draw(frame)
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 

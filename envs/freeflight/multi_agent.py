@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
@@ -20,12 +19,12 @@ from freeflight.multi_agent_scenario import (
     draw_airspace_scenario,
 )
 from freeflight.observation import observation_bounds
-from freeflight.rendering import AirspaceRenderer, FlightMark, Frame, RouteMarks
+from freeflight.rendering import FlightMark, Frame, RendersFrames, RouteMarks
 
 AGENT_PREFIX = "aircraft_"
 
 
-class FreeFlightParallelEnv(ParallelEnv):
+class FreeFlightParallelEnv(RendersFrames, ParallelEnv):
     """
     ## Description
 
@@ -104,7 +103,6 @@ class FreeFlightParallelEnv(ParallelEnv):
         self.np_random: np.random.Generator | None = None
         self._core = MultiAgentCore(self.settings, 1, keep_trails=True)
         self._loaded = False
-        self._renderer: AirspaceRenderer | None = None
 
     def observation_space(self, agent: str) -> spaces.Box:
         return self._observation_spaces[self._checked_agent(agent)]
@@ -233,17 +231,3 @@ class FreeFlightParallelEnv(ParallelEnv):
         routes = RouteMarks(scenario.routes, scenario.intruder_velocity, self.intruder_positions)
         caption = f"step {self.env_steps}, {len(self.agents)} of {len(self.possible_agents)} aircraft flying"
         return Frame(routes, fleet, caption=caption, multi_agent=True)
-
-    def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human' to the env")
-            return None
-        frame = self.frame()
-        if self._renderer is None:
-            self._renderer = AirspaceRenderer(human=self.render_mode == "human")
-        return self._renderer.draw(frame)
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None

@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
+import gymnasium as gym
 import numpy as np
 
 from freeflight import scenario as sc
@@ -296,3 +297,28 @@ class AirspaceRenderer:
             import matplotlib.pyplot as plt
 
             plt.close(self.figure)
+
+
+class RendersFrames:
+    """``render()`` and ``close()`` of an env that says what to draw (``frame()``) and has a ``render_mode``:
+    ``"rgb_array"`` returns frames from one :class:`AirspaceRenderer`, ``"human"`` draws them in a window."""
+
+    render_mode: str | None
+    _renderer: AirspaceRenderer | None = None
+
+    def frame(self) -> Frame:
+        raise NotImplementedError
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human' to the env")
+            return None
+        frame = self.frame()
+        if self._renderer is None:
+            self._renderer = AirspaceRenderer(human=self.render_mode == "human")
+        return self._renderer.draw(frame)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
