@@ -86,11 +86,16 @@ def _starts_keep_their_separation(scenario):
 
 @pytest.mark.parametrize("n_aircraft", [40, 55, boundary.MAX_AIRCRAFT])
 def test_every_count_the_boundary_holds_starts_37_px_apart(n_aircraft):
-    """Up to 72 aircraft every start keeps 37 px (random starts jam above about 50: the draw then falls
-    back to the free part of the boundary, and to the 72-point lattice)."""
-    settings = MultiAgentSettings(n_aircraft=n_aircraft)
+    """Up to 72 aircraft every start keeps 37 px from the others and from the route intruders (random
+    starts jam above about 50: the draw then falls back to the clear part of the boundary, and to the
+    72-point lattice)."""
+    settings = MultiAgentSettings(n_aircraft=n_aircraft, n_routes=25)
     for seed in range(8):
-        assert _starts_keep_their_separation(draw_airspace_scenario(settings, np.random.default_rng(seed)))
+        scenario = draw_airspace_scenario(settings, np.random.default_rng(seed))
+        assert _starts_keep_their_separation(scenario)
+        # ... and so do the route intruders (100 random draws once left them near the starts of crowded airspaces)
+        gaps = np.hypot(*(scenario.intruder_position[:, None] - scenario.start[None]).transpose(2, 0, 1))
+        assert gaps.min() >= sc.MIN_START_SEPARATION
 
 
 def test_the_boundary_capacity_is_its_geometry():

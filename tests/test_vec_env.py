@@ -137,7 +137,7 @@ def test_hand_placed_routes_above_the_constructor_bound():
 
 
 def test_get_attr_gives_each_envs_state():
-    """The per-env state that FreeFlightEnv exposes, read from each sub-env (issue 12, case 12)."""
+    """The per-env state that FreeFlightEnv exposes, read from each sub-env (get_attr once refused it)."""
     venv = FreeFlightVecEnv(3, n_routes=(3, 25))
     venv.seed(70)
     venv.reset()

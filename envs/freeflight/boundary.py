@@ -29,8 +29,6 @@ MAX_AIRCRAFT = 4 * int(SIDE_LENGTH // sc.MIN_START_SEPARATION)
 START_LATTICE: np.ndarray
 #: The side of each lattice point (a corner counts for the side that starts at it).
 LATTICE_SIDES: np.ndarray
-# Blocked intervals are widened by this much (px), so that a drawn point clears 37 px despite rounding.
-_MARGIN = 1e-6
 
 
 def point(side: int, t: float) -> np.ndarray:
@@ -49,33 +47,18 @@ def _lattice() -> tuple[np.ndarray, np.ndarray]:
 
 
 START_LATTICE, LATTICE_SIDES = _lattice()
-
-
-def _along_and_across(avoid: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each point's coordinate along ``side`` (its t) and its distance from the side's line."""
-    x, y = avoid[:, 0], avoid[:, 1]
-    return [(x, y - LOW), (y, x - HIGH), (x, y - HIGH), (y, x - LOW)][side]
+#: Each side as a segment: where its t = 50 end lies, and its direction of increasing t.
+_SIDE_STARTS = np.array([(LOW, LOW), (HIGH, LOW), (LOW, HIGH), (LOW, LOW)])
+_SIDE_DIRECTIONS = np.array([(1.0, 0.0), (0.0, 1.0), (1.0, 0.0), (0.0, 1.0)])
 
 
 def free_intervals(avoid: np.ndarray) -> list[tuple[int, float, float]]:
     """The parts ``(side, t0, t1)`` of the boundary at least 37 px from every point of ``avoid`` (m, 2)."""
-    free = []
-    separation = sc.MIN_START_SEPARATION
-    for side in range(4):
-        along, across = _along_and_across(avoid, side)
-        near = np.abs(across) < separation
-        half = np.sqrt(separation**2 - across[near] ** 2) + _MARGIN
-        blocked = sorted(zip((along[near] - half).tolist(), (along[near] + half).tolist(), strict=True))
-        start = LOW
-        for low, high in blocked:
-            if low > start:
-                free.append((side, start, min(low, HIGH)))
-            start = max(start, high)
-            if start >= HIGH:
-                break
-        if start < HIGH:
-            free.append((side, start, HIGH))
-    return [(side, t0, t1) for side, t0, t1 in free if t1 > t0]
+    return [
+        (side, LOW + s0, LOW + s1)
+        for side in range(4)
+        for s0, s1 in sc.clear_stretches(_SIDE_STARTS[side], _SIDE_DIRECTIONS[side], SIDE_LENGTH, avoid)
+    ]
 
 
 def free_point(rng: np.random.Generator, avoid: np.ndarray) -> tuple[int, np.ndarray] | None:
@@ -84,21 +67,24 @@ def free_point(rng: np.random.Generator, avoid: np.ndarray) -> tuple[int, np.nda
     intervals = free_intervals(avoid)
     if not intervals:
         return None
-    lengths = np.array([t1 - t0 for _, t0, t1 in intervals])
-    ends = np.cumsum(lengths)
-    u = float(rng.uniform(0.0, ends[-1]))
-    index = min(int(np.searchsorted(ends, u, side="right")), len(intervals) - 1)
-    side, t0, t1 = intervals[index]
-    return side, point(side, min(t0 + u - float(ends[index] - lengths[index]), t1))
+    # The sides laid end to end, so that one draw is uniform over all that is clear.
+    stretches = [(side * SIDE_LENGTH + t0 - LOW, side * SIDE_LENGTH + t1 - LOW) for side, t0, t1 in intervals]
+    s = sc.draw_on(rng, stretches)
+    side = min(int(s // SIDE_LENGTH), 3)
+    return side, point(side, LOW + s - side * SIDE_LENGTH)
 
 
 def farthest_point(avoid: np.ndarray) -> tuple[int, np.ndarray]:
     """The point of the boundary (on a 1 px grid) farthest from its nearest point of ``avoid``; the first of equals."""
-    ts = np.linspace(LOW, HIGH, int(SIDE_LENGTH) + 1)
-    candidates = np.concatenate([np.stack([point(side, t) for t in ts]) for side in range(4)])
-    gaps = np.hypot(*(candidates[:, None, :] - avoid[None, :, :]).transpose(2, 0, 1)).min(axis=1)
-    best = int(gaps.argmax())
-    return best // len(ts), candidates[best]
+    best: tuple[float, int, np.ndarray] | None = None
+    for side in range(4):
+        s = sc.farthest_along(_SIDE_STARTS[side], _SIDE_DIRECTIONS[side], SIDE_LENGTH, avoid)
+        candidate = point(side, LOW + s)
+        gap = float(np.hypot(*(avoid - candidate).T).min())
+        if best is None or gap > best[0]:
+            best = (gap, side, candidate)
+    assert best is not None
+    return best[1], best[2]
 
 
 def goal_for(rng: np.random.Generator, side: int, start: np.ndarray) -> np.ndarray:

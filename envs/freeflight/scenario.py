@@ -191,18 +191,66 @@ def place_intruders(rng: np.random.Generator, routes: np.ndarray, velocity: np.n
     """Starting positions (n, 2) of the route intruders: each at a uniform point of its route's cycle,
     redrawn (up to 100 times) while within :data:`MIN_START_SEPARATION` of any of the controlled
     ``aircraft`` (m, 2). Part of the seeding contract: the draws come in this order.
+
+    An intruder still too close after 100 draws (only crowded multi-agent airspaces come near it) is
+    drawn uniformly from the stretches of its route's cycle that are clear, or, where none is, put
+    where its route is farthest from every aircraft.
     """
     path = exit_distance(routes[:, 0], velocity)
     direction = velocity / INTRUDER_SPEED
     position = routes[:, 0] + rng.uniform(size=(len(routes), 1)) * path[:, None] * direction
-    for _ in range(100):
+    for attempt in range(101):
         gap = np.hypot(*(position[:, None, :] - aircraft[None, :, :]).transpose(2, 0, 1)).min(axis=1)
         too_close = gap < MIN_START_SEPARATION
-        if not too_close.any():
+        if not too_close.any() or attempt == 100:
             break
         k = int(too_close.sum())
         position[too_close] = routes[too_close, 0] + rng.uniform(size=(k, 1)) * path[too_close, None] * direction[too_close]
+    for i in np.flatnonzero(too_close).tolist():
+        stretches = clear_stretches(routes[i, 0], direction[i], float(path[i]), aircraft)
+        s = draw_on(rng, stretches) if stretches else farthest_along(routes[i, 0], direction[i], float(path[i]), aircraft)
+        position[i] = routes[i, 0] + s * direction[i]
     return position
+
+
+def clear_stretches(
+    start: np.ndarray, direction: np.ndarray, length: float, avoid: np.ndarray, separation: float = MIN_START_SEPARATION
+) -> list[tuple[float, float]]:
+    """The stretches ``(s0, s1)`` of the segment ``start + s * direction``, 0 <= s <= ``length`` (``direction``
+    a unit vector), that keep at least ``separation`` px from every point of ``avoid`` (m, 2)."""
+    offset = avoid - start
+    along = offset @ direction
+    across = np.maximum((offset**2).sum(axis=1) - along**2, 0.0)
+    near = across < separation**2
+    # Widened by a micrometre, so that a point drawn at a stretch's end clears the separation despite rounding.
+    half = np.sqrt(separation**2 - across[near]) + 1e-6
+    stretches, reached = [], 0.0
+    for low, high in sorted(zip((along[near] - half).tolist(), (along[near] + half).tolist(), strict=True)):
+        if low > reached:
+            stretches.append((reached, min(low, length)))
+        reached = max(reached, high)
+        if reached >= length:
+            break
+    if reached < length:
+        stretches.append((reached, length))
+    return [(s0, s1) for s0, s1 in stretches if s1 > s0]
+
+
+def draw_on(rng: np.random.Generator, stretches: list[tuple[float, float]]) -> float:
+    """A point drawn uniformly from ``stretches`` (non-empty), as its distance ``s`` along the segment."""
+    lengths = np.array([s1 - s0 for s0, s1 in stretches])
+    ends = np.cumsum(lengths)
+    u = float(rng.uniform(0.0, ends[-1]))
+    index = min(int(np.searchsorted(ends, u, side="right")), len(stretches) - 1)
+    s0, s1 = stretches[index]
+    return min(s0 + u - float(ends[index] - lengths[index]), s1)
+
+
+def farthest_along(start: np.ndarray, direction: np.ndarray, length: float, avoid: np.ndarray) -> float:
+    """The point of the segment (on a 1 px grid) farthest from its nearest point of ``avoid``; the first of equals."""
+    s = np.linspace(0.0, length, max(2, int(length) + 1))
+    points = start + s[:, None] * direction
+    return float(s[np.hypot(*(points[:, None, :] - avoid[None, :, :]).transpose(2, 0, 1)).min(axis=1).argmax()])
 
 
 def draw_episode(

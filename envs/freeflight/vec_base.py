@@ -10,6 +10,7 @@ A subclass says what a unit starts and how a decision ends.
 
 from __future__ import annotations
 
+from abc import abstractmethod
 from collections import deque
 from collections.abc import Iterable, Sequence
 from typing import Any, ClassVar, Generic, TypeVar
@@ -144,17 +145,17 @@ class FreeFlightRows(VecEnv, Generic[SettingsType]):
         self._started = True
         return self._first_observations()
 
+    @abstractmethod
     def _start_unit(self, unit: int, seed: int | None, options: dict[str, Any] | None) -> None:
         """Start ``unit`` with ``seed`` (None: its generator goes on) and ``options``, not from the queue."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _start_next(self, unit: int) -> None:
         """Start ``unit`` on the queue's next entry, or (the queue empty) go on from its generator."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _first_observations(self) -> np.ndarray:
         """Every row's observation after a reset."""
-        raise NotImplementedError
 
     def step_async(self, actions: np.ndarray) -> None:
         if not self._started:
@@ -195,9 +196,9 @@ class FreeFlightRows(VecEnv, Generic[SettingsType]):
             f"settings and spaces {list(self.shared_attributes)} and the {self.row_name} state {list(self.per_row_attributes)}"
         )
 
+    @abstractmethod
     def _row_attribute(self, attr_name: str, rows: list[int]) -> list[Any]:
         """The per-row attribute ``attr_name`` of each of ``rows``."""
-        raise NotImplementedError
 
     def _missing_hint(self, attr_name: str) -> str:
         """A hint for an attribute that ``get_attr`` does not have (for instance where to find it)."""
