@@ -4,14 +4,13 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from freeflight import scenario as sc
-from freeflight.env import check_action
+from freeflight.checks import check_action, check_render_mode
 from freeflight.multi_agent_core import MultiAgentCore
 from freeflight.multi_agent_scenario import (
     AirspaceScenario,
@@ -20,11 +19,12 @@ from freeflight.multi_agent_scenario import (
     draw_airspace_scenario,
 )
 from freeflight.observation import observation_bounds
+from freeflight.rendering import FlightMark, Frame, RendersFrames, RouteMarks
 
 AGENT_PREFIX = "aircraft_"
 
 
-class FreeFlightParallelEnv(ParallelEnv):
+class FreeFlightParallelEnv(RendersFrames, ParallelEnv):
     """
     ## Description
 
@@ -86,13 +86,12 @@ class FreeFlightParallelEnv(ParallelEnv):
         must be ``"knn"``.
     """
 
-    metadata = {"render_modes": ["human", "rgb_array"], "name": "freeflight_multi_agent_v0", "render_fps": 10}
+    metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "name": "freeflight_multi_agent_v0", "render_fps": 10}
 
     def __init__(self, n_aircraft: int = 10, n_routes: int | tuple[int, int] = 0, render_mode: str | None = None,
                  **kwargs: Any) -> None:  # fmt: skip
         self.settings = MultiAgentSettings.from_kwargs(n_aircraft=n_aircraft, n_routes=n_routes, **kwargs)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
         n = self.settings.n_aircraft
         self.possible_agents = [f"{AGENT_PREFIX}{i}" for i in range(n)]
@@ -104,7 +103,6 @@ class FreeFlightParallelEnv(ParallelEnv):
         self.np_random: np.random.Generator | None = None
         self._core = MultiAgentCore(self.settings, 1, keep_trails=True)
         self._loaded = False
-        self._renderer: Any = None
 
     def observation_space(self, agent: str) -> spaces.Box:
         return self._observation_spaces[self._checked_agent(agent)]
@@ -113,13 +111,13 @@ class FreeFlightParallelEnv(ParallelEnv):
         return self._action_spaces[self._checked_agent(agent)]
 
     def _checked_agent(self, agent: Any) -> str:
-        if agent not in self._index:
+        if not isinstance(agent, str) or agent not in self._index:
             raise KeyError(f"unknown agent {agent!r}; the agents are {self.possible_agents}")
         return agent
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
         if seed is not None or self.np_random is None:
-            self.np_random, _ = seeding.np_random(seed)
+            self.np_random, _ = seeding.np_random(seed)  # Gymnasium checks the seed, as for its own envs
         options = check_multi_agent_options(options, unknown="warn")
         core = self._core
         core.load_airspace(0, draw_airspace_scenario(self.settings, self.np_random, options))
@@ -149,7 +147,7 @@ class FreeFlightParallelEnv(ParallelEnv):
         core = self._core
         chosen = np.full(core.n_rows, 4, dtype=np.int64)  # the finished aircraft fly no env step
         for agent, action in actions.items():
-            chosen[self._index[agent]] = check_action(action)
+            chosen[self._index[agent]] = check_action(action, sc.N_ACTIONS)
         flying = core.alive.copy()
         result = core.step(chosen)
         ended = (result.terminated | result.truncated) & flying
@@ -219,19 +217,17 @@ class FreeFlightParallelEnv(ParallelEnv):
         """The most controlled aircraft in one connected group of pairwise losses of separation at any env step so far."""
         return max(1, int(self._core.largest_cluster[0]))
 
-    def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human' to the env")
-            return None
-        if not self._loaded:
+    def frame(self) -> Frame:
+        """What the renderer draws of the current state: the routes and intruders, every aircraft with its trail and goal."""
+        scenario = self.scenario
+        if scenario is None:
             raise RuntimeError("call reset() before render()")
-        from freeflight.rendering import AirspaceRenderer, draw_flights
-
-        if self._renderer is None:
-            self._renderer = AirspaceRenderer(human=self.render_mode == "human", draw=draw_flights)
-        return self._renderer.draw(self)
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        fleet = [
+            FlightMark(
+                state["x"], state["y"], state["heading"], state["goal"], np.asarray(trail).reshape(-1, 2), state["alive"]
+            )
+            for state, trail in zip(self.aircraft_states, self.trails, strict=True)
+        ]
+        routes = RouteMarks(scenario.routes, scenario.intruder_velocity, self.intruder_positions)
+        caption = f"step {self.env_steps}, {len(self.agents)} of {len(self.possible_agents)} aircraft flying"
+        return Frame(routes, fleet, caption=caption, multi_agent=True)

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from freeflight.checks import checked_array, checked_finite, checked_int
+
 # --- airspace and separation (px) -----------------------------------------------------------
 AIRSPACE_SIZE = 800.0
 SPAWN_MARGIN = 50.0  # corners, goals and route ends lie in [50, 750]^2
@@ -113,8 +115,12 @@ def generate_routes(rng: np.random.Generator, n_routes: int) -> np.ndarray:
 
 
 def route_catalogue(route_seed: int = 0) -> np.ndarray:
-    """The fixed set of 25 routes: an episode with ``n`` routes flies the first ``n`` of them."""
-    return generate_routes(np.random.default_rng(route_seed), MAX_ROUTES)
+    """The fixed set of 25 routes: an episode with ``n`` routes flies the first ``n`` of them.
+
+    :param route_seed: an int >= 0.
+    """
+    seed = checked_int("route_seed", route_seed, minimum=0, what=" (a generator seed)")
+    return generate_routes(np.random.default_rng(seed), MAX_ROUTES)
 
 
 def route_velocities(routes: np.ndarray) -> np.ndarray:
@@ -185,18 +191,66 @@ def place_intruders(rng: np.random.Generator, routes: np.ndarray, velocity: np.n
     """Starting positions (n, 2) of the route intruders: each at a uniform point of its route's cycle,
     redrawn (up to 100 times) while within :data:`MIN_START_SEPARATION` of any of the controlled
     ``aircraft`` (m, 2). Part of the seeding contract: the draws come in this order.
+
+    An intruder still too close after 100 draws (only crowded multi-agent airspaces come near it) is
+    drawn uniformly from the stretches of its route's cycle that are clear, or, where none is, put
+    where its route is farthest from every aircraft.
     """
     path = exit_distance(routes[:, 0], velocity)
     direction = velocity / INTRUDER_SPEED
     position = routes[:, 0] + rng.uniform(size=(len(routes), 1)) * path[:, None] * direction
-    for _ in range(100):
+    for attempt in range(101):
         gap = np.hypot(*(position[:, None, :] - aircraft[None, :, :]).transpose(2, 0, 1)).min(axis=1)
         too_close = gap < MIN_START_SEPARATION
-        if not too_close.any():
+        if not too_close.any() or attempt == 100:
             break
         k = int(too_close.sum())
         position[too_close] = routes[too_close, 0] + rng.uniform(size=(k, 1)) * path[too_close, None] * direction[too_close]
+    for i in np.flatnonzero(too_close).tolist():
+        stretches = clear_stretches(routes[i, 0], direction[i], float(path[i]), aircraft)
+        s = draw_on(rng, stretches) if stretches else farthest_along(routes[i, 0], direction[i], float(path[i]), aircraft)
+        position[i] = routes[i, 0] + s * direction[i]
     return position
+
+
+def clear_stretches(
+    start: np.ndarray, direction: np.ndarray, length: float, avoid: np.ndarray, separation: float = MIN_START_SEPARATION
+) -> list[tuple[float, float]]:
+    """The stretches ``(s0, s1)`` of the segment ``start + s * direction``, 0 <= s <= ``length`` (``direction``
+    a unit vector), that keep at least ``separation`` px from every point of ``avoid`` (m, 2)."""
+    offset = avoid - start
+    along = offset @ direction
+    across = np.maximum((offset**2).sum(axis=1) - along**2, 0.0)
+    near = across < separation**2
+    # Widened by a micrometre, so that a point drawn at a stretch's end clears the separation despite rounding.
+    half = np.sqrt(separation**2 - across[near]) + 1e-6
+    stretches, reached = [], 0.0
+    for low, high in sorted(zip((along[near] - half).tolist(), (along[near] + half).tolist(), strict=True)):
+        if low > reached:
+            stretches.append((reached, min(low, length)))
+        reached = max(reached, high)
+        if reached >= length:
+            break
+    if reached < length:
+        stretches.append((reached, length))
+    return [(s0, s1) for s0, s1 in stretches if s1 > s0]
+
+
+def draw_on(rng: np.random.Generator, stretches: list[tuple[float, float]]) -> float:
+    """A point drawn uniformly from ``stretches`` (non-empty), as its distance ``s`` along the segment."""
+    lengths = np.array([s1 - s0 for s0, s1 in stretches])
+    ends = np.cumsum(lengths)
+    u = float(rng.uniform(0.0, ends[-1]))
+    index = min(int(np.searchsorted(ends, u, side="right")), len(stretches) - 1)
+    s0, s1 = stretches[index]
+    return min(s0 + u - float(ends[index] - lengths[index]), s1)
+
+
+def farthest_along(start: np.ndarray, direction: np.ndarray, length: float, avoid: np.ndarray) -> float:
+    """The point of the segment (on a 1 px grid) farthest from its nearest point of ``avoid``; the first of equals."""
+    s = np.linspace(0.0, length, max(2, int(length) + 1))
+    points = start + s[:, None] * direction
+    return float(s[np.hypot(*(points[:, None, :] - avoid[None, :, :]).transpose(2, 0, 1)).min(axis=1).argmax()])
 
 
 def draw_episode(
@@ -247,6 +301,10 @@ def apply_placement(scenario: Scenario, options: dict) -> Scenario:
         routes = _as_array(options["routes"], "routes", (-1, 2, 2))
         if not 1 <= len(routes) <= MAX_ROUTES:
             raise ValueError(f"options['routes'] must hold 1..{MAX_ROUTES} routes, got {len(routes)}")
+        if np.any(routes < 0) or np.any(routes > AIRSPACE_SIZE):
+            raise ValueError(
+                f"options['routes'] must run between points of the airspace [0, {AIRSPACE_SIZE:g}]^2, got {routes.tolist()}"
+            )
         if np.any(np.hypot(*(routes[:, 1] - routes[:, 0]).T) == 0):
             raise ValueError("options['routes'] holds a route whose start equals its end")
         scenario.routes = routes
@@ -263,9 +321,10 @@ def apply_placement(scenario: Scenario, options: dict) -> Scenario:
         scenario.ownship_position = _as_array(options["ownship_position"], "ownship_position", (2,))
         scenario.corner = -1
     if "ownship_heading" in options:
-        scenario.ownship_heading = float(options["ownship_heading"]) % (2 * math.pi)
+        heading = checked_finite("options['ownship_heading']", options["ownship_heading"], "a finite number (radians)")
+        scenario.ownship_heading = heading % (2 * math.pi)
     if "ownship_speed" in options:
-        speed = float(options["ownship_speed"])
+        speed = checked_finite("options['ownship_speed']", options["ownship_speed"], "a finite number (px/step)")
         if not MIN_SPEED <= speed <= MAX_SPEED:
             raise ValueError(f"options['ownship_speed'] must lie in [{MIN_SPEED:.4f}, {MAX_SPEED:.4f}] px/step, got {speed}")
         scenario.ownship_speed = speed
@@ -282,13 +341,7 @@ def apply_placement(scenario: Scenario, options: dict) -> Scenario:
 
 
 def _as_array(value: object, name: str, shape: Sequence[int]) -> np.ndarray:
-    array = np.asarray(value, dtype=np.float64)
-    expected = tuple(shape)
-    if array.ndim != len(expected) or any(e not in (-1, s) for e, s in zip(expected, array.shape, strict=False)):
-        raise ValueError(f"options[{name!r}] must have shape {expected} (-1: any), got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"options[{name!r}] must be finite, got {array.tolist()}")
-    return array.copy()
+    return checked_array(value, f"options[{name!r}]", shape)
 
 
 def placement_keys() -> tuple[str, ...]:
