@@ -22,9 +22,9 @@ from freeflight import FreeFlightEnv, FreeFlightVecEnv
 from gymnasium import spaces
 from stable_baselines3 import DQN, SAC
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-from sb3_safedqn import SafeDQN, SafetyRewardError
+from sb3_safedqn import RobustDQN, SafeDQN, SafetyRewardError
 from sb3_safedqn.attacks import FGSM, PGD, StrategicallyTimed, Uniform, VecAttack
 from sb3_safedqn.common.buffers import SafetyDictReplayBuffer, SafetyReplayBuffer
 from sb3_safedqn.evaluation import EpisodeRecords, SafetyEvalCallback, cross_seed_statistics, evaluate_safety, summarize
@@ -179,6 +179,11 @@ class Constant:
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False) -> Any:
         return 0, state
+
+
+def waiting_rows() -> Any:
+    with pytest.warns(freeflight.multi_agent_vec_env.WaitingRowsWarning):
+        return freeflight.FreeFlightMultiAgentVecEnv(2, 3, respawn=False)
 
 
 def evaluate(env: Any = None, model: Any = None, **kwargs: Any) -> Any:
@@ -450,6 +455,10 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
     ("evaluate-n-bootstrap-float", lambda: evaluate(seeds=[0], n_bootstrap=1.5), ValueError, "n_bootstrap must be an int"),
     ("evaluate-deterministic-string", lambda: evaluate(seeds=[0], deterministic="no"), ValueError,
      "deterministic must be a bool (True or False), got 'no'"),
+    ("safedqn-learn-on-waiting-rows", lambda: SafeDQN("MlpPolicy", VecMonitor(waiting_rows()), **SMALL).learn(10), ValueError,
+     "SafeDQN cannot learn on this env: FreeFlightMultiAgentVecEnv(respawn=False) plays each airspace's scenario out"),
+    ("robustdqn-learn-on-waiting-rows", lambda: RobustDQN("MlpPolicy", waiting_rows(), **SMALL).learn(10), ValueError,
+     "RobustDQN cannot learn on this env"),
     ("evaluate-ci-seed", lambda: evaluate(seeds=[0], ci_seed=-1), ValueError, "ci_seed must be an int >= 0"),
     ("evaluate-key-empty", lambda: evaluate(seeds=[0], collision_key=""), ValueError,
      "collision_key must be an info key (a non-empty str) or None, got ''"),

@@ -125,6 +125,9 @@ class FreeFlightMultiAgentVecEnv(FreeFlightRows[MultiAgentSettings]):
     def __init__(self, n_scenarios: int, n_aircraft: int = 10, respawn: bool = True, **env_kwargs: Any) -> None:
         s = checked_int("n_scenarios", n_scenarios, minimum=1)
         self.respawn = checked_bool("respawn", respawn)
+        #: Why this VecEnv's rows are no training stream (None: they are). SafeDQN and RobustDQN refuse to learn
+        #: on a VecEnv that says so; any other SB3 learner gets the warning.
+        self.not_a_training_stream = None if self.respawn else WAITING_ROWS
         if not self.respawn:
             warnings.warn(WAITING_ROWS, WaitingRowsWarning, stacklevel=2)
         kwargs = self._checked_kwargs(env_kwargs)

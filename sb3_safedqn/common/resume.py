@@ -74,6 +74,11 @@ class ResumableOffPolicy:
 
     def _setup_learn(self, total_timesteps: int, callback: MaybeCallback = None, reset_num_timesteps: bool = True,
                      tb_log_name: str = "run", progress_bar: bool = False) -> tuple[int, BaseCallback]:  # fmt: skip
+        # A VecEnv may say that its rows are no training stream (rows that wait without a done, say):
+        # its transitions would be stored as if they were flown.
+        reason = getattr(self.env, "not_a_training_stream", None)  # type: ignore[attr-defined]
+        if isinstance(reason, str):
+            raise ValueError(f"{type(self).__name__} cannot learn on this env: {reason}")
         total, callback = super()._setup_learn(  # type: ignore[misc]
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
