@@ -306,7 +306,7 @@ def test_bad_parameters_raise_clear_errors():
     with pytest.raises(ValueError, match="kappa"):
         SARegularizer(0.1, kappa=-1)
     with pytest.raises(ValueError, match="solver"):
-        SARegularizer(0.1, solver="crown")
+        SARegularizer(0.1, solver="lp")
     with pytest.raises(ValueError, match="epsilon_schedule"):
         SARegularizer(0.1, epsilon_schedule=(0.6, 0.2))
     with pytest.raises(ValueError, match="probability"):

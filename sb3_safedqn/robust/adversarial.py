@@ -26,11 +26,14 @@ class AdversarialTraining(RobustTraining):
 
     :param perturbation: an :class:`~sb3_safedqn.attacks.FGSM` or :class:`~sb3_safedqn.attacks.PGD`
         (its epsilon is the budget; default ``PGD(0.03, steps=10)``).
-    :param probability: the fraction of each batch that is perturbed, in [0, 1].
+    :param probability: the perturbed share of each batch, in [0, 1]: each sample is perturbed with
+        this probability, the rest stay clean (0.5: SA-DQN's ``adv_ratio``, which it applies to the
+        rollout's frames rather than to the replayed batch).
     :param target: the scores the attack aims at: ``"total"``, or ``"goal"`` / ``"safety"`` for SafeDQN.
     :param epsilon_schedule: see :class:`~sb3_safedqn.robust.RobustTraining` (default: the full
-        epsilon from the start, as Pattanaik et al.); the perturbation's epsilon and step size are
-        scaled by it.
+        epsilon from the start, as Pattanaik et al.; ``(start, end)`` gives SA-DQN's warm-up and
+        ramp); the perturbation's epsilon and step size are scaled by it.
+    :param epsilon_ramp: the ramp's shape, ``"linear"`` or SA-DQN's ``"smoothed"``.
     """
 
     def __init__(
@@ -39,11 +42,12 @@ class AdversarialTraining(RobustTraining):
         probability: float = 0.5,
         target: str = "total",
         epsilon_schedule: EpsilonSchedule = None,
+        epsilon_ramp: str = "linear",
     ) -> None:
         perturbation = PGD(0.03, steps=10) if perturbation is None else perturbation
         if not isinstance(perturbation, Perturbation):
             raise TypeError(f"perturbation must be an FGSM or PGD instance (sb3_safedqn.attacks), got {perturbation!r}")
-        super().__init__(perturbation.epsilon, epsilon_schedule)
+        super().__init__(perturbation.epsilon, epsilon_schedule, epsilon_ramp)
         self.perturbation = perturbation
         self.probability = check_real(probability, "probability", 0.0, 1.0)
         if not isinstance(target, str):
@@ -52,7 +56,7 @@ class AdversarialTraining(RobustTraining):
 
     def _fields(self) -> str:
         return (f"perturbation={self.perturbation!r}, probability={self.probability}, target={self.target!r}, "
-                f"epsilon_schedule={self.epsilon_schedule}")  # fmt: skip
+                f"epsilon_schedule={self.epsilon_schedule}{self._ramp_field()}")  # fmt: skip
 
     def setup(self, model: Any) -> DecisionBounds:
         decision = super().setup(model)

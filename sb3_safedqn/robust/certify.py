@@ -14,13 +14,12 @@ from sb3_safedqn._checks import check_real
 # The attacks' own mapping of the bounds through the wrappers: certification and the attacks clip alike.
 from sb3_safedqn.attacks.wrapper import _model_side_bounds
 from sb3_safedqn.robust.bounds import observation_box
+from sb3_safedqn.robust.crown import check_method
 from sb3_safedqn.robust.decision import DecisionBounds
 
-#: Relative slack for float32 rounding: the bounds are computed in float64 over a box widened by
-#: WIDEN, and a decision counts as certified only when its violation bound is below
-#: -TOLERANCE * (1 + the largest |Q| at the observation), so that the float32 network the model
-#: acts with cannot round its way across a tie the float64 bound excluded.
-WIDEN, TOLERANCE = 1e-6, 1e-5
+#: Relative widening of the ball that covers the float32 rounding of ``x + delta``: the bounds are
+#: computed in float64 over the widened box.
+WIDEN = 1e-6
 
 
 def certify(
@@ -29,6 +28,7 @@ def certify(
     epsilon: float,
     env: VecEnv | None = None,
     decision: DecisionBounds | None = None,
+    method: str = "ibp",
 ) -> np.ndarray:
     """Whether each observation's action is provably the same for every perturbation within ``epsilon``.
 
@@ -37,20 +37,27 @@ def certify(
     mapped through its ``VecNormalize`` / ``VecFrameStack`` (as :class:`~sb3_safedqn.attacks.VecAttack`
     clips). The action is the model's deterministic one (for a SafeDQN, the safety rule's, with the
     threshold bounded too: docs/robustness.md). Sound: a certified decision cannot be flipped by
-    any attack in the ball, in exact arithmetic and, with the rounding slack, for the float32
-    network; not complete: an uncertified decision may still be robust.
+    any attack in the ball, in exact arithmetic and for the float32 network the model acts with:
+    the violation's bound (float64, over a box widened by :data:`WIDEN`) must lie below minus twice
+    the largest float32 rounding error any decision quantity can have in the box, bounded from the
+    layers' magnitudes (:meth:`~sb3_safedqn.robust.NetworkBounds.rounding_error`), so that large
+    hidden units that cancel cannot round a certified action into another. Not complete: an
+    uncertified decision may still be robust.
 
     :param model: a DQN (or RobustDQN, or another DQN subclass with an MLP ``q_net``) or a SafeDQN.
     :param observations: a batch (batch, *obs_shape), or one observation, in the units the model sees.
     :param epsilon: the l-inf radius, >= 0.
     :param env: the VecEnv whose bounds (after its wrappers) clip the ball; default the model's observation space.
     :param decision: reuse the model's :class:`~sb3_safedqn.robust.DecisionBounds` (built otherwise).
+    :param method: ``"ibp"`` (interval bounds) or ``"crown"`` (backward linear relaxations intersected
+        with IBP's: never looser, and costlier); ``"crown-ibp"`` is accepted too.
     :return: a bool array, one entry per observation.
     :raises ValueError: for a non-Discrete action space, an unsupported network (CNN, Dict
         observations, a non-monotone activation), a callable safety threshold, or observations of
         the wrong shape or with non-finite values.
     """
     epsilon = check_real(epsilon, "epsilon", low=0.0, meaning="an l-inf radius")
+    check_method(method)
     decision = DecisionBounds(model) if decision is None else decision
     space = model.observation_space
     assert isinstance(space, spaces.Box)  # DecisionBounds checked it
@@ -77,8 +84,10 @@ def certify(
                 *(th.as_tensor(np.asarray(b, np.float64), device=device) for b in (low, high)),
                 widen=WIDEN,
             )
-            violation = decision.violation_bound(box, clean, dtype=th.float64)
-            certified = violation < -TOLERANCE * (1.0 + clean.scale.double())
+            violation = decision.violation_bound(box, clean, dtype=th.float64, method=method)
+            network = decision.network
+            slack = 2 * network.rounding_error(box.lower, box.upper, decision.threshold_offset)
+            certified = violation < -(slack + 2 * network.bound_error(box.lower, box.upper))
     finally:
         policy.set_training_mode(was_training)
     return certified.cpu().numpy()

@@ -124,10 +124,34 @@ class DecisionBounds:
             violation = th.where(clean.empty, fallback, violation)
         return violation
 
+    @property
+    def threshold_offset(self) -> float:
+        """The largest |constant| the threshold rule adds (a margin's tau, a fixed threshold), for the rounding bound."""
+        rule = self.rule
+        if rule is None or rule.kind == "callable":
+            return 0.0
+        if rule.kind == "fixed":
+            return abs(float(rule.parameter))
+        margin = rule.margin
+        return float(margin) if margin is not None and math.isfinite(margin) else 0.0
+
     # ------------------------------------------------------------------ bounds over boxes
-    def violation_bound(self, box: Interval, clean: CleanDecision, dtype: th.dtype = th.float32) -> th.Tensor:
-        """An upper bound of R over the boxes of observations, (batch,): differentiable in the weights."""
-        pairs = self.network.pair_bounds(box.lower, box.upper, dtype)
+    def violation_bound(self, box: Interval, clean: CleanDecision, dtype: th.dtype = th.float32, method: str = "ibp",
+                        beta: float = 1.0) -> th.Tensor:  # fmt: skip
+        """An upper bound of R over the boxes of observations, (batch,): differentiable in the weights.
+
+        :param method: ``"ibp"``, ``"crown"`` or ``"crown-ibp"`` (:class:`~sb3_safedqn.robust.NetworkBounds`).
+            CROWN bounds only the differences that involve the chosen action (rows and columns of
+            a*), which is all R needs, except for the median and quantile rules, whose threshold
+            depends on every difference.
+        :param beta: CROWN-IBP's mixture with IBP (1: CROWN's bound alone).
+        """
+        rule = self.rule
+        restrict = rule is None or rule.kind not in ("median", "quantile")
+        chosen_actions = clean.actions if method != "ibp" and restrict else None
+        fixed = rule is not None and rule.kind == "fixed"
+        pairs = self.network.pair_bounds(box.lower, box.upper, dtype, method, chosen_actions, beta, values=fixed)
+        assert pairs.total is not None
         chosen = clean.actions.view(-1, 1)
         n = pairs.total.upper.shape[-1]
         # Q_total(b) - Q_total(a*), upper bound, for every b: row b, column a* of the pair bounds.
@@ -172,11 +196,12 @@ def margin_bounds(rule: ThresholdRule, pairs: PairBounds) -> Interval:
     * a fixed number c: m_a = Q_a - c.
     """
     safety, vs_mean, value = pairs.safety, pairs.safety_vs_mean, pairs.safety_value
-    assert safety is not None and vs_mean is not None and value is not None
+    assert safety is not None and vs_mean is not None
     kind = rule.kind
     if kind == "callable":
         raise ValueError(f"the safety threshold {rule.spec!r} is a callable, which interval bounds cannot bound")
     if kind == "fixed":
+        assert value is not None, "a fixed threshold's margins need the safety values' bounds"
         return Interval(value.lower - rule.parameter, value.upper - rule.parameter)
     if rule.is_margin and rule.margin == math.inf:
         infinite = th.full_like(vs_mean.lower, math.inf)

@@ -11,7 +11,10 @@ from sb3_safedqn.attacks.perturbations import keep_larger, project
 from sb3_safedqn.robust.bounds import observation_box
 from sb3_safedqn.robust.decision import CleanDecision, DecisionBounds
 
-SOLVERS = ("pgd", "ibp")
+#: How SARegularizer finds the worst case in the ball: PGD (an attack), or a sound bound (IBP, CROWN-IBP, CROWN).
+SOLVERS = ("pgd", "ibp", "crown-ibp", "crown")
+#: The shapes of the epsilon ramp: linear, or SA-DQN's "smoothed" (polynomial, then linear).
+RAMPS = ("linear", "smoothed")
 EpsilonSchedule = float | tuple[float, float] | None
 
 
@@ -26,19 +29,27 @@ class RobustBatch(NamedTuple):
 
 
 class RobustTraining:
-    """Base class of the ``robust=`` objects: an l-inf budget ``epsilon`` with a linear ramp.
+    """Base class of the ``robust=`` objects: an l-inf budget ``epsilon``, off for a warm-up and then ramped up.
 
     :param epsilon: the l-inf budget at the end of the ramp, in the units of the observations the
         model sees (after ``VecNormalize``, if any), >= 0.
     :param epsilon_schedule: how epsilon grows over training, as a function of SB3's progress
         (``1 - progress_remaining``, the fraction of ``learn``'s total timesteps done): a pair
-        ``(start, end)`` of fractions (0 until ``start``, linear up to ``epsilon`` at ``end``), a
-        single fraction ``f`` (the ramp ``(0, f)``), or None (the full epsilon from the start).
+        ``(start, end)`` of fractions (0 until ``start``, the warm-up; then up to ``epsilon`` at
+        ``end``), a single fraction ``f`` (the ramp ``(0, f)``), or None (the full epsilon from the start).
+    :param epsilon_ramp: the ramp's shape between ``start`` and ``end``: ``"linear"``, or
+        ``"smoothed"``, SA-DQN's (from CROWN-IBP's code): t^4 over the first quarter of the ramp,
+        then linear, with a continuous slope.
     """
 
-    def __init__(self, epsilon: float, epsilon_schedule: EpsilonSchedule = None) -> None:
+    epsilon_ramp = "linear"  # files saved before the ramp had a shape load with the linear one
+
+    def __init__(self, epsilon: float, epsilon_schedule: EpsilonSchedule = None, epsilon_ramp: str = "linear") -> None:
         self.epsilon = check_real(epsilon, "epsilon", low=0.0, meaning="an l-inf budget")
         self.epsilon_schedule = _check_schedule(epsilon_schedule)
+        if epsilon_ramp not in RAMPS:
+            raise ValueError(f"epsilon_ramp must be one of {RAMPS}, got {epsilon_ramp!r}")
+        self.epsilon_ramp = epsilon_ramp
 
     def epsilon_at(self, progress_remaining: float) -> float:
         """The budget at SB3's ``_current_progress_remaining`` (1 at the start of training, 0 at the end)."""
@@ -48,7 +59,8 @@ class RobustTraining:
         done = 1.0 - float(progress_remaining)
         if end == start:
             return self.epsilon if done >= start else 0.0
-        return self.epsilon * min(max((done - start) / (end - start), 0.0), 1.0)
+        ramp = min(max((done - start) / (end - start), 0.0), 1.0)
+        return self.epsilon * (_smoothed(ramp) if self.epsilon_ramp == "smoothed" else ramp)
 
     def setup(self, model: Any) -> DecisionBounds:
         """Check that ``model`` can be trained this way; return its decision bounds.
@@ -63,7 +75,10 @@ class RobustTraining:
         raise NotImplementedError
 
     def _fields(self) -> str:
-        return f"epsilon={self.epsilon}, epsilon_schedule={self.epsilon_schedule}"
+        return f"epsilon={self.epsilon}, epsilon_schedule={self.epsilon_schedule}{self._ramp_field()}"
+
+    def _ramp_field(self) -> str:
+        return "" if self.epsilon_ramp == "linear" else f", epsilon_ramp={self.epsilon_ramp!r}"
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self._fields()})"
@@ -73,6 +88,15 @@ class RobustTraining:
 
     def __hash__(self) -> int:
         return hash(repr(self))
+
+
+def _smoothed(ramp: float, middle: float = 0.25, power: float = 4.0) -> float:
+    """SA-DQN's smoothed schedule on [0, 1]: ``alpha t^power`` up to ``middle``, then linear to 1, one slope at ``middle``."""
+    alpha = 1.0 / ((1.0 - middle) * power * middle ** (power - 1) + middle**power)
+    if ramp < middle:
+        return alpha * ramp**power
+    at_middle = alpha * middle**power
+    return at_middle + (1.0 - at_middle) * (ramp - middle) / (1.0 - middle)
 
 
 def _check_schedule(schedule: EpsilonSchedule) -> tuple[float, float] | None:
@@ -103,19 +127,33 @@ class SARegularizer(RobustTraining):
     ``max(R, -kappa)`` shifted by kappa (the same gradient), so the loss is 0 once every sample's
     decision holds with margin kappa; at epsilon 0 it is 0, as in SA-DQN.
 
-    :param epsilon: the l-inf budget (see :class:`RobustTraining`).
-    :param kappa: the hinge's margin (>= 0): violations below -kappa are not penalised.
-    :param solver: ``"pgd"`` (the inner maximum found by projected gradient ascent on R, SA-PGD) or
-        ``"ibp"`` (bounded by interval bound propagation, SA-Convex's cheaper relative; sound).
-    :param pgd_steps: PGD steps for ``solver="pgd"`` (step size 2.5 * epsilon / steps, random start).
-    :param epsilon_schedule: see :class:`RobustTraining`; default a linear ramp from 25% to 90% of
-        training (SA-DQN's Atari schedule: from 1.5M to 5.5M of 6M frames).
-    :param weight: the regulariser's coefficient in the loss (SA-DQN's kappa, whose default 0.005 this is), >= 0.
+    SA-DQN's names: its ``kappa`` (the regulariser's coefficient, 0.005; 0.01 and 0.02 in its
+    other configurations) is ``weight`` here, its ``hinge_c`` (the hinge margin, 1) is ``kappa``
+    here, and its ``convex_start_beta`` / ``convex_final_beta`` are ``beta``.
 
-    SA-DQN's hinge margin (its ``hinge_c``) is 1 on Atari, whose clipped rewards give Q-values of
-    up to about 10; the default kappa of 0.1 keeps that proportion for Q-values of order 1 (a
-    guess, not tuned here).
+    :param epsilon: the l-inf budget (see :class:`RobustTraining`).
+    :param kappa: the hinge's margin (>= 0), in Q units: violations below -kappa are not penalised.
+        SA-DQN's hinge_c is 1 on Atari, whose clipped rewards give Q-values of up to about 10; the
+        default 0.1 keeps that proportion for Q-values of order 1, like FreeFlight's.
+    :param solver: how R_B is found: ``"pgd"`` (projected gradient ascent on R, SA-PGD: a lower
+        estimate), or a sound upper bound: ``"ibp"`` (interval bounds, the cheapest),
+        ``"crown-ibp"`` (SA-DQN's convex relaxation: CROWN's last pass on IBP's intermediate
+        bounds, mixed with IBP by ``beta``) or ``"crown"`` (full CROWN, mixed likewise; the tightest
+        and the costliest).
+    :param pgd_steps: PGD steps for ``solver="pgd"`` (step size 2.5 * epsilon / steps, random start).
+    :param epsilon_schedule: see :class:`RobustTraining`; default off for the first 25% of training,
+        then a ramp up to 90% (SA-DQN's Atari schedule: from 1.5M to 5.5M of 6M frames).
+    :param weight: the regulariser's coefficient in the loss (SA-DQN's kappa, whose default 0.005 this is), >= 0.
+    :param beta: ``(start, final)`` of CROWN-IBP's mixture ``beta * CROWN + (1 - beta) * IBP`` for the
+        CROWN solvers, as SA-DQN ties it to the ramp: ``beta = start * (1 - (1 - final) * epsilon_now / epsilon)``,
+        so from ``start`` at epsilon 0 to ``start * final`` at the full epsilon (SA-DQN: 1 and 0).
+    :param fraction: the share of each batch whose violation is bounded, a random subset drawn at
+        each step (SA-DQN: all of it, 1); the TD loss always sees the whole batch.
+    :param epsilon_ramp: the ramp's shape (see :class:`RobustTraining`; SA-DQN's is ``"smoothed"``).
     """
+
+    beta = (1.0, 0.0)  # defaults for files saved before these parameters existed
+    fraction = 1.0
 
     def __init__(
         self,
@@ -125,39 +163,66 @@ class SARegularizer(RobustTraining):
         pgd_steps: int = 10,
         epsilon_schedule: EpsilonSchedule = (0.25, 0.9),
         weight: float = 0.005,
+        beta: tuple[float, float] = (1.0, 0.0),
+        fraction: float = 1.0,
+        epsilon_ramp: str = "linear",
     ) -> None:
-        super().__init__(epsilon, epsilon_schedule)
+        super().__init__(epsilon, epsilon_schedule, epsilon_ramp)
         self.kappa = check_real(kappa, "kappa", low=0.0, meaning="the hinge margin")
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         self.solver = solver
         self.pgd_steps = check_integer(pgd_steps, "pgd_steps", minimum=1)
         self.weight = check_real(weight, "weight", low=0.0)
+        if not (isinstance(beta, (tuple, list)) and len(beta) == 2 and all(is_real(b) for b in beta)):
+            raise ValueError(f"beta must be a pair (start, final) of numbers in [0, 1], got {beta!r}")
+        self.beta = tuple(check_real(b, "a beta of CROWN-IBP's mixture", 0.0, 1.0) for b in beta)  # type: ignore[assignment]
+        self.fraction = check_real(fraction, "fraction", 0.0, 1.0, low_open=True, meaning="the share of a batch regularised")
 
     def _fields(self) -> str:
-        return (f"epsilon={self.epsilon}, kappa={self.kappa}, solver={self.solver!r}, pgd_steps={self.pgd_steps}, "
-                f"epsilon_schedule={self.epsilon_schedule}, weight={self.weight}")  # fmt: skip
+        fields = (f"epsilon={self.epsilon}, kappa={self.kappa}, solver={self.solver!r}, pgd_steps={self.pgd_steps}, "
+                  f"epsilon_schedule={self.epsilon_schedule}, weight={self.weight}")  # fmt: skip
+        if self.beta != (1.0, 0.0):
+            fields += f", beta={self.beta}"
+        if self.fraction != 1.0:
+            fields += f", fraction={self.fraction}"
+        return fields + self._ramp_field()
+
+    def beta_at(self, epsilon: float) -> float:
+        """CROWN-IBP's mixture at the budget ``epsilon`` (1 at epsilon 0 with the defaults, 0 at the full epsilon)."""
+        start, final = self.beta
+        share = min(epsilon / self.epsilon, 1.0) if self.epsilon > 0 else 1.0
+        return start * (1.0 - (1.0 - final) * share)
 
     def batch(self, decision: DecisionBounds, observations: th.Tensor, epsilon: float, low: th.Tensor,
               high: th.Tensor) -> RobustBatch:  # fmt: skip
         clean = decision.decide(observations)
         if epsilon < th.finfo(th.float32).tiny:
             return RobustBatch(observations, observations.new_zeros(()), clean)
+        if self.fraction < 1.0:
+            count = max(1, round(self.fraction * len(observations)))
+            rows = th.randperm(len(observations), device=observations.device)[:count]
+            subset = CleanDecision(clean.actions[rows], None if clean.empty is None else clean.empty[rows], clean.scale[rows])
+            violation = self.worst_violation(decision, observations[rows], subset, epsilon, low, high)
+            return RobustBatch(observations, self._hinge(violation), clean)
         violation = self.worst_violation(decision, observations, clean, epsilon, low, high)
-        certified = (violation < 0).detach() if self.solver == "ibp" else None  # the IBP bound is the certificate
+        certified = (violation < 0).detach() if self.solver != "pgd" else None  # a sound bound is the certificate
         return RobustBatch(observations, self._hinge(violation), clean, certified)
 
     def worst_violation(self, decision: DecisionBounds, observations: th.Tensor, clean: CleanDecision, epsilon: float,
                         low: th.Tensor, high: th.Tensor) -> th.Tensor:  # fmt: skip
-        """R_B per observation: its IBP upper bound, or its value at the point PGD finds (differentiable in the weights)."""
+        """R_B per observation: the solver's bound, or its value at the point PGD finds (differentiable in the weights)."""
+        if self.solver == "pgd":
+            adversarial = violation_pgd(decision, observations, clean, epsilon, low, high, self.pgd_steps)
+            return decision.violation(adversarial, clean)
+        box = observation_box(observations, epsilon, low, high)
         if self.solver == "ibp":
-            return decision.violation_bound(observation_box(observations, epsilon, low, high), clean)
-        adversarial = violation_pgd(decision, observations, clean, epsilon, low, high, self.pgd_steps)
-        return decision.violation(adversarial, clean)
+            return decision.violation_bound(box, clean)
+        return decision.violation_bound(box, clean, method=self.solver, beta=self.beta_at(epsilon))
 
     def loss(self, decision: DecisionBounds, observations: th.Tensor, clean: CleanDecision, epsilon: float,
              low: th.Tensor, high: th.Tensor) -> th.Tensor:  # fmt: skip
-        """``weight * mean(max(R_B + kappa, 0))``; exactly 0 at epsilon 0."""
+        """``weight * mean(max(R_B + kappa, 0))`` over the whole batch; exactly 0 at epsilon 0."""
         if epsilon < th.finfo(th.float32).tiny:
             return observations.new_zeros(())
         return self._hinge(self.worst_violation(decision, observations, clean, epsilon, low, high))

@@ -1,0 +1,227 @@
+"""CROWN: backward linear-relaxation bounds (Zhang et al., NeurIPS 2018) through the networks of :mod:`.layers`.
+
+Each activation is enclosed, over its pre-activation interval [l, u], between two lines,
+``alpha_L z + beta_L <= act(z) <= alpha_U z + beta_U``. A linear function of the last hidden layer
+(a difference of two actions' values, say) is then pushed back layer by layer: through an
+activation by taking, coefficient by coefficient, the lower line where the coefficient is positive
+and the upper one where it is negative, through an affine layer (and a residual skip) exactly. At
+the input it is a linear function of the observation, whose minimum over the box is exact. That
+is a sound lower bound of the function over the box; an upper bound is the lower bound of its negation.
+
+The relaxations need the pre-activation bounds of every layer. CROWN proper computes them the same
+way, layer by layer (``full=True``); CROWN-IBP (Zhang et al., ICLR 2020) takes IBP's instead and
+runs the backward pass for the final quantities only. Either way the pre-activation bounds used
+are the intersection of the backward ones with IBP's, both sound, so the relaxations are never
+looser than IBP's intervals allow.
+
+Relaxations, by the activation's shape:
+
+* ReLU and LeakyReLU (0 <= slope <= 1, convex): the chord above; below, the line through the
+  origin of slope 1 or the negative slope, whichever is closer (CROWN's adaptive choice);
+  LeakyReLU with a slope above 1 is concave, and the roles swap;
+* Identity: itself;
+* convex smooth ones (ELU with alpha <= 1, CELU, Softplus with beta > 0): the chord above, the
+  tangent at the midpoint below;
+* Tanh and Sigmoid: convex below 0 and concave above it: on an interval on one side, chord and
+  tangent as for a convex (concave) function; across 0, the constant bounds act(l) and act(u);
+* every other covered activation (SELU, ELU with alpha > 1, Hardtanh, ReLU6, Hardsigmoid): exact
+  on an interval within one linear piece, else the constant bounds act(l) and act(u) (with which
+  the backward pass is IBP at that layer).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch as th
+from torch import nn
+
+from sb3_safedqn.robust.layers import Box, Layer, NetworkLayers, activate, affine
+
+#: The bound methods: interval bound propagation, CROWN, and CROWN-IBP (IBP's intermediate bounds, CROWN's last pass).
+BOUND_METHODS = ("ibp", "crown", "crown-ibp")
+
+
+class Relaxation(NamedTuple):
+    """``lower_slope * z + lower_intercept <= act(z) <= upper_slope * z + upper_intercept`` on a layer's box, (batch, h)."""
+
+    lower_slope: th.Tensor
+    lower_intercept: th.Tensor
+    upper_slope: th.Tensor
+    upper_intercept: th.Tensor
+
+
+def check_method(method: str) -> str:
+    """``method`` if it is one of :data:`BOUND_METHODS`; anything else is a ValueError."""
+    if method not in BOUND_METHODS:
+        raise ValueError(f"method must be one of {BOUND_METHODS}, got {method!r}")
+    return method
+
+
+def _slope(activation: nn.Module, z: th.Tensor) -> th.Tensor:
+    """The derivative of a smooth covered activation at z (for tangents)."""
+    if isinstance(activation, nn.ELU):
+        return th.where(z > 0, th.ones_like(z), activation.alpha * th.exp(th.clamp(z, max=0.0)))
+    if isinstance(activation, nn.CELU):
+        return th.where(z > 0, th.ones_like(z), th.exp(th.clamp(z, max=0.0) / activation.alpha))
+    if isinstance(activation, nn.Softplus):
+        scaled = activation.beta * z
+        return th.where(scaled > activation.threshold, th.ones_like(z), th.sigmoid(scaled))
+    if isinstance(activation, nn.Tanh):
+        return 1 - th.tanh(z) ** 2
+    if isinstance(activation, nn.Sigmoid):
+        s = th.sigmoid(z)
+        return s * (1 - s)
+    raise TypeError(f"no tangent for {activation}")
+
+
+def _convexity(activation: nn.Module) -> str:
+    """"linear", "convex-kink", "concave-kink" (piecewise linear, kink at 0), "convex", "s-shaped" or "monotone"."""
+    if isinstance(activation, nn.Identity):
+        return "linear"
+    if isinstance(activation, nn.ReLU):
+        return "convex-kink"
+    if isinstance(activation, nn.LeakyReLU):
+        slope = activation.negative_slope
+        return "linear" if slope == 1 else "convex-kink" if slope < 1 else "concave-kink"
+    if isinstance(activation, nn.ELU) and 0 <= activation.alpha <= 1 or isinstance(activation, nn.CELU):
+        return "convex"
+    if isinstance(activation, nn.Softplus) and activation.beta > 0:
+        return "convex"
+    if isinstance(activation, (nn.Tanh, nn.Sigmoid)):
+        return "s-shaped"
+    return "monotone"
+
+
+def _pieces(activation: nn.Module) -> tuple[float, ...]:
+    """The kinks of a piecewise-linear clamp (ReLU6, Hardtanh, Hardsigmoid); () for the others."""
+    if isinstance(activation, nn.ReLU6):
+        return (0.0, 6.0)
+    if isinstance(activation, nn.Hardtanh):
+        return (float(activation.min_val), float(activation.max_val))
+    if isinstance(activation, nn.Hardsigmoid):
+        return (-3.0, 3.0)
+    return ()
+
+
+def relax(activation: nn.Module, lower: th.Tensor, upper: th.Tensor) -> Relaxation:
+    """Linear lower and upper bounds of ``activation`` on ``[lower, upper]``, element-wise (see the module docstring)."""
+    kind = _convexity(activation)
+    if kind == "linear":
+        slope = th.full_like(lower, float(getattr(activation, "negative_slope", 1.0)))
+        zero = th.zeros_like(lower)
+        return Relaxation(slope, zero, slope, zero)
+    f_lower, f_upper = activation(lower), activation(upper)
+    width = upper - lower
+    # A degenerate interval is a point: the constant bounds are exact there, and a chord would divide by ~0.
+    flat = width <= 64 * th.finfo(lower.dtype).eps * (1 + lower.abs() + upper.abs())
+    chord = (f_upper - f_lower) / th.where(flat, th.ones_like(width), width)
+    chord_intercept = f_lower - chord * lower
+    zero = th.zeros_like(lower)
+    if kind in ("convex-kink", "concave-kink"):
+        negative = float(getattr(activation, "negative_slope", 0.0))
+        through_origin = th.where(upper >= -lower, th.ones_like(lower), th.full_like(lower, negative))
+        if kind == "convex-kink":
+            result = Relaxation(through_origin, zero, chord, chord_intercept)
+        else:
+            result = Relaxation(chord, chord_intercept, through_origin, zero)
+    elif kind in ("convex", "s-shaped"):
+        middle = (lower + upper) / 2
+        tangent = _slope(activation, middle)
+        tangent_intercept = activation(middle) - tangent * middle
+        convex = Relaxation(tangent, tangent_intercept, chord, chord_intercept)
+        if kind == "convex":
+            result = convex
+        else:  # tanh and sigmoid: convex on z <= 0, concave on z >= 0, constant bounds across 0
+            concave = Relaxation(chord, chord_intercept, tangent, tangent_intercept)
+            below, above = upper <= 0, lower >= 0
+            result = Relaxation(
+                *(th.where(below, c, th.where(above, k, constant)) for c, k, constant in
+                  zip(convex, concave, (zero, f_lower, zero, f_upper), strict=True))
+            )  # fmt: skip
+    else:  # a clamp or another monotone activation: exact on one linear piece, constant bounds otherwise
+        result = Relaxation(zero, f_lower, zero, f_upper)
+        kinks = _pieces(activation)
+        if kinks:
+            inside = (lower >= kinks[0]) & (upper <= kinks[1])
+            result = Relaxation(*(th.where(inside, c, r) for c, r in
+                                  zip((chord, chord_intercept, chord, chord_intercept), result, strict=True)))  # fmt: skip
+    return Relaxation(*(th.where(flat, c, r) for c, r in zip((zero, f_lower, zero, f_upper), result, strict=True)))
+
+
+def backward(layers: list[Layer], relaxations: list[Relaxation], member: int, coefficients: th.Tensor,
+             offset: th.Tensor) -> tuple[th.Tensor, th.Tensor]:  # fmt: skip
+    """Push the linear lower bound ``coefficients @ h_last + offset`` back to the input: ``(A, c)`` with ``A x + c``.
+
+    :param layers: the layers from the input up to the one whose output ``coefficients`` weigh.
+    :param relaxations: their relaxations, one per layer, (batch, h) each.
+    :param member: the member whose weights to use.
+    :param coefficients: (batch, k, h_last), one row per bounded function.
+    :param offset: (batch, k).
+    :return: (batch, k, n_inputs) and (batch, k): for every x in the box the functions are >= ``A x + c``.
+    """
+    for layer, relaxation in zip(reversed(layers), reversed(relaxations), strict=True):
+        positive, negative = coefficients.clamp(min=0), coefficients.clamp(max=0)
+        through = positive * relaxation.lower_slope.unsqueeze(1) + negative * relaxation.upper_slope.unsqueeze(1)
+        offset = offset + (positive * relaxation.lower_intercept.unsqueeze(1)
+                           + negative * relaxation.upper_intercept.unsqueeze(1)).sum(dim=-1)  # fmt: skip
+        weight = layer.weight[member]
+        if layer.bias is not None:
+            offset = offset + through @ layer.bias[member, 0]
+        previous = through @ weight.T
+        if layer.skip is not None:
+            previous = previous + coefficients @ layer.skip[member].T
+        elif layer.identity_skip:
+            previous = previous + coefficients
+        coefficients = previous
+    return coefficients, offset
+
+
+def concretize(coefficients: th.Tensor, offset: th.Tensor, box: Box) -> th.Tensor:
+    """``min over the box of coefficients @ x + offset``: (batch, k, n) and box (batch, n) -> (batch, k)."""
+    return (
+        th.bmm(coefficients, box.mid.unsqueeze(-1)).squeeze(-1)
+        - th.bmm(coefficients.abs(), box.rad.unsqueeze(-1)).squeeze(-1)
+        + offset
+    )
+
+
+class MemberBounds(NamedTuple):
+    """One member's relaxations and output boxes (the input box first), from :func:`member_bounds`."""
+
+    relaxations: list[Relaxation]
+    boxes: list[Box]
+
+
+def member_bounds(network: NetworkLayers, member: int, box: Box, full: bool) -> MemberBounds:
+    """Every layer's relaxation for one member over the input box (batch, n), and the layers' output boxes.
+
+    The pre-activation bounds are IBP's, intersected (``full``) with CROWN's own backward bounds
+    from the layers below: CROWN with ``full``, CROWN-IBP's relaxations without.
+    """
+    relaxations: list[Relaxation] = []
+    boxes = [box]
+    for index, layer in enumerate(network.layers):
+        weight = layer.weight[member]
+        bias = None if layer.bias is None else layer.bias[member, 0]
+        pre = affine(boxes[-1], weight, bias)
+        if full and index > 0:  # the first layer is affine in the input, where IBP is exact
+            batch, n_out = pre.mid.shape
+            rows = th.cat([weight.T, -weight.T]).unsqueeze(0).expand(batch, -1, -1)
+            offsets = th.zeros(batch, 2 * n_out, dtype=pre.mid.dtype, device=pre.mid.device)
+            if bias is not None:
+                offsets = offsets + th.cat([bias, -bias])
+            lowers = concretize(*backward(network.layers[:index], relaxations, member, rows, offsets), box)
+            lower = th.maximum(pre.lower, lowers[:, :n_out])
+            upper = th.minimum(pre.upper, -lowers[:, n_out:])
+            upper = th.maximum(upper, lower)  # both are sound: they can cross only by rounding
+            pre = Box.of(lower, upper)
+        relaxations.append(relax(layer.activation, pre.lower, pre.upper))
+        out = activate(layer.activation, pre)
+        if layer.skip is not None:
+            projected = affine(boxes[-1], layer.skip[member], None)
+            out = Box(out.mid + projected.mid, out.rad + projected.rad)
+        elif layer.identity_skip:
+            out = Box(out.mid + boxes[-1].mid, out.rad + boxes[-1].rad)
+        boxes.append(out)
+    return MemberBounds(relaxations, boxes)

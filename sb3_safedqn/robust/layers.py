@@ -1,0 +1,358 @@
+"""The Q-networks as the bounds see them: affine layers, monotone activations, residual skips and the heads.
+
+:class:`NetworkLayers` reads SB3's ``QNetwork`` (an ``nn.Sequential`` MLP) and SafeDQN's
+``SafeQNetwork`` (stacked members, residual layers, two dueling heads) into one description: a list
+of :class:`Layer` with weights stacked over the networks' members, and the heads' output layers.
+Interval bound propagation (IBP, here) and CROWN (:mod:`sb3_safedqn.robust.crown`) both work on it,
+and so does :func:`forward_error`, the bound on what float32 rounding can change in the network's
+outputs, from the magnitudes of its layers.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.torch_layers import FlattenExtractor
+from torch import nn
+
+#: Activations that are monotone non-decreasing, so that an interval maps to the interval of its end points.
+MONOTONE_ACTIVATIONS: tuple[type[nn.Module], ...] = (
+    nn.ReLU, nn.ReLU6, nn.LeakyReLU, nn.Tanh, nn.Sigmoid, nn.ELU, nn.CELU, nn.SELU, nn.Softplus, nn.Hardtanh,
+    nn.Hardsigmoid, nn.Identity,
+)  # fmt: skip
+
+#: Unit roundoff of float32 and float64.
+FLOAT32_UNIT, FLOAT64_UNIT = 2.0**-24, 2.0**-53
+
+_SELU_SLOPE = 1.0507009873554805 * 1.6732632423543772  # SELU's largest slope, just below 0
+
+
+class Interval(NamedTuple):
+    """Element-wise lower and upper bounds of a tensor."""
+
+    lower: th.Tensor
+    upper: th.Tensor
+
+    def contains(self, value: th.Tensor, tolerance: float = 0.0) -> th.Tensor:
+        """Element-wise ``lower - tolerance <= value <= upper + tolerance``."""
+        return (self.lower - tolerance <= value) & (value <= self.upper + tolerance)
+
+
+class Box(NamedTuple):
+    """An interval as centre and radius (an affine map sends it to ``W mid + b +- |W| rad`` exactly)."""
+
+    mid: th.Tensor
+    rad: th.Tensor
+
+    @property
+    def lower(self) -> th.Tensor:
+        return self.mid - self.rad
+
+    @property
+    def upper(self) -> th.Tensor:
+        return self.mid + self.rad
+
+    @property
+    def magnitude(self) -> th.Tensor:
+        """The largest absolute value in the box, per sample: (..., d) -> (...)."""
+        return (self.mid.abs() + self.rad).amax(dim=-1) if self.mid.shape[-1] else self.mid.new_zeros(self.mid.shape[:-1])
+
+    @classmethod
+    def of(cls, lower: th.Tensor, upper: th.Tensor) -> Box:
+        return cls((upper + lower) / 2, (upper - lower) / 2)
+
+
+class Layer(NamedTuple):
+    """One hidden layer, ``h = act(h_prev @ weight + bias) [+ skip]``, with weights stacked over members.
+
+    ``skip`` is the residual projection ``h_prev @ skip`` (members, in, out); ``identity_skip`` adds
+    ``h_prev`` itself; neither: no residual.
+    """
+
+    weight: th.Tensor  # (members, in, out)
+    bias: th.Tensor | None  # (members, 1, out)
+    activation: nn.Module
+    skip: th.Tensor | None = None
+    identity_skip: bool = False
+
+
+class Head(NamedTuple):
+    """A head's output layer ``latent @ weight + bias`` on its member's last hidden layer.
+
+    SafeDQN's heads give the dueling value (column 0) and the advantages; a QNetwork's gives its Q-values.
+    """
+
+    weight: th.Tensor  # (h, outputs)
+    bias: th.Tensor  # (outputs,)
+    member: int
+    dueling: bool
+
+
+def check_activation(activation: nn.Module, where: str) -> None:
+    """A ValueError unless ``activation`` is one the bounds cover (monotone non-decreasing, with a bounded slope)."""
+    if not isinstance(activation, MONOTONE_ACTIVATIONS):
+        names = ", ".join(cls.__name__ for cls in MONOTONE_ACTIVATIONS)
+        raise ValueError(
+            f"interval bounds need a monotone non-decreasing activation; {where} uses {type(activation).__name__} "
+            f"(supported: {names})"
+        )
+    if isinstance(activation, nn.LeakyReLU) and activation.negative_slope < 0:
+        raise ValueError(
+            f"interval bounds need a monotone non-decreasing activation; {where} uses LeakyReLU with negative_slope "
+            f"{activation.negative_slope} < 0, which decreases below 0"
+        )
+    if isinstance(activation, nn.ELU) and activation.alpha < 0:
+        raise ValueError(
+            f"interval bounds need a monotone non-decreasing activation; {where} uses ELU with alpha {activation.alpha} "
+            "< 0, which decreases below 0 (alpha * (exp(x) - 1) falls as x rises); use alpha >= 0"
+        )
+    if isinstance(activation, nn.CELU) and activation.alpha < 0:
+        raise ValueError(
+            f"{where} uses CELU with alpha {activation.alpha} < 0: its slope exp(x / alpha) grows without bound below 0, "
+            "so no bound on float32 rounding holds for it (and it is not the CELU of the literature); use alpha > 0"
+        )
+
+
+def lipschitz(activation: nn.Module) -> float:
+    """The largest slope of a covered activation."""
+    if isinstance(activation, nn.LeakyReLU):
+        return max(1.0, float(activation.negative_slope))
+    if isinstance(activation, nn.ELU):
+        return max(1.0, float(activation.alpha))
+    if isinstance(activation, nn.SELU):
+        return _SELU_SLOPE
+    if isinstance(activation, nn.Sigmoid):
+        return 0.25
+    if isinstance(activation, nn.Hardsigmoid):
+        return 1.0 / 6.0
+    return 1.0
+
+
+def _activation_rounding(activation: nn.Module) -> tuple[float, float]:
+    """(k, c): evaluating the activation in floating point adds at most ``k * unit * (|output| + c)``.
+
+    Clamps and ReLU are exact; a multiplication rounds once; the transcendental ones (exp, expm1,
+    log1p, tanh) are taken to be accurate to a few ulp, as libm's and PyTorch's vectorised versions
+    are, with a margin. Hardsigmoid's ``x / 6 + 1 / 2`` can cancel, so its error is absolute.
+    """
+    if isinstance(activation, (nn.ReLU, nn.ReLU6, nn.Hardtanh, nn.Identity)):
+        return 0.0, 0.0
+    if isinstance(activation, nn.LeakyReLU):
+        return 1.0, 0.0
+    if isinstance(activation, nn.Hardsigmoid):
+        return 3.0, 1.0
+    return 16.0, 0.0
+
+
+def gamma(k: float, unit: float) -> float:
+    """Higham's gamma_k = k u / (1 - k u): the relative error bound of a sum or dot product of k terms."""
+    return k * unit / (1.0 - k * unit)
+
+
+def check_covered(q_net: nn.Module) -> None:
+    """A ValueError unless the bounds cover the network's features extractor and observation space."""
+    observation_space = q_net.observation_space
+    if not isinstance(observation_space, spaces.Box) or is_image_space(observation_space):
+        raise ValueError(
+            f"interval bounds are implemented for MLP policies on (non-image) Box observations, got {observation_space}"
+        )
+    if type(q_net.features_extractor) is not FlattenExtractor or getattr(q_net, "safety_features_extractor", None):
+        raise ValueError(
+            "interval bounds are implemented for MLP policies (FlattenExtractor), got the features extractor "
+            f"{type(q_net.features_extractor).__name__}"
+        )
+
+
+class NetworkLayers(NamedTuple):
+    """A Q-network as layers over stacked members, and its heads (by name: ``"q"``, or ``"goal"`` and ``"safety"``)."""
+
+    layers: list[Layer]
+    heads: dict[str, Head]
+    n_members: int
+    n_inputs: int
+
+
+def read_sequential(modules: list[nn.Module], where: str) -> tuple[list[Layer], nn.Linear]:
+    """The hidden layers and the output layer of an MLP ``nn.Sequential`` (SB3's ``create_mlp``), one member."""
+    if not modules or not isinstance(modules[-1], nn.Linear):
+        raise ValueError(f"interval bounds expect {where} to be an MLP ending in nn.Linear, got {modules}")
+    layers: list[Layer] = []
+    index = 0
+    while index < len(modules) - 1:
+        linear = modules[index]
+        if not isinstance(linear, nn.Linear):
+            raise ValueError(f"interval bounds expect {where} to alternate nn.Linear and activations, got {modules}")
+        activation = modules[index + 1] if index + 1 < len(modules) - 1 else nn.Identity()
+        if isinstance(activation, nn.Linear):  # two affine layers in a row: an identity between them
+            activation, index = nn.Identity(), index + 1
+        else:
+            check_activation(activation, where)
+            index += 2
+        bias = None if linear.bias is None else linear.bias.view(1, 1, -1)
+        layers.append(Layer(linear.weight.T.unsqueeze(0), bias, activation))
+    return layers, modules[-1]
+
+
+def read_network(q_net: nn.Module) -> NetworkLayers:
+    """The description of a ``QNetwork`` or ``SafeQNetwork`` (live views of its parameters)."""
+    n_inputs = int(math.prod(q_net.observation_space.shape))
+    if hasattr(q_net, "stacked_q_values"):  # SafeDQN's SafeQNetwork
+        trunk = q_net.trunk
+        check_activation(trunk.activation, "the SafeDQN trunk")
+        layers = []
+        for layer, projection in zip(trunk.layers, trunk._skips, strict=True):
+            skip = projection.weight if trunk.residual and projection is not None else None
+            layers.append(Layer(layer.weight, layer.bias, trunk.activation, skip, trunk.residual and projection is None))
+        shared = q_net.n_trunks == 1
+        heads = {
+            name: Head(q_net.heads.weight[index], q_net.heads.bias[index, 0], 0 if shared else index, True)
+            for name, index in (("goal", 0), ("safety", 1))  # the GOAL and SAFETY member indices of the policy
+        }
+        return NetworkLayers(layers, heads, q_net.n_trunks, n_inputs)
+    if type(getattr(q_net, "q_net", None)).__name__ == "DuelingHead":
+        raise ValueError("interval bounds do not cover DuelingDQNPolicy's dueling head; they cover SafeDQN's "
+                         "dueling heads and SB3's plain QNetwork")  # fmt: skip
+    layers, last = read_sequential(list(getattr(q_net, "q_net", [])), "the Q-network")
+    bias = last.bias if last.bias is not None else th.zeros(last.out_features, device=last.weight.device)
+    return NetworkLayers(layers, {"q": Head(last.weight.T, bias, 0, False)}, 1, n_inputs)
+
+
+def cast(network: NetworkLayers, dtype: th.dtype) -> NetworkLayers:
+    """The description with every tensor in ``dtype`` (the same object when it already is)."""
+    if network.heads[next(iter(network.heads))].weight.dtype == dtype:
+        return network
+
+    def to(tensor: th.Tensor | None) -> th.Tensor | None:
+        return None if tensor is None else tensor.to(dtype)
+
+    layers = [Layer(to(l.weight), to(l.bias), l.activation, to(l.skip), l.identity_skip) for l in network.layers]  # type: ignore[arg-type]  # noqa: E741
+    heads = {name: Head(to(h.weight), to(h.bias), h.member, h.dueling) for name, h in network.heads.items()}  # type: ignore[arg-type]
+    return NetworkLayers(layers, heads, network.n_members, network.n_inputs)
+
+
+# ----------------------------------------------------------------------------- interval bound propagation
+def affine(box: Box, weight: th.Tensor, bias: th.Tensor | None) -> Box:
+    """``box @ weight + bias`` exactly: box (..., in), weight (in, out) or stacked (members, in, out)."""
+    if weight.dim() == 3:
+        mid = th.bmm(box.mid, weight) if bias is None else th.baddbmm(bias, box.mid, weight)
+        return Box(mid, th.bmm(box.rad, weight.abs()))
+    mid = box.mid @ weight if bias is None else box.mid @ weight + bias
+    return Box(mid, box.rad @ weight.abs())
+
+
+def activate(activation: nn.Module, box: Box) -> Box:
+    """A monotone activation's image of the box: the interval of its end points."""
+    lower, upper = activation(box.mid - box.rad), activation(box.mid + box.rad)
+    return Box((upper + lower) / 2, (upper - lower) / 2)
+
+
+def hidden(layer: Layer, box: Box, pre: Box | None = None, member: int | None = None) -> tuple[Box, Box]:
+    """(pre-activation box, output box) of one layer, for every member (box (members, batch, in)) or one.
+
+    :param pre: a (tighter) pre-activation box to use instead of IBP's.
+    :param member: compute this member alone (box (batch, in)).
+    """
+    weight, bias, skip = layer.weight, layer.bias, layer.skip
+    if member is not None:
+        weight, bias = weight[member], None if bias is None else bias[member, 0]
+        skip = None if skip is None else skip[member]
+    pre = affine(box, weight, bias) if pre is None else pre
+    out = activate(layer.activation, pre)
+    if skip is not None:
+        projected = affine(box, skip, None)
+        out = Box(out.mid + projected.mid, out.rad + projected.rad)
+    elif layer.identity_skip:
+        out = Box(out.mid + box.mid, out.rad + box.rad)
+    return pre, out
+
+
+# ----------------------------------------------------------------------------- rounding
+def forward_error(network: NetworkLayers, member: int, boxes: list[Box], unit: float = FLOAT32_UNIT) -> th.Tensor:
+    """A bound on how far the float network's last hidden layer can be from its exact value, per sample (batch,).
+
+    Forward error analysis of each layer (Higham, "Accuracy and Stability of Numerical Algorithms",
+    ch. 3): a dot product of n terms plus a bias, in any summation order, is within
+    gamma_{n+1} (|W| |h| + |b|) of the exact one, an activation with slope at most L passes an input
+    error on times L and adds its own rounding, and a skip adds its term's. Bounded by the layers'
+    magnitudes: the largest column sum of |W|, the largest |b|, and the largest |h| that IBP allows
+    over the box. This holds at any point of the box, and for an IBP pass over it too (its centres
+    and radii have the same magnitudes): a bound that cancellations inside the network cannot fool.
+
+    :param boxes: this member's boxes, (batch, d) each: the input's, then every layer's output, in order.
+    :param unit: the unit roundoff of the arithmetic (float32's by default).
+    """
+    error = boxes[0].mid.new_zeros(boxes[0].mid.shape[:-1])
+    for layer, before, after in zip(network.layers, boxes[:-1], boxes[1:], strict=True):
+        weight = layer.weight[member].detach().double()
+        fan_in = weight.shape[0]
+        norm = weight.abs().sum(dim=0).amax() if weight.numel() else weight.new_zeros(())
+        bias = layer.bias[member].detach().double().abs().amax() if layer.bias is not None else 0.0
+        magnitude_in, magnitude_out = before.magnitude, after.magnitude
+        skip_norm = 0.0
+        if layer.skip is not None:
+            skip_norm = layer.skip[member].detach().double().abs().sum(dim=0).amax()
+        elif layer.identity_skip:
+            skip_norm = 1.0
+        activated = magnitude_out + skip_norm * magnitude_in  # |act(z)| <= |h| + |skip term|
+        pre = norm * error + gamma(fan_in + 1, unit) * (norm * (magnitude_in + error) + bias)
+        slope = lipschitz(layer.activation)
+        k, constant = _activation_rounding(layer.activation)
+        new_error = slope * pre + k * unit * (activated + slope * pre + constant)
+        if layer.skip is not None or layer.identity_skip:  # the skip term's error, and the addition's rounding
+            projection = gamma(fan_in, unit) * skip_norm * (magnitude_in + error) if layer.skip is not None else 0.0
+            new_error = new_error + skip_norm * error + projection
+            new_error = new_error + unit * (magnitude_out + new_error)
+        error = new_error
+    return error
+
+
+def head_error(head: Head, latent_error: th.Tensor, latent_magnitude: th.Tensor, unit: float = FLOAT32_UNIT
+               ) -> tuple[th.Tensor, th.Tensor]:  # fmt: skip
+    """(error bound, magnitude bound) of a head's Q-values from its last hidden layer's, per sample.
+
+    A dueling head's Q = V + A_a - agg_b A_b adds the errors of V, A_a and the baseline (a mean of n
+    values rounds once more) and two roundings of magnitude at most 3 max|output|.
+    """
+    weight = head.weight.detach().double()
+    fan_in, outputs = weight.shape
+    norm = weight.abs().sum(dim=0).amax() if weight.numel() else weight.new_zeros(())
+    bias = head.bias.detach().double().abs().amax()
+    magnitude = norm * latent_magnitude + bias
+    error = norm * latent_error + gamma(fan_in + 1, unit) * (norm * (latent_magnitude + latent_error) + bias)
+    if not head.dueling:
+        return error, magnitude
+    return 3 * error + gamma(outputs + 6, unit) * magnitude, 3 * magnitude
+
+
+def magnitude_product(network: NetworkLayers) -> float:
+    """A bound on the magnitude of every intermediate product in an IBP or CROWN pass, relative to the inputs.
+
+    The product over the layers of (1 + the larger of the largest row and column sums of |W|, and
+    of |P|), times the head's; multiplied by the inputs' and biases' magnitudes it bounds every
+    centre, radius, relaxation-weighted coefficient and partial sum those passes form, so that
+    gamma_k times it bounds their float64 rounding.
+    """
+    product = 1.0
+    matrices = [layer.weight for layer in network.layers] + [head.weight.unsqueeze(0) for head in network.heads.values()]
+    skips = [layer.skip for layer in network.layers if layer.skip is not None]
+    for weight in matrices + skips:
+        absolute = weight.detach().double().abs()
+        if absolute.numel():
+            product *= 1.0 + max(float(absolute.sum(dim=1).amax()), float(absolute.sum(dim=2).amax()))
+    return 2.0 * product
+
+
+def bias_magnitude(network: NetworkLayers) -> float:
+    """The sum over layers and heads of the largest |bias|."""
+    total = 0.0
+    for layer in network.layers:
+        if layer.bias is not None and layer.bias.numel():
+            total += float(layer.bias.detach().abs().amax())
+    for head in network.heads.values():
+        if head.bias.numel():
+            total += float(head.bias.detach().abs().amax())
+    return total
