@@ -2,17 +2,27 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
+from stable_baselines3.common.utils import LinearSchedule
+
+from sb3_safedqn._checks import check_integer, check_real
 
 # The attacks' own mapping of the bounds through the wrappers: robust training and the attacks clip alike.
 from sb3_safedqn.attacks.wrapper import _model_side_bounds
 from sb3_safedqn.robust.bounds import observation_box
 from sb3_safedqn.robust.decision import CleanDecision, DecisionBounds
 from sb3_safedqn.robust.regularizers import RobustBatch, RobustTraining
+
+SelfRobust = TypeVar("SelfRobust", bound="RobustTrainingMixin")
+
+#: Fine-tuning's exploration by default: RADIAL-DQN's, a constant 1% of random actions (its final rate, reached at once).
+FINE_TUNING_EXPLORATION = 0.01
 
 
 def check_robust(robust: Any) -> RobustTraining | None:
@@ -36,6 +46,9 @@ class RobustTrainingMixin:
 
     robust: RobustTraining | None = None
     _robust_decision: DecisionBounds | None = None
+    #: Collect the ``learning_starts`` warm-up with the model's own epsilon-greedy policy rather than uniformly
+    #: random actions (set by :meth:`fine_tune`: a trained model's warm-up should be its own experience).
+    warmup_with_policy = False
 
     def _setup_robust(self) -> None:
         """Validate ``robust`` against the model (after the policy is built; also on ``load``)."""
@@ -101,6 +114,106 @@ class RobustTrainingMixin:
     def _excluded_save_params(self) -> list[str]:
         # The decision bounds hold the model itself; they are rebuilt from ``robust`` when the file is loaded.
         return [*super()._excluded_save_params(), "_robust_decision", "_robust_logs", "_robust_last"]  # type: ignore[misc]
+
+    def _sample_action(self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
+                       ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        # OffPolicyAlgorithm._sample_action draws uniform actions before learning_starts; a fine-tuned model acts itself.
+        if self.warmup_with_policy:
+            learning_starts = 0
+        return super()._sample_action(learning_starts, action_noise, n_envs)  # type: ignore[misc]
+
+    def fine_tune(
+        self: SelfRobust,
+        total_timesteps: int,
+        robust: RobustTraining | None,
+        exploration_initial_eps: float = FINE_TUNING_EXPLORATION,
+        exploration_final_eps: float = FINE_TUNING_EXPLORATION,
+        exploration_fraction: float = 0.1,
+        learning_starts: int | None = None,
+        learning_rate: float | Schedule | None = None,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "fine_tune",
+        progress_bar: bool = False,
+    ) -> SelfRobust:
+        """Robust fine-tuning of a trained model, the field's warm start: set ``robust`` and learn on.
+
+        RADIAL-DQN (Oikarinen et al., NeurIPS 2021) always fine-tunes a converged natural model,
+        with exploration nearly off and the budget ramped up; SA-DQN's regulariser is off for a
+        warm-up and then ramped. This call does that to any trained SafeDQN or RobustDQN::
+
+            model = SafeDQN.load("natural.zip", env=env)
+            model.fine_tune(200_000, robust=SARegularizer(0.01, solver="crown-ibp", epsilon_schedule=(0.1, 0.8)))
+            model.save("robust.zip")
+
+        It sets ``model.robust`` (the defence), replaces the exploration schedule by one meant for
+        fine-tuning, and calls ``learn(total_timesteps, reset_num_timesteps=True)``: the timestep
+        count restarts, so the robust ramp (``epsilon_schedule``'s fractions) and the exploration
+        schedule run over the fine-tuning budget. The warm-up of ``learning_starts`` transitions,
+        if any, is collected by the model's own epsilon-greedy policy (``warmup_with_policy``), not
+        by uniform actions. The weights, the optimizer's state and the target network carry on;
+        the replay buffer is the model's own, of the class and conventions it was built with (for a
+        SafeDQN, a ``SafetyReplayBuffer`` that stores ``info[safety_key]``): empty after ``load``,
+        or the natural run's after ``load_replay_buffer``. Every setting is an attribute that
+        ``save`` keeps, so an interrupted fine-tuning resumes with
+        ``load(...).learn(remaining, reset_num_timesteps=False)``.
+
+        :param total_timesteps: the fine-tuning budget (env steps, all envs together).
+        :param robust: the defence (:class:`~sb3_safedqn.robust.SARegularizer`,
+            :class:`~sb3_safedqn.robust.AdversarialTraining`), or None to fine-tune plainly.
+        :param exploration_initial_eps: the random-action rate at the start (RADIAL-DQN: 0.01).
+        :param exploration_final_eps: the rate after ``exploration_fraction`` of the budget (RADIAL-DQN: 0.01).
+        :param exploration_fraction: the fraction of the budget over which the rate goes linearly from the
+            initial to the final value, in (0, 1].
+        :param learning_starts: transitions to collect (with the model's policy) before training resumes;
+            default 0 when the replay buffer already holds the model's ``learning_starts``, else the model's.
+        :param learning_rate: a new learning rate or schedule (default: the model's).
+        :param callback: as for ``learn``.
+        :param log_interval: as for ``learn``.
+        :param tb_log_name: as for ``learn``.
+        :param progress_bar: as for ``learn``.
+        :return: the model, fine-tuned.
+        :raises ValueError: for a model without an env, a bad rate, fraction, budget or ``learning_starts``, or a
+            defence the model cannot use (the model is then unchanged).
+        :raises TypeError: for a ``robust`` that is not a defence.
+        """
+        if getattr(self, "env", None) is None:
+            raise ValueError(
+                "fine_tune needs an env to collect transitions in: load the model with env=... "
+                "(SafeDQN.load(path, env=env)) or call model.set_env(env) first"
+            )
+        check_integer(total_timesteps, "total_timesteps", minimum=1)
+        check_real(exploration_initial_eps, "exploration_initial_eps", 0.0, 1.0, meaning="a random-action probability")
+        check_real(exploration_final_eps, "exploration_final_eps", 0.0, 1.0, meaning="a random-action probability")
+        check_real(exploration_fraction, "exploration_fraction", 0.0, 1.0, low_open=True,
+                   meaning="the fraction of the fine-tuning budget over which exploration decays")  # fmt: skip
+        if learning_starts is not None:
+            check_integer(learning_starts, "learning_starts", minimum=0)
+        if learning_rate is not None and not callable(learning_rate):
+            check_real(learning_rate, "learning_rate", 0.0, meaning="or a schedule")
+        previous = self.robust
+        self.robust = check_robust(robust)
+        try:
+            self._setup_robust()
+        except BaseException:
+            self.robust = previous
+            self._setup_robust()
+            raise
+        model: Any = self
+        model.exploration_initial_eps, model.exploration_final_eps = exploration_initial_eps, exploration_final_eps
+        model.exploration_fraction = exploration_fraction
+        model.exploration_schedule = LinearSchedule(exploration_initial_eps, exploration_final_eps, exploration_fraction)
+        if learning_starts is None:
+            buffer = model.replay_buffer
+            filled = buffer is not None and buffer.size() >= max(model.learning_starts, 1)
+            learning_starts = 0 if filled else model.learning_starts
+        model.learning_starts = learning_starts
+        if learning_rate is not None:
+            model.learning_rate = learning_rate
+            model._setup_lr_schedule()
+        self.warmup_with_policy = True
+        return model.learn(total_timesteps, callback=callback, log_interval=log_interval, tb_log_name=tb_log_name,
+                           reset_num_timesteps=True, progress_bar=progress_bar)  # fmt: skip
 
     def schedule_state(self) -> dict[str, float]:
         state = super().schedule_state()  # type: ignore[misc]
