@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
 
 from sb3_safedqn._checks import check_real
 from sb3_safedqn.common.safety import SafeDecision
+from sb3_safedqn.robust.selection import WorstCaseDecision
 
 
 class SafetyExplanation(NamedTuple):
@@ -16,6 +17,11 @@ class SafetyExplanation(NamedTuple):
 
     Per-action arrays have shape ``(n_actions,)`` for one observation and ``(batch, n_actions)``
     for a batch; per-observation fields are scalars or ``(batch,)``.
+
+    With the worst-case safety rule (``robust_selection``), ``action`` is that rule's, and the
+    fields after ``temperature`` show it: the radius, the bounds of Q_safety and of each action's
+    margin to the threshold over the ball, and the worst-case safe set (margin's lower bound >= 0).
+    Without it they are None, and ``action`` is the safety rule's.
     """
 
     q_goal: np.ndarray
@@ -32,6 +38,11 @@ class SafetyExplanation(NamedTuple):
     goal_probabilities: np.ndarray
     safety_probabilities: np.ndarray
     temperature: float
+    worst_case_epsilon: float | None = None  # the radius of the worst-case rule
+    safety_lower: np.ndarray | None = None  # lower bound of Q_safety over the ball
+    safety_upper: np.ndarray | None = None  # upper bound of Q_safety over the ball
+    margin_lower: np.ndarray | None = None  # lower bound of Q_safety - threshold over the ball
+    worst_case_safe: np.ndarray | None = None  # bool: margin_lower >= 0, safe everywhere in the ball
 
     @property
     def overridden(self) -> np.ndarray | bool:
@@ -47,8 +58,10 @@ def build_explanation(
     decision: SafeDecision,
     temperature: float,
     batched: bool,
+    worst_case: WorstCaseDecision | None = None,
+    rule: Any = None,
 ) -> SafetyExplanation:
-    """Assemble a :class:`SafetyExplanation` from one forward pass."""
+    """Assemble a :class:`SafetyExplanation` from one forward pass (and the worst-case rule's decision, if it acts)."""
     temperature = check_real(temperature, "temperature", 0.0, low_open=True, meaning="of the softmax")
 
     def out(tensor: th.Tensor) -> np.ndarray:
@@ -67,11 +80,16 @@ def build_explanation(
         safety_value=scalar(safety_value),
         threshold=scalar(decision.threshold),
         safe_actions=out(decision.safe_mask),
-        action=scalar(decision.actions),
+        action=scalar(decision.actions if worst_case is None else worst_case.actions),
         goal_action=scalar(q_goal.argmax(dim=-1)),
         safety_action=scalar(q_safety.argmax(dim=-1)),
         total_probabilities=out(th.softmax(decision.q_total / temperature, dim=-1)),
         goal_probabilities=out(th.softmax(q_goal / temperature, dim=-1)),
         safety_probabilities=out(th.softmax(q_safety / temperature, dim=-1)),
         temperature=float(temperature),
+        worst_case_epsilon=None if worst_case is None else float(rule.epsilon),
+        safety_lower=None if worst_case is None else out(worst_case.safety_lower),
+        safety_upper=None if worst_case is None else out(worst_case.safety_upper),
+        margin_lower=None if worst_case is None else out(worst_case.margin_lower),
+        worst_case_safe=None if worst_case is None else out(worst_case.safe),
     )

@@ -1,10 +1,13 @@
 """Defences against observation attacks: robust training (SA-DQN's regulariser, extended to SafeDQN's
-threshold rule, and adversarial training), ``RobustDQN``, and certification by IBP or CROWN bounds.
+threshold rule, and adversarial training), robust fine-tuning, ``RobustDQN``, certification by IBP or
+CROWN bounds, and SafeDQN's worst-case safety rule.
 
     from sb3_safedqn import SafeDQN, RobustDQN
-    from sb3_safedqn.robust import SARegularizer, AdversarialTraining, certify
-    model = SafeDQN("MlpPolicy", env, robust=SARegularizer(0.03, solver="crown-ibp")).learn(100_000)
+    from sb3_safedqn.robust import SARegularizer, AdversarialTraining, WorstCaseSafety, certify
+    model = SafeDQN("MlpPolicy", env, robust=SARegularizer(0.03)).learn(100_000)
+    model = SafeDQN.load("natural.zip", env=env).fine_tune(100_000, robust=SARegularizer(0.01, solver="crown-ibp"))
     certified = certify(model, observations, epsilon=0.03, method="crown")
+    model.robust_selection = 0.01  # act by the worst case of the safety head over the 0.01-ball
 
 See docs/robustness.md.
 """
@@ -15,6 +18,7 @@ from sb3_safedqn.robust.certify import certify
 from sb3_safedqn.robust.decision import CleanDecision, DecisionBounds, margin_bounds
 from sb3_safedqn.robust.regularizers import RAMPS, SOLVERS, RobustBatch, RobustTraining, SARegularizer, violation_pgd
 from sb3_safedqn.robust.robust_dqn import RobustDQN
+from sb3_safedqn.robust.selection import WorstCaseDecision, WorstCaseSafety
 
 __all__ = [
     "BOUND_METHODS",
@@ -30,6 +34,8 @@ __all__ = [
     "RobustDQN",
     "RobustTraining",
     "SARegularizer",
+    "WorstCaseDecision",
+    "WorstCaseSafety",
     "certify",
     "margin_bounds",
     "observation_box",

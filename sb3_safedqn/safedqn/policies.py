@@ -18,6 +18,7 @@ from sb3_safedqn._checks import check_bool, is_integer
 from sb3_safedqn.common.dueling import check_dueling_aggregation, dueling_combine
 from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, SafeDecision, ThresholdRule, ThresholdSpec, safe_actions, safe_greedy
 from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP, stacked_affine
+from sb3_safedqn.robust.selection import WorstCaseDecision, WorstCaseSafety, check_robust_selection
 
 SAFETY_HEAD_INITS = ("auto", "zeros", "uniform")
 #: Member index of each head in the stacked weights.
@@ -236,6 +237,9 @@ class SafeDQNPolicy(BasePolicy):
         the margin rules assume); ``"uniform"``: PyTorch's default, as for every other layer;
         ``"auto"`` (default): ``"zeros"`` with a margin rule, ``"uniform"`` otherwise (so the other
         rules train as they did before the margin rules existed).
+    :param robust_selection: act by the worst-case safety rule over this l-inf radius (a number, or
+        a :class:`~sb3_safedqn.robust.WorstCaseSafety`); None (default): the safety rule itself.
+        Set by :class:`~sb3_safedqn.SafeDQN` from its own parameter.
     """
 
     q_net: SafeQNetwork
@@ -259,6 +263,7 @@ class SafeDQNPolicy(BasePolicy):
         safety_threshold: ThresholdSpec = DEFAULT_THRESHOLD,
         fused: bool = True,
         safety_head_init: str = "auto",
+        robust_selection: float | WorstCaseSafety | None = None,
     ) -> None:
         if not isinstance(action_space, spaces.Discrete):
             raise ValueError(f"SafeDQNPolicy needs a Discrete action space (one Q-value per action), got {action_space}")
@@ -289,6 +294,8 @@ class SafeDQNPolicy(BasePolicy):
         self.dueling_aggregation = dueling_aggregation
         self.fused = check_bool(fused, "fused")
         self._build(lr_schedule)
+        self.robust_selection: WorstCaseSafety | None = None
+        self.set_robust_selection(robust_selection)
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.q_net = self.make_q_net()
@@ -342,7 +349,39 @@ class SafeDQNPolicy(BasePolicy):
 
     def set_safety_threshold(self, spec: ThresholdSpec) -> None:
         """Change the safety rule in place: the online and target networks share it (validated first)."""
+        if self.robust_selection is not None:
+            self.robust_selection.check(self.q_net, ThresholdRule(spec))
         self.threshold_rule.set(spec)
+
+    def set_robust_selection(self, value: float | WorstCaseSafety | None) -> None:
+        """Act by the worst-case safety rule over this radius (or rule object), or, with None, by the safety rule.
+
+        :raises TypeError: for anything but None, a number or a :class:`~sb3_safedqn.robust.WorstCaseSafety`.
+        :raises ValueError: for a negative radius, a callable threshold, or a network the bounds do not cover.
+        """
+        rule = check_robust_selection(value)
+        if rule is not None:
+            rule.check(self.q_net, self.threshold_rule)
+        self.robust_selection = rule
+
+    def select(self, obs: PyTorchObs, q_goal: th.Tensor, q_safety: th.Tensor, q_total: th.Tensor | None = None) -> th.Tensor:
+        """The actions of the rule the policy acts by, from the heads' Q-values at ``obs``: the safety rule, or the
+        worst-case rule when ``robust_selection`` is set."""
+        if self.robust_selection is None:
+            return safe_actions(q_goal, q_safety, self.threshold_rule, q_total)
+        return self.robust_selection.decide(self.q_net, obs, q_goal, q_safety).actions  # type: ignore[arg-type]
+
+    def worst_case(self, obs: PyTorchObs, values: SafeQValues) -> WorstCaseDecision | None:
+        """The worst-case rule's decision (bounds, safe set, actions) at ``obs``, or None without ``robust_selection``."""
+        if self.robust_selection is None:
+            return None
+        return self.robust_selection.decide(self.q_net, obs, values.q_goal, values.q_safety)  # type: ignore[arg-type]
+
+    def safe_set(self, obs: PyTorchObs) -> th.Tensor:
+        """The (batch, n_actions) safe set of the rule the policy acts by (the worst-case one when it is set)."""
+        decision, values = self.decide(obs)
+        worst = self.worst_case(obs, values)
+        return decision.safe_mask if worst is None else worst.safe
 
     def observe_safety_penalty(self, penalty: float) -> None:
         """Record a safety penalty (-safety reward) seen in training; the scale of the ``p%`` margins is the largest."""
@@ -363,7 +402,10 @@ class SafeDQNPolicy(BasePolicy):
         return self._predict(obs, deterministic=deterministic)
 
     def _predict(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
-        return self.q_net._predict(obs, deterministic=deterministic)
+        if self.robust_selection is None:
+            return self.q_net._predict(obs, deterministic=deterministic)
+        q, _ = self.q_net.stacked_q_values(obs)
+        return self.select(obs, q[GOAL], q[SAFETY])
 
     def decide(self, obs: PyTorchObs) -> tuple[SafeDecision, SafeQValues]:
         """The safety rule on a batch of preprocessed observations, with the Q-values behind it."""
@@ -375,14 +417,16 @@ class SafeDQNPolicy(BasePolicy):
         This is the multi-head protocol the attacks use: any policy with a ``q_heads`` method can
         be attacked head by head.
         """
-        return self.q_heads_and_actions(obs)[0]
+        q, _ = self.q_net.stacked_q_values(obs)
+        return {"goal": q[GOAL], "safety": q[SAFETY], "total": q[GOAL] + q[SAFETY]}
 
     def q_heads_and_actions(self, obs: PyTorchObs) -> tuple[dict[str, th.Tensor], th.Tensor]:
-        """``q_heads`` and the actions of the safety rule, from one forward pass (the attacks' timing uses both)."""
+        """``q_heads`` and the actions of the rule the policy acts by (the worst-case one when it is set), from one
+        forward pass (the attacks' timing uses both, and reuse the actions for the rows they leave alone)."""
         q, _ = self.q_net.stacked_q_values(obs)
         q_goal, q_safety = q[GOAL], q[SAFETY]
         q_total = q_goal + q_safety
-        return {"goal": q_goal, "safety": q_safety, "total": q_total}, safe_actions(q_goal, q_safety, self.q_net.threshold)
+        return {"goal": q_goal, "safety": q_safety, "total": q_total}, self.select(obs, q_goal, q_safety)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -401,6 +445,7 @@ class SafeDQNPolicy(BasePolicy):
                 safety_threshold=self.threshold_rule.spec,
                 fused=self.fused,
                 safety_head_init=self.safety_head_init,
+                robust_selection=self.robust_selection,
             )
         )
         return data

@@ -31,6 +31,7 @@ from sb3_safedqn.common.resume import ResumableOffPolicy
 from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, ThresholdSpec, safe_actions
 from sb3_safedqn.explanation import SafetyExplanation, build_explanation
 from sb3_safedqn.robust.regularizers import RobustTraining
+from sb3_safedqn.robust.selection import WorstCaseSafety
 from sb3_safedqn.robust.training import RobustTrainingMixin, check_robust
 from sb3_safedqn.safedqn.policies import (
     GOAL,
@@ -123,6 +124,13 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         :class:`~sb3_safedqn.robust.SARegularizer` (adds the regulariser to the TD losses) or an
         :class:`~sb3_safedqn.robust.AdversarialTraining` (TD losses on perturbed observations);
         None (default) trains as before. See docs/robustness.md.
+    :param robust_selection: act by the worst-case safety rule: an action counts as safe only if a
+        sound lower bound of its safety margin over the l-inf ball of this radius (in the units the
+        model sees, after ``VecNormalize``) clears 0 (a number: IBP bounds; or a
+        :class:`~sb3_safedqn.robust.WorstCaseSafety` with ``method="crown"``). None (default): the
+        safety rule itself. It needs no retraining, and can be set on a trained model
+        (``model.robust_selection = 0.01``, or ``SafeDQN.load(path, robust_selection=0.01)``); see
+        docs/robustness.md.
 
     See :class:`~stable_baselines3.dqn.DQN` for the other parameters. ``n_steps > 1`` is refused:
     n-step returns would need the two reward streams accumulated separately. Unlike DQN, SafeDQN
@@ -172,6 +180,7 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         bootstrap: str = "joint",
         safe_exploration: bool = False,
         robust: RobustTraining | None = None,
+        robust_selection: float | WorstCaseSafety | None = None,
         _init_setup_model: bool = True,
     ) -> None:
         # An env id is made here, as SB3 would make it, so that it meets the same checks as an env object.
@@ -232,7 +241,8 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
             # The policy owns the rule (validated there); policy_kwargs is the recipe a saved file rebuilds it from.
-            policy_kwargs={**(policy_kwargs or {}), "safety_threshold": safety_threshold},
+            policy_kwargs={**(policy_kwargs or {}), "safety_threshold": safety_threshold,
+                           **({"robust_selection": robust_selection} if robust_selection is not None else {})},
             verbose=verbose,
             seed=seed,
             device=device,
@@ -269,14 +279,26 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         self.policy.set_safety_threshold(spec)
 
     @property
+    def robust_selection(self) -> WorstCaseSafety | None:
+        """The worst-case safety rule the model acts by, or None; assign a radius, a rule or None (validated)."""
+        return self.policy.robust_selection
+
+    @robust_selection.setter
+    def robust_selection(self, value: float | WorstCaseSafety | None) -> None:
+        self.policy.set_robust_selection(value)
+
+    @property
     def largest_safety_penalty(self) -> float:
         """The largest safety penalty (-safety reward) seen in training: the scale of the ``"p%"`` margins (0: none yet)."""
         return self.policy.threshold_rule.penalty_scale
 
     def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude: Iterable[str] | None = None,
              include: Iterable[str] | None = None) -> None:  # fmt: skip
-        # The file rebuilds the policy from policy_kwargs: record the rule the policy holds now.
+        # The file rebuilds the policy from policy_kwargs: record the rules the policy holds now.
         self.policy_kwargs = {**self.policy_kwargs, "safety_threshold": self.safety_threshold}
+        self.policy_kwargs.pop("robust_selection", None)
+        if self.robust_selection is not None:
+            self.policy_kwargs["robust_selection"] = self.robust_selection
         super().save(path, exclude=exclude, include=include)
 
     @classmethod
@@ -290,12 +312,13 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         force_reset: bool = True,
         **kwargs: Any,
     ) -> SelfSafeDQN:
-        """SB3's ``load``; ``safety_threshold=...`` among ``kwargs`` replaces the saved rule.
+        """SB3's ``load``; ``safety_threshold=...`` and ``robust_selection=...`` among ``kwargs`` replace the saved rules.
 
         :raises ValueError: when the file is not a zip archive, lacks the model's description or
             parameters, or holds another algorithm's model (a DQN, say).
         """
         threshold = kwargs.pop("safety_threshold", _UNSET)
+        selection = kwargs.pop("robust_selection", _UNSET)
         _check_archive(path)
         try:
             model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
@@ -307,6 +330,8 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         model.__dict__.pop("_safety_threshold", None)  # files from before the policy owned the rule kept a copy
         if threshold is not _UNSET:
             model.safety_threshold = threshold
+        if selection is not _UNSET:
+            model.robust_selection = selection
         return model
 
     # ------------------------------------------------------------------ training
@@ -386,14 +411,13 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         obs_tensor, vectorized = self._obs_to_tensor(observation)
         with th.no_grad():
             if explore:  # safe exploration: uniform over the safe set
-                decision, _ = self.policy.decide(obs_tensor)
-                safe = decision.safe_mask.cpu().numpy()
+                safe = self.policy.safe_set(obs_tensor).cpu().numpy()
                 safe[~safe.any(axis=1)] = True  # an empty safe set (fixed threshold) explores everything
                 return np.array([np.random.choice(np.flatnonzero(row)) for row in safe]), vectorized
             q, values = self.q_net.stacked_q_values(obs_tensor)
             q_goal, q_safety = q.unbind(0)  # GOAL, SAFETY
             q_total = q_goal + q_safety
-            actions = safe_actions(q_goal, q_safety, self.q_net.threshold, q_total).cpu().numpy()
+            actions = self.policy.select(obs_tensor, q_goal, q_safety, q_total).cpu().numpy()
             if count:  # for rollout/safety_override_rate and rollout/safety_value_mean
                 greedy = q_total.argmax(dim=-1).cpu().numpy()
                 self._greedy_decisions += len(actions)
@@ -426,6 +450,9 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
     def explain(self, observation: np.ndarray | dict[str, np.ndarray], temperature: float = 1.0) -> SafetyExplanation:
         """Both heads' view of one observation or a batch: Q-values, state values, threshold, safe set and choices.
 
+        With ``robust_selection`` it also shows the worst-case rule: the bounds of Q_safety and of
+        each action's margin over the ball, the worst-case safe set, and the action that rule takes.
+
         :param observation: as for ``predict``.
         :param temperature: of the softmax action probabilities (the paper's heat maps use 1).
         """
@@ -433,8 +460,10 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         obs_tensor, vectorized = self.policy.obs_to_tensor(observation)
         with th.no_grad():
             decision, values = self.policy.decide(obs_tensor)
+            worst = self.policy.worst_case(obs_tensor, values)
         return build_explanation(
-            values.q_goal, values.q_safety, values.goal_value, values.safety_value, decision, temperature, vectorized
+            values.q_goal, values.q_safety, values.goal_value, values.safety_value, decision, temperature, vectorized,
+            worst, None if worst is None else self.robust_selection,
         )
 
     # ------------------------------------------------------------------ logging
