@@ -40,8 +40,10 @@ def test_every_relaxation_encloses_its_activation(activation, ends, seed):
     z = lower + (upper - lower) * th.rand(200, 1, generator=th.Generator().manual_seed(seed), dtype=th.float64)
     z = th.cat([z, lower.view(1, 1), upper.view(1, 1)])
     values = module(z)
-    assert (relaxation.lower_slope * z + relaxation.lower_intercept <= values + 1e-9).all()
-    assert (values <= relaxation.upper_slope * z + relaxation.upper_intercept + 1e-9).all()
+    intercepts = (relaxation.lower_intercept, relaxation.upper_intercept)
+    lower_intercept, upper_intercept = (0.0 if b is None else b for b in intercepts)  # None: 0
+    assert (relaxation.lower_slope * z + lower_intercept <= values + 1e-9).all()
+    assert (values <= relaxation.upper_slope * z + upper_intercept + 1e-9).all()
 
 
 # ----------------------------------------------------------------------------- soundness on the networks

@@ -224,3 +224,25 @@ def test_decisions_are_unchanged_by_the_rule_where_every_action_is_worst_case_sa
     with th.no_grad():
         q, _ = model.q_net.stacked_q_values(th.as_tensor(obs))
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], (q[GOAL] + q[SAFETY]).argmax(dim=1).numpy())
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"residual": True}, {"shared_trunk": True}, {"dueling_aggregation": "max"},
+                                    {"activation_fn": th.nn.Tanh}, {"net_arch": []}], ids=str)  # fmt: skip
+def test_the_rules_lean_float32_pass_is_within_its_slack_of_the_exact_bounds(kwargs):
+    """The rule's IBP pass (float32, end points) against the general one in float64: every end point is within the
+    slack it reports, and that slack covers the float32 network's own rounding as well."""
+    model = safe_model("mean", **kwargs)
+    with th.no_grad():  # large inputs and weights, so that the rounding is not negligible
+        for parameter in model.q_net.parameters():
+            parameter.mul_(30.0)
+    bounds = WorstCaseSafety(0.1).bounds(model.q_net)
+    x = 100 * th.rand(7, OBS_DIM, generator=th.Generator().manual_seed(0))
+    low, high = x - 0.1, x + 0.1
+    lean, slack = bounds.safety_bounds(low, high)
+    exact = bounds.pair_bounds(low.double(), high.double(), th.float64, safety_only=True)
+    for name in ("safety", "safety_vs_mean", "safety_value"):
+        ours, theirs = getattr(lean, name), getattr(exact, name)
+        assert (ours.lower.double() - slack / 3 <= theirs.lower).all()
+        assert (theirs.upper <= ours.upper.double() + slack / 3).all()
+        assert (ours.lower.double() - theirs.lower).abs().amax() > 0  # float32 does round here
+    assert slack >= 2 * float(bounds.rounding_error(low.double(), high.double()).amax())

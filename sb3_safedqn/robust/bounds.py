@@ -38,16 +38,20 @@ from sb3_safedqn.robust.layers import (
     MONOTONE_ACTIVATIONS,
     Box,
     Head,
+    HeadConstants,
     Interval,
     Layer,
+    LayerConstants,
     NetworkLayers,
     bias_magnitude,
     cast,
     check_covered,
     forward_error,
     gamma,
+    head_constants,
     head_error,
     hidden,
+    layer_constants,
     magnitude_product,
     read_network,
 )
@@ -95,8 +99,62 @@ def _tighter(first: Interval | None, second: Interval | None, beta: float) -> In
     return Interval(lower, upper)
 
 
+class _Functions(NamedTuple):
+    """The network in a dtype, and the affine functions of the heads' last hidden layers the bounds use: name ->
+    weights (h, k) and biases (k,). The pairs are row-major in (a, j): f_a - f_j."""
+
+    network: NetworkLayers
+    functions: dict[str, tuple[th.Tensor, th.Tensor]]
+
+
+class _Signed(NamedTuple):
+    """A weight matrix split by sign, for interval arithmetic on end points: [l, u] @ W = [l W+ + u W-, u W+ + l W-]."""
+
+    positive: th.Tensor  # (in, out)
+    negative: th.Tensor
+    bias: th.Tensor | None  # (out,)
+
+
+def _split(weight: th.Tensor, bias: th.Tensor | None) -> _Signed:
+    return _Signed(weight.clamp(min=0), weight.clamp(max=0), bias)
+
+
+def _ends(lower: th.Tensor, upper: th.Tensor, signed: _Signed) -> tuple[th.Tensor, th.Tensor]:
+    """The exact interval of ``x @ W + b`` over [lower, upper] (batch, in), without gradients, in four kernels."""
+    if signed.bias is None:
+        low, high = lower @ signed.positive, upper @ signed.positive
+    else:
+        low, high = th.addmm(signed.bias, lower, signed.positive), th.addmm(signed.bias, upper, signed.positive)
+    return low.addmm_(upper, signed.negative), high.addmm_(lower, signed.negative)
+
+
+class _Constants(NamedTuple):
+    """What the rounding bounds need from the weights alone."""
+
+    layers: list[list[LayerConstants]]  # per member
+    heads: dict[str, HeadConstants]
+    product: float  # magnitude_product
+    biases: float  # bias_magnitude
+    fan_in: int  # the total fan-in of the layers and heads, plus a few operations
+
+
+class _SafetyIBP(NamedTuple):
+    """The safety trunk's layers and its head's functions (pairs, vs_mean, values side by side), split by sign."""
+
+    layers: list[tuple[_Signed, _Signed | None, bool, nn.Module]]  # (layer, skip projection, identity skip, activation)
+    head: _Signed
+    sizes: tuple[int, int, int]  # the widths of the pairs, vs_mean and values blocks
+    safety_head: Head
+    constants: _Constants
+
+
 class NetworkBounds:
     """Bounds of a DQN ``QNetwork`` or a SafeDQN ``SafeQNetwork`` over boxes of observations.
+
+    Everything that depends on the weights alone (their casts, the heads' difference matrices,
+    the norms of the rounding bounds) is computed once per version of the weights, when no
+    gradient is asked for (acting, certifying); with gradients (training) it is recomputed, so that
+    the bounds stay differentiable.
 
     :param q_net: the network (``model.q_net``).
     :raises ValueError: for a network or layer these bounds do not cover (a CNN, a Dict observation,
@@ -112,24 +170,63 @@ class NetworkBounds:
         self.n_actions = int(q_net.action_space.n)
         self.aggregation = getattr(q_net, "dueling_aggregation", None)
         self.shared_trunk = self.multi_head and description.n_members == 1
-        self._cache: tuple[tuple, NetworkLayers] | None = None
+        self._head_members = {name: head.member for name, head in description.heads.items()}
+        self.safety_member = self._head_members.get("safety", 0)
+        self._parameters = list(q_net.parameters())  # the same objects for the network's life (load and .to() keep them)
+        self._functions: dict[th.dtype, tuple[tuple, _Functions]] = {}
+        self._safety_ibp: tuple[tuple, _SafetyIBP] | None = None
+        self._constants: tuple[tuple, _Constants] | None = None
 
-    # ------------------------------------------------------------------ the network, in a dtype
+    # ------------------------------------------------------------------ what depends on the weights alone
+    def _version(self) -> tuple:
+        return tuple((p.data_ptr(), p._version) for p in self._parameters)
+
+    def prepared(self, dtype: th.dtype) -> _Functions:
+        """The network and the heads' functions in ``dtype`` (cached per version of the weights without gradients)."""
+        if th.is_grad_enabled():
+            return self._prepare(dtype)
+        key = self._version()
+        cached = self._functions.get(dtype)
+        if cached is None or cached[0] != key:
+            cached = (key, self._prepare(dtype))
+            self._functions[dtype] = cached
+        return cached[1]
+
     def network(self, dtype: th.dtype) -> NetworkLayers:
-        """The network's description in ``dtype``: live parameters in their own dtype, a cached copy in another."""
-        live = read_network(self.q_net)
-        parameters = list(self.q_net.parameters())
-        if not parameters or parameters[0].dtype == dtype or th.is_grad_enabled():
-            return cast(live, dtype)
-        key = (dtype, *((p.data_ptr(), p._version) for p in parameters))
-        if self._cache is None or self._cache[0] != key:
-            self._cache = (key, cast(live, dtype))
-        return self._cache[1]
+        """The network's description in ``dtype`` (live parameters in their own dtype)."""
+        return self.prepared(dtype).network
 
-    @property
-    def safety_member(self) -> int:
-        """The member of the stacked trunks that feeds the safety head (0 with a shared trunk, and for a DQN)."""
-        return read_network(self.q_net).heads["safety"].member if self.multi_head else 0
+    def _prepare(self, dtype: th.dtype) -> _Functions:
+        network = cast(read_network(self.q_net), dtype)
+        functions: dict[str, tuple[th.Tensor, th.Tensor]] = {}
+        for name, head in network.heads.items():
+            weight, bias = self._advantages(head)
+            functions[f"{name}_pairs"] = _pairs(weight, bias)
+            functions[f"{name}_values"] = self._value_weights(head)
+            if name == "safety":
+                functions["safety_vs_mean"] = (weight - weight.mean(dim=1, keepdim=True), bias - bias.mean())
+        if self.shared_trunk:  # one trunk: the total's differences are one affine function of it
+            goal, safety = functions["goal_pairs"], functions["safety_pairs"]
+            functions["total_pairs"] = (goal[0] + safety[0], goal[1] + safety[1])
+        return _Functions(network, functions)
+
+    def constants(self) -> _Constants:
+        """The rounding bounds' constants (cached per version of the weights)."""
+        key = self._version()
+        if self._constants is None or self._constants[0] != key:
+            with th.no_grad():
+                network = read_network(self.q_net)
+                fan_in = sum(layer.weight.shape[1] + layer.weight.shape[2] for layer in network.layers)
+                fan_in += sum(sum(head.weight.shape) for head in network.heads.values()) + 4 * self.n_actions + 16
+                constants = _Constants(
+                    [layer_constants(network, member) for member in range(network.n_members)],
+                    {name: head_constants(head) for name, head in network.heads.items()},
+                    magnitude_product(network),
+                    bias_magnitude(network),
+                    fan_in,
+                )
+            self._constants = (key, constants)
+        return self._constants[1]
 
     # ------------------------------------------------------------------ IBP
     def boxes(self, low: th.Tensor, high: th.Tensor, dtype: th.dtype = th.float32, members: slice | None = None,
@@ -173,7 +270,8 @@ class NetworkBounds:
         batch, n = interval.lower.shape[0], self.n_actions  # Q_a = min_j (V + A_a - A_j): the min of the bounds
         return Interval(interval.lower.view(batch, n, n).amin(dim=2), interval.upper.view(batch, n, n).amin(dim=2))
 
-    def _ibp_pairs(self, network: NetworkLayers, latent: Box, safety_only: bool, values: bool) -> PairBounds:
+    def _ibp_pairs(self, prepared: _Functions, latent: Box, safety_only: bool, values: bool) -> PairBounds:
+        network, functions = prepared
         n, batch = self.n_actions, latent.mid.shape[1]
 
         def member(index: int) -> Box:
@@ -183,37 +281,35 @@ class NetworkBounds:
             return Interval(interval.lower.view(batch, n, n), interval.upper.view(batch, n, n))
 
         if not self.multi_head:
-            return PairBounds(square(_functional(member(0), *_pairs(*self._advantages(network.heads["q"])))))
+            return PairBounds(square(_functional(member(0), *functions["q_pairs"])))
         goal, safety_head = network.heads["goal"], network.heads["safety"]
         local = 0 if safety_only else safety_head.member  # the latent holds the safety member alone then
         safety_box = member(local)
-        safety_w, safety_b = _pairs(*self._advantages(safety_head))
-        safety = _functional(safety_box, safety_w, safety_b)
+        safety = _functional(safety_box, *functions["safety_pairs"])
         total = None
         if not safety_only:
-            goal_w, goal_b = _pairs(*self._advantages(goal))
-            if self.shared_trunk:  # one trunk: the sum is one affine function of it
-                total = _functional(member(0), goal_w + safety_w, goal_b + safety_b)
+            if self.shared_trunk:
+                total = _functional(member(0), *functions["total_pairs"])
             else:
-                goal_pairs = _functional(member(goal.member), goal_w, goal_b)
+                goal_pairs = _functional(member(goal.member), *functions["goal_pairs"])
                 total = Interval(goal_pairs.lower + safety.lower, goal_pairs.upper + safety.upper)
             total = square(total)
-        weight, bias = self._advantages(safety_head)
-        vs_mean = _functional(safety_box, weight - weight.mean(dim=1, keepdim=True), bias - bias.mean())
-        value = self._values_from(_functional(safety_box, *self._value_weights(safety_head)), safety_head) if values else None
+        vs_mean = _functional(safety_box, *functions["safety_vs_mean"])
+        value = self._values_from(_functional(safety_box, *functions["safety_values"]), safety_head) if values else None
         return PairBounds(total, square(safety), vs_mean, value)
 
     # ------------------------------------------------------------------ CROWN
-    def _crown_pairs(self, network: NetworkLayers, low: th.Tensor, high: th.Tensor, dtype: th.dtype, full: bool,
+    def _crown_pairs(self, prepared: _Functions, low: th.Tensor, high: th.Tensor, dtype: th.dtype, full: bool,
                      chosen: th.Tensor | None, safety_only: bool, values: bool) -> PairBounds:  # fmt: skip
         """The pair bounds by CROWN (``full``) or CROWN-IBP; restricted to the rows and columns of ``chosen`` if given."""
+        network, functions = prepared
         n = self.n_actions
         box = Box.of(low.flatten(1).to(dtype), high.flatten(1).to(dtype))
         batch = box.mid.shape[0]
         blocks: dict[int, list[tuple[str, th.Tensor, th.Tensor]]] = defaultdict(list)
 
-        def pair_rows(head: Head, transpose: bool = False) -> tuple[th.Tensor, th.Tensor]:
-            weight, bias = _pairs(*self._advantages(head))
+        def pair_rows(name: str, transpose: bool = False) -> tuple[th.Tensor, th.Tensor]:
+            weight, bias = functions[name]
             rows, offsets = weight.T.reshape(n, n, -1), bias.view(n, n)
             if transpose:
                 rows, offsets = rows.transpose(0, 1), offsets.T
@@ -221,29 +317,40 @@ class NetworkBounds:
                 return rows.reshape(1, n * n, -1), offsets.reshape(1, n * n)
             return rows[chosen], offsets[chosen]  # (batch, n, h): the chosen action's row of differences
 
-        def both_signs(weight: th.Tensor, bias: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-            return th.cat([weight.T, -weight.T]).unsqueeze(0), th.cat([bias, -bias]).unsqueeze(0)
+        def both_signs(name: str) -> tuple[th.Tensor, th.Tensor]:
+            """Rows for the lower (first n) and upper (last n, negated) bounds; restricted: the lower at ``chosen`` only."""
+            weight, bias = functions[name]
+            if chosen is None:
+                return th.cat([weight.T, -weight.T]).unsqueeze(0), th.cat([bias, -bias]).unsqueeze(0)
+            rows, offsets = weight.T.unsqueeze(0), bias.unsqueeze(0)
+            return (th.cat([rows[0, chosen].unsqueeze(1), -rows.expand(batch, -1, -1)], dim=1),
+                    th.cat([offsets[0, chosen].unsqueeze(1), -offsets.expand(batch, -1)], dim=1))  # fmt: skip
+
+        def intervals(both: th.Tensor) -> Interval:
+            """The bounds of :func:`both_signs`' rows; restricted, the lower bounds off ``chosen`` are -inf."""
+            if chosen is None:
+                half = both.shape[1] // 2
+                return Interval(both[:, :half], -both[:, half:])
+            upper = -both[:, 1:]
+            one_hot = th.zeros_like(upper, dtype=th.bool).scatter(1, chosen.view(-1, 1), True)
+            return Interval(th.where(one_hot, both[:, :1], th.full_like(upper, -math.inf)), upper)
 
         if not self.multi_head:
-            head = network.heads["q"]
-            blocks[0].append(("total", *pair_rows(head)))
+            blocks[0].append(("total", *pair_rows("q_pairs")))
         else:
             goal, safety = network.heads["goal"], network.heads["safety"]
-            safety_rows = pair_rows(safety)
             if not safety_only:
-                goal_rows = pair_rows(goal)
                 if self.shared_trunk:
-                    blocks[0].append(("total", goal_rows[0] + safety_rows[0], goal_rows[1] + safety_rows[1]))
-                else:
-                    blocks[goal.member].append(("goal", *goal_rows))
-            blocks[safety.member].append(("safety", *safety_rows))
-            if chosen is not None:
-                blocks[safety.member].append(("safety_columns", *pair_rows(safety, transpose=True)))
-            weight, bias = self._advantages(safety)
-            vs_mean_rows = both_signs(weight - weight.mean(dim=1, keepdim=True), bias - bias.mean())
-            blocks[safety.member].append(("vs_mean", *vs_mean_rows))
-            if values:
-                blocks[safety.member].append(("values", *both_signs(*self._value_weights(safety))))
+                    blocks[0].append(("total", *pair_rows("total_pairs")))
+                else:  # separate trunks: the total's lower bound adds both linear bounds before concretizing
+                    blocks[goal.member].append(("goal", *pair_rows("goal_pairs")))
+            # Restricted to the chosen action a*, a decision's violation needs the lower bounds of its row of safety
+            # differences d_{a* j} (their negations are the upper bounds of d_{j a*}), of its vs-mean and value, and
+            # the upper bounds of every action's: docs/robustness.md.
+            blocks[safety.member].append(("safety", *pair_rows("safety_pairs")))
+            blocks[safety.member].append(("vs_mean", *both_signs("safety_vs_mean")))
+            if values and not (chosen is not None and safety.dueling and self.aggregation == "max"):
+                blocks[safety.member].append(("values", *both_signs("safety_values")))
         linear: dict[str, tuple[th.Tensor, th.Tensor]] = {}
         for member, member_blocks in blocks.items():
             relaxations = member_bounds(network, member, box, full).relaxations
@@ -259,30 +366,29 @@ class NetworkBounds:
         def lower_of(*names: str) -> th.Tensor:  # the lower bound of the sum of the named functions, concretized jointly
             return concretize(sum(linear[m][0] for m in names), sum(linear[m][1] for m in names), box)  # type: ignore[arg-type]
 
-        def square(rows: th.Tensor, columns: th.Tensor | None = None) -> Interval:
-            """Lower bounds of differences (rows: d_{a*j}; columns: d_{j a*}) into (batch, n, n), uppers by antisymmetry."""
+        def square(rows: th.Tensor) -> Interval:
+            """Lower bounds of differences (restricted: the row d_{a* j}) into (batch, n, n), uppers by antisymmetry."""
             if chosen is None:
                 lower = rows.view(batch, n, n)
-            else:  # row chosen[i] of sample i is rows[i], column chosen[i] is columns[i]; the rest unbounded
+            else:  # row chosen[i] of sample i is rows[i]; the rest unbounded
                 one_hot = th.zeros((batch, n), dtype=th.bool, device=rows.device).scatter(1, chosen.view(-1, 1), True)
                 lower = th.where(one_hot.unsqueeze(2), rows.unsqueeze(1), rows.new_full((batch, n, n), -math.inf))
-                if columns is not None:
-                    lower = th.where(one_hot.unsqueeze(1), columns.unsqueeze(2), lower)
             return Interval(lower, -lower.transpose(1, 2))
 
         if not self.multi_head:
             return PairBounds(square(lower_of("total")))
-        safety_pairs = square(lower_of("safety"), lower_of("safety_columns") if chosen is not None else None)
+        safety_pairs = square(lower_of("safety"))
         total = None
         if not safety_only:
             total = square(lower_of("total") if self.shared_trunk else lower_of("goal", "safety"))
-        vs_mean = lower_of("vs_mean")
-        vs_mean_interval = Interval(vs_mean[:, :n], -vs_mean[:, n:])
+        vs_mean_interval = intervals(lower_of("vs_mean"))
         value = None
         if values:
-            both = lower_of("values")
-            half = both.shape[1] // 2
-            value = self._values_from(Interval(both[:, :half], -both[:, half:]), network.heads["safety"])
+            head = network.heads["safety"]
+            if chosen is not None and head.dueling and self.aggregation == "max":  # min over j of n*n terms: all of them
+                value = None
+            else:
+                value = self._values_from(intervals(lower_of("values")), head)
         return PairBounds(total, safety_pairs, vs_mean_interval, value)
 
     # ------------------------------------------------------------------ the public bounds
@@ -303,35 +409,106 @@ class NetworkBounds:
         :param safety_only: bound the safety head only (``total`` is None): what the worst-case rule needs.
         :param values: also bound Q_safety itself (``safety_value``).
         """
+        return self._pair_bounds(low, high, dtype, method, chosen, beta, safety_only, values)[0]
+
+    def _pair_bounds(self, low: th.Tensor, high: th.Tensor, dtype: th.dtype, method: str, chosen: th.Tensor | None,
+                     beta: float, safety_only: bool, values: bool) -> tuple[PairBounds, list[Box], slice]:  # fmt: skip
+        """:meth:`pair_bounds`, with IBP's boxes and the members they hold."""
         check_method(method)
-        network = self.network(dtype)
-        members = None
+        prepared = self.prepared(dtype)
+        network = prepared.network
+        members = slice(0, network.n_members)
         if safety_only and self.multi_head:
-            member = network.heads["safety"].member
-            members = slice(member, member + 1)
-        latent = self.boxes(low, high, dtype, members, network)[-1]
-        ibp = self._ibp_pairs(network, latent, safety_only, values)
+            members = slice(self.safety_member, self.safety_member + 1)
+        boxes = self.boxes(low, high, dtype, members, network)
+        ibp = self._ibp_pairs(prepared, boxes[-1], safety_only, values)
         if method == "ibp" or beta == 0.0:
-            return ibp
-        crown = self._crown_pairs(network, low, high, dtype, method == "crown", chosen, safety_only, values)
-        return PairBounds(*(_tighter(c, i, beta) for c, i in zip(crown, ibp, strict=True)))
+            return ibp, boxes, members
+        crown = self._crown_pairs(prepared, low, high, dtype, method == "crown", chosen, safety_only, values)
+        return PairBounds(*(_tighter(c, i, beta) for c, i in zip(crown, ibp, strict=True))), boxes, members
+
+    def safety_bounds(self, low: th.Tensor, high: th.Tensor, method: str = "ibp", threshold_offset: float = 0.0
+                      ) -> tuple[PairBounds, float]:  # fmt: skip
+        """The safety head's pair bounds over the boxes (float64, no gradients), and the rounding slack a decision on
+        them must clear: ``2 * rounding_error + 2 * bound_error`` of the safety head and the threshold (the largest
+        over the batch).
+
+        This is what the worst-case rule computes at every decision; with IBP it takes a lean path:
+        end points and sign-split weights (cached per version of the weights), in float32, the
+        network's own arithmetic. An end point there is a dot product of 2n terms, within
+        gamma_{2n+1}(u) <= gamma_{n+1}(2u) of its exact value, so :func:`~.layers.forward_error` with the
+        unit 2u bounds that pass's rounding E; the slack is then 3 E: E for the pass, and 2 E for
+        the float32 network's own margin (its Q-value and its threshold) at the true observation.
+        """
+        with th.no_grad():
+            if method == "ibp":
+                return self._safety_ibp_bounds(low.flatten(1).float(), high.flatten(1).float(), threshold_offset)
+            pairs, boxes, members = self._pair_bounds(low, high, th.float64, method, None, 1.0, True, True)
+            error = self.rounding_error(low, high, threshold_offset, boxes, members)
+            return pairs, float(2 * error.amax() + 2 * self.bound_error(low, high).amax())
+
+    def _prepare_safety_ibp(self) -> _SafetyIBP:
+        key = self._version()
+        if self._safety_ibp is None or self._safety_ibp[0] != key:
+            network, functions = self.prepared(th.float32)
+            member = self.safety_member
+            layers = []
+            for layer in network.layers:
+                bias = None if layer.bias is None else layer.bias[member, 0]
+                skip = None if layer.skip is None else _split(layer.skip[member], None)
+                layers.append((_split(layer.weight[member], bias), skip, layer.identity_skip, layer.activation))
+            blocks = [functions[name] for name in ("safety_pairs", "safety_vs_mean", "safety_values")]
+            weight, bias = th.cat([w for w, _ in blocks], dim=1), th.cat([b for _, b in blocks])
+            sizes = tuple(w.shape[1] for w, _ in blocks)
+            prepared = _SafetyIBP(layers, _split(weight, bias), sizes, network.heads["safety"], self.constants())  # type: ignore[arg-type]
+            self._safety_ibp = (key, prepared)
+        return self._safety_ibp[1]
+
+    def _safety_ibp_bounds(self, lower: th.Tensor, upper: th.Tensor, threshold_offset: float) -> tuple[PairBounds, float]:
+        """IBP of the safety head on end points (float32, (batch, n_inputs)): the bounds of :meth:`pair_bounds`
+        with ``safety_only`` and IBP, and their slack (:meth:`safety_bounds`)."""
+        prepared = self._prepare_safety_ibp()
+        smallest, largest = [lower.amin()], [upper.amax()]  # of the input, then of every layer: the magnitudes
+        for signed, skip, identity, activation in prepared.layers:
+            pre_lower, pre_upper = _ends(lower, upper, signed)
+            function = th.relu if type(activation) is nn.ReLU else activation
+            new_lower, new_upper = function(pre_lower), function(pre_upper)
+            if skip is not None:
+                skip_lower, skip_upper = _ends(lower, upper, skip)
+                new_lower, new_upper = new_lower + skip_lower, new_upper + skip_upper
+            elif identity:
+                new_lower, new_upper = new_lower + lower, new_upper + upper
+            lower, upper = new_lower, new_upper
+            smallest.append(lower.amin())
+            largest.append(upper.amax())
+        head_lower, head_upper = _ends(lower, upper, prepared.head)
+        n, batch = self.n_actions, lower.shape[0]
+        pairs, vs_mean, values = prepared.sizes
+        safety = Interval(head_lower[:, :pairs].view(batch, n, n), head_upper[:, :pairs].view(batch, n, n))
+        vs_mean_interval = Interval(head_lower[:, pairs:pairs + vs_mean], head_upper[:, pairs:pairs + vs_mean])
+        value = self._values_from(Interval(head_lower[:, pairs + vs_mean:], head_upper[:, pairs + vs_mean:]),
+                                  prepared.safety_head)  # fmt: skip
+        magnitudes = th.maximum(-th.stack(smallest), th.stack(largest)).tolist()  # the largest |value| in each box
+        error = self._errors({self.safety_member: magnitudes}, threshold_offset, prepared.constants, 2 * FLOAT32_UNIT)
+        return PairBounds(None, safety, vs_mean_interval, value), 3 * error
 
     def q_bounds(self, low: th.Tensor, high: th.Tensor, dtype: th.dtype = th.float32, method: str = "ibp"
                  ) -> dict[str, Interval]:  # fmt: skip
         """Bounds of each head's Q-values over the boxes: ``"total"``, and ``"goal"`` and ``"safety"`` for a SafeDQN."""
         check_method(method)
-        network = self.network(dtype)
+        prepared = self.prepared(dtype)
+        network = prepared.network
         latent = self.boxes(low, high, dtype, network=network)[-1]
         bounds: dict[str, Interval] = {}
-        heads = {"total": network.heads["q"]} if not self.multi_head else {k: network.heads[k] for k in ("goal", "safety")}
-        for name, head in heads.items():
-            box = Box(latent.mid[head.member], latent.rad[head.member])
-            bounds[name] = self._values_from(_functional(box, *self._value_weights(head)), head)
-        if method != "ibp":
-            box = Box.of(low.flatten(1).to(dtype), high.flatten(1).to(dtype))
-            for name, head in heads.items():
+        heads = {"total": "q"} if not self.multi_head else {"goal": "goal", "safety": "safety"}
+        box = Box.of(low.flatten(1).to(dtype), high.flatten(1).to(dtype))
+        for name, head_name in heads.items():
+            head = network.heads[head_name]
+            weight, bias = prepared.functions[f"{head_name}_values"]
+            bounds[name] = self._values_from(_functional(Box(latent.mid[head.member], latent.rad[head.member]), weight, bias),
+                                             head)  # fmt: skip
+            if method != "ibp":
                 relaxations = member_bounds(network, head.member, box, method == "crown").relaxations
-                weight, bias = self._value_weights(head)
                 rows, offsets = th.cat([weight.T, -weight.T]).unsqueeze(0), th.cat([bias, -bias]).unsqueeze(0)
                 batch = box.mid.shape[0]
                 coefficients, constant = backward(network.layers, relaxations, head.member, rows.expand(batch, -1, -1),
@@ -347,33 +524,51 @@ class NetworkBounds:
         return bounds
 
     # ------------------------------------------------------------------ rounding
-    def rounding_error(self, low: th.Tensor, high: th.Tensor, threshold_offset: float = 0.0) -> th.Tensor:
+    def rounding_error(self, low: th.Tensor, high: th.Tensor, threshold_offset: float = 0.0,
+                       boxes: list[Box] | None = None, members: slice | None = None) -> th.Tensor:  # fmt: skip
         """How far float32 arithmetic can move any decision quantity at a point of the boxes, (batch,) float64.
 
         A bound on |float32 value - exact value| for every Q-value of every head, every total, and
         the threshold (``threshold_offset``: the largest |constant| its rule adds, a margin's tau or a
-        fixed threshold), at any observation in the box, and for a float32 IBP pass over the box:
-        :func:`~sb3_safedqn.robust.layers.forward_error` from the layers' magnitudes, then the heads,
-        the dueling combination, the total's sum and the threshold's arithmetic (a mean, a quantile's
-        interpolation, max - tau), each adding its rounding. Large hidden units that cancel in the
-        output raise it, as they raise the actual rounding.
+        fixed threshold), at any observation in the boxes, and for a float32 IBP pass over them:
+        :func:`~sb3_safedqn.robust.layers.forward_error` from the layers' magnitudes (the largest over
+        the batch), then the heads, the dueling combination, the total's sum and the threshold's
+        arithmetic (a mean, a quantile's interpolation, max - tau), each adding its rounding. Large
+        hidden units that cancel in the output raise it, as they raise the actual rounding.
+
+        :param boxes: IBP's float64 boxes over ``[low, high]`` for the members ``members``, if at hand;
+            with only the safety trunk's, the bound covers the safety head and the threshold.
         """
         with th.no_grad():
-            network = cast(read_network(self.q_net), th.float64)
-            boxes = self.boxes(low, high, th.float64, network=network)
-            n, unit = self.n_actions, FLOAT32_UNIT
-            errors, magnitudes = {}, {}
-            for name, head in network.heads.items():
-                member_boxes = [Box(b.mid[head.member], b.rad[head.member]) for b in boxes]
-                latent = member_boxes[-1]
-                errors[name], magnitudes[name] = head_error(
-                    head, forward_error(network, head.member, member_boxes, unit), latent.magnitude, unit
-                )
-            if not self.multi_head:
-                return errors["q"]
-            total = errors["goal"] + errors["safety"] + unit * (magnitudes["goal"] + magnitudes["safety"])
-            threshold = 3 * errors["safety"] + gamma(n + 9, unit) * (3 * magnitudes["safety"] + abs(threshold_offset))
-            return th.stack([errors["goal"], errors["safety"], total, threshold]).amax(dim=0)
+            if boxes is None:
+                boxes, members = self.boxes(low, high, th.float64), None
+            members = slice(0, len(self.constants().layers)) if members is None else members
+            magnitudes = [(box.mid.abs() + box.rad).flatten(1).amax(dim=1).tolist() if box.mid.shape[-1] else
+                          [0.0] * box.mid.shape[0] for box in boxes]  # fmt: skip
+            by_member = {members.start + local: [m[local] for m in magnitudes] for local in range(len(magnitudes[0]))}
+            worst = self._errors(by_member, threshold_offset)
+            return th.full((low.shape[0],), worst, dtype=th.float64, device=low.device)
+
+    def _errors(self, magnitudes_by_member: dict[int, list[float]], threshold_offset: float,
+                constants: _Constants | None = None, unit: float = FLOAT32_UNIT) -> float:  # fmt: skip
+        """The rounding bound of :meth:`rounding_error` from the members' magnitudes (input, then every layer)."""
+        constants = self.constants() if constants is None else constants
+        n = self.n_actions
+        errors, sizes = {}, {}
+        for name, head in constants.heads.items():
+            along = magnitudes_by_member.get(self._head_members[name])
+            if along is None:  # this head's trunk was not bounded: the bound covers the others
+                continue
+            latent_error = forward_error(constants.layers[self._head_members[name]], along, unit)
+            errors[name], sizes[name] = head_error(head, latent_error, along[-1], unit)
+        if not self.multi_head:
+            return errors["q"]
+        safety = errors["safety"]
+        worst = max(safety, 3 * safety + gamma(n + 9, unit) * (3 * sizes["safety"] + abs(threshold_offset)))
+        if "goal" in errors:
+            total = errors["goal"] + safety + unit * (sizes["goal"] + sizes["safety"])
+            worst = max(worst, errors["goal"], total)
+        return worst
 
     def bound_error(self, low: th.Tensor, high: th.Tensor) -> th.Tensor:
         """How far float64 rounding can move a float64 IBP or CROWN bound over the boxes, (batch,) float64.
@@ -384,12 +579,9 @@ class NetworkBounds:
         network of sane scale, but part of a sound certificate.
         """
         with th.no_grad():
-            network = read_network(self.q_net)
-            fan_in = sum(layer.weight.shape[1] + layer.weight.shape[2] for layer in network.layers)
-            fan_in += sum(sum(head.weight.shape) for head in network.heads.values()) + 4 * self.n_actions + 16
+            constants = self.constants()
             inputs = th.maximum(low.flatten(1).double().abs(), high.flatten(1).double().abs()).amax(dim=1)
-            scale = magnitude_product(network) * (1.0 + inputs + bias_magnitude(network))
-            return gamma(fan_in, FLOAT64_UNIT) * scale
+            return gamma(constants.fan_in, FLOAT64_UNIT) * constants.product * (1.0 + inputs + constants.biases)
 
 
 def observation_box(observations: th.Tensor, epsilon: float, low: th.Tensor, high: th.Tensor, widen: float = 0.0) -> Interval:

@@ -43,12 +43,29 @@ BOUND_METHODS = ("ibp", "crown", "crown-ibp")
 
 
 class Relaxation(NamedTuple):
-    """``lower_slope * z + lower_intercept <= act(z) <= upper_slope * z + upper_intercept`` on a layer's box, (batch, h)."""
+    """``lower_slope * z + lower_intercept <= act(z) <= upper_slope * z + upper_intercept`` on a layer's box, (batch, h).
+
+    An intercept of None is 0 (ReLU's lower line, say), which the backward pass then skips.
+    """
 
     lower_slope: th.Tensor
-    lower_intercept: th.Tensor
+    lower_intercept: th.Tensor | None
     upper_slope: th.Tensor
-    upper_intercept: th.Tensor
+    upper_intercept: th.Tensor | None
+
+
+def _relu_relaxation(lower: th.Tensor, upper: th.Tensor, negative_slope: float = 0.0) -> Relaxation:
+    """CROWN's ReLU (LeakyReLU, with 0 <= slope < 1) relaxation in closed form: the chord above, the adaptive line
+    through the origin below. With u+ = max(u, 0) and l- = min(l, 0): the chord's slope is s + (1 - s) u+ / (u+ - l-)
+    (exact on a stable interval, where u+ = 0 or l- = 0), its intercept -(slope - s) l-."""
+    positive, negative = upper.clamp(min=0), lower.clamp(max=0)
+    share = positive / (positive - negative).clamp(min=th.finfo(lower.dtype).tiny)
+    upper_slope = negative_slope + (1 - negative_slope) * share
+    upper_intercept = -(1 - negative_slope) * share * negative
+    lower_slope = (positive + negative >= 0).to(lower.dtype)  # 1 where u >= -l, else the negative slope
+    if negative_slope:
+        lower_slope = negative_slope + (1 - negative_slope) * lower_slope
+    return Relaxation(lower_slope, None, upper_slope, upper_intercept)
 
 
 def check_method(method: str) -> str:
@@ -107,6 +124,8 @@ def _pieces(activation: nn.Module) -> tuple[float, ...]:
 def relax(activation: nn.Module, lower: th.Tensor, upper: th.Tensor) -> Relaxation:
     """Linear lower and upper bounds of ``activation`` on ``[lower, upper]``, element-wise (see the module docstring)."""
     kind = _convexity(activation)
+    if kind == "convex-kink":  # ReLU and LeakyReLU with a slope below 1: closed form, no branches
+        return _relu_relaxation(lower, upper, float(getattr(activation, "negative_slope", 0.0)))
     if kind == "linear":
         slope = th.full_like(lower, float(getattr(activation, "negative_slope", 1.0)))
         zero = th.zeros_like(lower)
@@ -161,10 +180,12 @@ def backward(layers: list[Layer], relaxations: list[Relaxation], member: int, co
     :return: (batch, k, n_inputs) and (batch, k): for every x in the box the functions are >= ``A x + c``.
     """
     for layer, relaxation in zip(reversed(layers), reversed(relaxations), strict=True):
-        positive, negative = coefficients.clamp(min=0), coefficients.clamp(max=0)
+        positive = th.relu(coefficients)  # relu and a subtraction: cheaper to differentiate than two clamps
+        negative = coefficients - positive
         through = positive * relaxation.lower_slope.unsqueeze(1) + negative * relaxation.upper_slope.unsqueeze(1)
-        offset = offset + (positive * relaxation.lower_intercept.unsqueeze(1)
-                           + negative * relaxation.upper_intercept.unsqueeze(1)).sum(dim=-1)  # fmt: skip
+        for side, intercept in ((positive, relaxation.lower_intercept), (negative, relaxation.upper_intercept)):
+            if intercept is not None:
+                offset = offset + (side * intercept.unsqueeze(1)).sum(dim=-1)
         weight = layer.weight[member]
         if layer.bias is not None:
             offset = offset + through @ layer.bias[member, 0]

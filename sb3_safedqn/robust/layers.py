@@ -246,7 +246,8 @@ def affine(box: Box, weight: th.Tensor, bias: th.Tensor | None) -> Box:
 
 def activate(activation: nn.Module, box: Box) -> Box:
     """A monotone activation's image of the box: the interval of its end points."""
-    lower, upper = activation(box.mid - box.rad), activation(box.mid + box.rad)
+    function = th.relu if type(activation) is nn.ReLU else activation  # th.relu: ReLU's function without the module call
+    lower, upper = function(box.mid - box.rad), function(box.mid + box.rad)
     return Box((upper + lower) / 2, (upper - lower) / 2)
 
 
@@ -271,8 +272,54 @@ def hidden(layer: Layer, box: Box, pre: Box | None = None, member: int | None = 
 
 
 # ----------------------------------------------------------------------------- rounding
-def forward_error(network: NetworkLayers, member: int, boxes: list[Box], unit: float = FLOAT32_UNIT) -> th.Tensor:
-    """A bound on how far the float network's last hidden layer can be from its exact value, per sample (batch,).
+class LayerConstants(NamedTuple):
+    """What a layer's rounding bound needs from its weights (one member): see :func:`forward_error`."""
+
+    fan_in: int
+    norm: float  # largest column sum of |W|
+    bias: float  # largest |b|
+    skip_norm: float  # largest column sum of |P| (1 for an identity skip, 0 for none)
+    projected: bool  # the skip is a projection (which rounds)
+    slope: float  # the activation's largest slope
+    rounding: float  # the activation's rounding, k in k * unit * (|output| + constant)
+    constant: float
+
+
+class HeadConstants(NamedTuple):
+    """What a head's rounding bound needs from its output layer."""
+
+    fan_in: int
+    outputs: int
+    norm: float
+    bias: float
+    dueling: bool
+
+
+def _column_norm(weight: th.Tensor) -> float:
+    return float(weight.detach().abs().sum(dim=-2).amax()) if weight.numel() else 0.0
+
+
+def layer_constants(network: NetworkLayers, member: int) -> list[LayerConstants]:
+    """Every hidden layer's :class:`LayerConstants` for one member."""
+    constants = []
+    for layer in network.layers:
+        weight = layer.weight[member]
+        bias = float(layer.bias[member].detach().abs().amax()) if layer.bias is not None and layer.bias.numel() else 0.0
+        skip = _column_norm(layer.skip[member]) if layer.skip is not None else 1.0 if layer.identity_skip else 0.0
+        k, c = _activation_rounding(layer.activation)
+        constants.append(LayerConstants(weight.shape[0], _column_norm(weight), bias, skip, layer.skip is not None,
+                                        lipschitz(layer.activation), k, c))  # fmt: skip
+    return constants
+
+
+def head_constants(head: Head) -> HeadConstants:
+    fan_in, outputs = head.weight.shape
+    bias = float(head.bias.detach().abs().amax()) if head.bias.numel() else 0.0
+    return HeadConstants(fan_in, outputs, _column_norm(head.weight), bias, head.dueling)
+
+
+def forward_error(constants: list[LayerConstants], magnitudes: list[float], unit: float = FLOAT32_UNIT) -> float:
+    """A bound on how far the float network's last hidden layer can be from its exact value.
 
     Forward error analysis of each layer (Higham, "Accuracy and Stability of Numerical Algorithms",
     ch. 3): a dot product of n terms plus a bias, in any summation order, is within
@@ -282,50 +329,36 @@ def forward_error(network: NetworkLayers, member: int, boxes: list[Box], unit: f
     over the box. This holds at any point of the box, and for an IBP pass over it too (its centres
     and radii have the same magnitudes): a bound that cancellations inside the network cannot fool.
 
-    :param boxes: this member's boxes, (batch, d) each: the input's, then every layer's output, in order.
+    :param constants: the layers' :func:`layer_constants`.
+    :param magnitudes: the largest |value| of the input, then of every layer's output, over the box.
     :param unit: the unit roundoff of the arithmetic (float32's by default).
     """
-    error = boxes[0].mid.new_zeros(boxes[0].mid.shape[:-1])
-    for layer, before, after in zip(network.layers, boxes[:-1], boxes[1:], strict=True):
-        weight = layer.weight[member].detach().double()
-        fan_in = weight.shape[0]
-        norm = weight.abs().sum(dim=0).amax() if weight.numel() else weight.new_zeros(())
-        bias = layer.bias[member].detach().double().abs().amax() if layer.bias is not None else 0.0
-        magnitude_in, magnitude_out = before.magnitude, after.magnitude
-        skip_norm = 0.0
-        if layer.skip is not None:
-            skip_norm = layer.skip[member].detach().double().abs().sum(dim=0).amax()
-        elif layer.identity_skip:
-            skip_norm = 1.0
-        activated = magnitude_out + skip_norm * magnitude_in  # |act(z)| <= |h| + |skip term|
-        pre = norm * error + gamma(fan_in + 1, unit) * (norm * (magnitude_in + error) + bias)
-        slope = lipschitz(layer.activation)
-        k, constant = _activation_rounding(layer.activation)
-        new_error = slope * pre + k * unit * (activated + slope * pre + constant)
-        if layer.skip is not None or layer.identity_skip:  # the skip term's error, and the addition's rounding
-            projection = gamma(fan_in, unit) * skip_norm * (magnitude_in + error) if layer.skip is not None else 0.0
-            new_error = new_error + skip_norm * error + projection
-            new_error = new_error + unit * (magnitude_out + new_error)
+    error = 0.0
+    for layer, magnitude_in, magnitude_out in zip(constants, magnitudes[:-1], magnitudes[1:], strict=True):
+        activated = magnitude_out + layer.skip_norm * magnitude_in  # |act(z)| <= |h| + |skip term|
+        pre = layer.norm * error + gamma(layer.fan_in + 1, unit) * (layer.norm * (magnitude_in + error) + layer.bias)
+        new_error = layer.slope * pre + layer.rounding * unit * (activated + layer.slope * pre + layer.constant)
+        if layer.skip_norm:  # the skip term's error, and the addition's rounding
+            projection = gamma(layer.fan_in, unit) * layer.skip_norm * (magnitude_in + error) if layer.projected else 0.0
+            new_error += layer.skip_norm * error + projection
+            new_error += unit * (magnitude_out + new_error)
         error = new_error
     return error
 
 
-def head_error(head: Head, latent_error: th.Tensor, latent_magnitude: th.Tensor, unit: float = FLOAT32_UNIT
-               ) -> tuple[th.Tensor, th.Tensor]:  # fmt: skip
-    """(error bound, magnitude bound) of a head's Q-values from its last hidden layer's, per sample.
+def head_error(head: HeadConstants, latent_error: float, latent_magnitude: float, unit: float = FLOAT32_UNIT
+               ) -> tuple[float, float]:  # fmt: skip
+    """(error bound, magnitude bound) of a head's Q-values from its last hidden layer's.
 
     A dueling head's Q = V + A_a - agg_b A_b adds the errors of V, A_a and the baseline (a mean of n
     values rounds once more) and two roundings of magnitude at most 3 max|output|.
     """
-    weight = head.weight.detach().double()
-    fan_in, outputs = weight.shape
-    norm = weight.abs().sum(dim=0).amax() if weight.numel() else weight.new_zeros(())
-    bias = head.bias.detach().double().abs().amax()
-    magnitude = norm * latent_magnitude + bias
-    error = norm * latent_error + gamma(fan_in + 1, unit) * (norm * (latent_magnitude + latent_error) + bias)
+    magnitude = head.norm * latent_magnitude + head.bias
+    rounding = gamma(head.fan_in + 1, unit) * (head.norm * (latent_magnitude + latent_error) + head.bias)
+    error = head.norm * latent_error + rounding
     if not head.dueling:
         return error, magnitude
-    return 3 * error + gamma(outputs + 6, unit) * magnitude, 3 * magnitude
+    return 3 * error + gamma(head.outputs + 6, unit) * magnitude, 3 * magnitude
 
 
 def magnitude_product(network: NetworkLayers) -> float:

@@ -31,7 +31,7 @@ import torch as th
 
 from sb3_safedqn._checks import check_real, is_real
 from sb3_safedqn.common.safety import ThresholdRule
-from sb3_safedqn.robust.bounds import NetworkBounds, observation_box
+from sb3_safedqn.robust.bounds import Interval, NetworkBounds
 from sb3_safedqn.robust.crown import check_method
 from sb3_safedqn.robust.decision import margin_bounds
 
@@ -92,25 +92,23 @@ class WorstCaseSafety:
             self.check(q_net, rule)
         bounds = self.bounds(q_net)
         with th.no_grad():
-            x = observations.flatten(1).double()
-            infinite = th.full_like(x[0], math.inf)
-            box = observation_box(x, self.epsilon, -infinite, infinite, widen=WIDEN)
-            pairs = bounds.pair_bounds(box.lower, box.upper, th.float64, self.method, safety_only=True)
-            assert pairs.safety_value is not None
-            margins = margin_bounds(rule, pairs)
+            x = observations.flatten(1).float()
+            radius = self.epsilon + WIDEN * (1 + float(x.abs().amax()))  # the ball is not clipped: see the class docstring
+            box = Interval(x - radius, x + radius)
             offset = abs(float(rule.parameter)) if rule.kind == "fixed" else (rule.margin or 0.0)
             offset = offset if math.isfinite(offset) else 0.0
-            # The float32 network decides at the true x; its values there are within the rounding error of exact.
-            slack = 2 * bounds.rounding_error(box.lower, box.upper, offset) + 2 * bounds.bound_error(box.lower, box.upper)
-            slack = slack.unsqueeze(1)
-            margin_lower = (margins.lower - slack).to(q_safety.dtype)
-            safety_lower = (pairs.safety_value.lower - slack).to(q_safety.dtype)
-            safety_upper = (pairs.safety_value.upper + slack).to(q_safety.dtype)
-            safe = margin_lower >= 0
-            empty = ~safe.any(dim=1)
-            actions = (q_goal + q_safety).masked_fill(~safe, -math.inf).argmax(dim=1)
-            actions = th.where(empty, safety_lower.argmax(dim=1), actions)
-        return WorstCaseDecision(actions, margin_lower, safety_lower, safety_upper, safe, empty)
+            # The float32 network decides at the true x; its values there are within the rounding slack of the bounds.
+            pairs, slack = bounds.safety_bounds(box.lower, box.upper, self.method, offset)
+            assert pairs.safety_value is not None
+            margins = margin_bounds(rule, pairs)
+            margin_lower = margins.lower - slack
+            safety_lower, safety_upper = pairs.safety_value.lower - slack, pairs.safety_value.upper + slack
+            unsafe = margin_lower < 0
+            empty = unsafe.all(dim=1)
+            actions = (q_goal + q_safety).masked_fill(unsafe, -math.inf).argmax(dim=1)
+            if bool(empty.any()):
+                actions = th.where(empty, safety_lower.argmax(dim=1), actions)
+        return WorstCaseDecision(actions, margin_lower, safety_lower, safety_upper, ~unsafe, empty)
 
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "_bounds": None}  # the bounds hold the network: rebuilt where the rule is used
