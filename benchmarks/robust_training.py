@@ -6,10 +6,14 @@ the same network ([128, 64, 32]), optimizer (Adam, fused kernel) and hyperparame
 * ``SafeDQN``: plain;
 * ``SafeDQN + SA (IBP)``: ``robust=SARegularizer(0.03)`` (the default solver);
 * ``SafeDQN + SA (PGD-10)``: ``robust=SARegularizer(0.03, solver="pgd", pgd_steps=10)``;
+* ``SafeDQN + SA (CROWN-IBP)``: ``robust=SARegularizer(0.03, solver="crown-ibp", beta=(1, 1))``: beta held
+  at 1, so that every step pays for the CROWN pass, as the steps of SA-DQN's ramp do (beta falls from
+  1 to 0 over the ramp, and at 0 the step is IBP's); ``+ SA (CROWN-IBP, a quarter)``: the same on a
+  random quarter of each batch (``fraction=0.25``);
 * ``SafeDQN + adversarial``: ``robust=AdversarialTraining(PGD(0.03, steps=10))``;
 * ``SafeDQN + adversarial (PGD-5)``: ``robust=AdversarialTraining(PGD(0.03, steps=5))``, the
   configuration of ``experiments.robustness``;
-* ``DQN`` and ``RobustDQN + SA (IBP)``, for plain-DQN users.
+* ``DQN``, ``RobustDQN + SA (IBP)`` and ``RobustDQN + SA (CROWN-IBP)``, for plain-DQN users.
 
 Two settings, as in ``safedqn_learn.py``: "one-env" (``FreeFlight-v0``, batch 64, ``train_freq`` 4,
 one gradient step) and "experiments" (``FreeFlightVecEnv(16)``, batch 128, ``train_freq`` 1, two
@@ -56,6 +60,9 @@ def build(setting: str) -> dict[str, DQN]:
     robust = {
         "SafeDQN + SA (IBP)": SARegularizer(EPSILON, epsilon_schedule=None),
         "SafeDQN + SA (PGD-10)": SARegularizer(EPSILON, solver="pgd", pgd_steps=10, epsilon_schedule=None),
+        "SafeDQN + SA (CROWN-IBP)": SARegularizer(EPSILON, solver="crown-ibp", epsilon_schedule=None, beta=(1.0, 1.0)),
+        "SafeDQN + SA (CROWN-IBP, a quarter)": SARegularizer(EPSILON, solver="crown-ibp", epsilon_schedule=None,
+                                                             beta=(1.0, 1.0), fraction=0.25),  # fmt: skip
         "SafeDQN + adversarial": AdversarialTraining(PGD(EPSILON, steps=10)),
         "SafeDQN + adversarial (PGD-5)": AdversarialTraining(PGD(EPSILON, steps=5)),
     }
@@ -66,6 +73,10 @@ def build(setting: str) -> dict[str, DQN]:
     models["RobustDQN + SA (IBP)"] = RobustDQN(
         "MlpPolicy", make_env(setting), robust=SARegularizer(EPSILON, epsilon_schedule=None), **common
     )
+    models["RobustDQN + SA (CROWN-IBP)"] = RobustDQN(
+        "MlpPolicy", make_env(setting), robust=SARegularizer(EPSILON, solver="crown-ibp", epsilon_schedule=None,
+                                                             beta=(1.0, 1.0)), **common
+    )  # fmt: skip
     return models
 
 
@@ -99,10 +110,10 @@ def main() -> None:
     )
     for setting in SETTINGS if args.setting == "both" else [args.setting]:
         times = measure(setting, args.repeats, args.chunk, args.models)
-        print(f"  {setting}: {'model':<29} {'us/transition':>14} {'x SafeDQN':>10} {'x DQN':>7}")
+        print(f"  {setting}: {'model':<36} {'us/transition':>14} {'x SafeDQN':>10} {'x DQN':>7}")
         for name, value in times.items():
             print(
-                f"  {'':<{len(setting) + 1}} {name:<29} {value:>14,.0f} {value / times['SafeDQN']:>10.2f} "
+                f"  {'':<{len(setting) + 1}} {name:<36} {value:>14,.0f} {value / times['SafeDQN']:>10.2f} "
                 f"{value / times['DQN']:>7.2f}",
                 flush=True,
             )
