@@ -269,31 +269,51 @@ def test_cancelling_hidden_units_cannot_round_a_certified_action_into_another():
     assert certify(model, obs, epsilon, method="crown").all()
 
 
+def steep(model, factor):
+    with th.no_grad():  # large weights, so that float32 rounding is large enough to see
+        for parameter in model.q_net.parameters():
+            parameter.mul_(factor)
+    return model
+
+
 @pytest.mark.parametrize(
     "make",
     [
-        lambda: safe_model("mean", residual=True),
-        lambda: safe_model("margin:0.05", shared_trunk=True),
-        dqn_model,
+        lambda: steep(safe_model("mean", residual=True), 8.0),
+        lambda: steep(safe_model("margin:0.05", shared_trunk=True, activation_fn=nn.Tanh), 8.0),
+        lambda: steep(dqn_model(), 8.0),
         cancelling_dqn,
     ],
-    ids=["residual", "shared", "dqn", "cancelling"],
+    ids=["residual", "shared-tanh", "dqn", "cancelling"],
 )
-def test_the_rounding_bound_covers_the_float32_networks_actual_error(make):
+@pytest.mark.parametrize("method", ["ibp", "crown"])
+def test_rounding_aware_bounds_contain_the_float32_networks_values(make, method):
+    """With ``rounding=True`` the bounds hold for the network as float32 computes it, not only for the exact one
+    (every point sampled, the box's centres included); the exact bounds of a box of width 0 are exceeded by the
+    float32 values where rounding is large (the cancelling network), which the rounding-aware ones cover."""
     model = make()
     network = NetworkBounds(model.q_net)
     dim = model.observation_space.shape[0]
     obs = th.rand(50, dim, generator=th.Generator().manual_seed(0))
-    box = observation_box(obs, 0.05, th.zeros(dim), th.ones(dim))
-    bound = network.rounding_error(*box)
-    with th.no_grad():
-        for points in uniform_in(box, 20, th.Generator().manual_seed(1)):
-            exact = network.q_bounds(points.double(), points.double(), th.float64)  # a box of width 0: float64 values
+    if make is cancelling_dqn:
+        obs = 0.5 + 0.05 * obs  # around x = 0.53, where x + 1e6 rounds by up to 1/32
+    box = observation_box(obs, 0.02, th.zeros(dim), th.ones(dim))
+    bounds = network.q_bounds(box.lower.double(), box.upper.double(), th.float64, method, rounding=True)
+    names = ("goal", "safety") if isinstance(model, SafeDQN) else ("total",)
+
+    def float32_values(points):
+        with th.no_grad():
             if isinstance(model, SafeDQN):
                 values = model.q_net.q_values(points)
-                error = th.maximum((values.q_goal.double() - exact["goal"].lower).abs().amax(dim=-1),
-                                   (values.q_safety.double() - exact["safety"].lower).abs().amax(dim=-1))  # fmt: skip
-            else:
-                error = (model.q_net(points).double() - exact["total"].lower).abs().amax(dim=-1)
-            assert (error <= bound).all()
-    assert (bound < 1e-3).all() if make is not cancelling_dqn else (bound > 0.03).all()
+                return {"goal": values.q_goal, "safety": values.q_safety}
+            return {"total": model.q_net(points)}
+
+    for points in [obs, *uniform_in(box, 20, th.Generator().manual_seed(1))]:
+        values = float32_values(points)
+        for name in names:
+            assert bounds[name].contains(values[name].double(), 1e-12).all(), name
+    if make is cancelling_dqn:
+        exact = network.q_bounds(obs.double(), obs.double(), th.float64)["total"]
+        aware = network.q_bounds(obs.double(), obs.double(), th.float64, rounding=True)["total"]
+        values = float32_values(obs)["total"].double()
+        assert not exact.contains(values, 1e-6).all() and aware.contains(values, 1e-12).all()

@@ -77,11 +77,12 @@ def test_at_radius_zero_it_is_the_safety_rule_and_its_safe_set_shrinks_as_the_ra
     model = safe_model("mean")
     obs = np.random.default_rng(0).random((200, OBS_DIM)).astype(np.float32)
     plain = model.predict(obs, deterministic=True)[0]
-    model.robust_selection = 0.0
-    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], plain)
+    for method in ("crown", "ibp"):
+        model.robust_selection = WorstCaseSafety(0.0, method)
+        np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], plain)
     safe_sets = []
     for epsilon in (0.0, 0.01, 0.05, 0.2):
-        model.robust_selection = epsilon
+        model.robust_selection = WorstCaseSafety(epsilon, "ibp")
         safe_sets.append(model.explain(obs).worst_case_safe)
     plain_set = plain_safe_set(model, obs)
     assert not (safe_sets[0] & ~plain_set).any()  # x' is in its own ball: worst-case safe implies safe at x'
@@ -173,7 +174,7 @@ def test_it_works_on_a_trained_and_a_fine_tuned_model_and_save_load_keeps_it(tmp
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], acting)
     assert SafeDQN.load(tmp_path / "model.zip", robust_selection=None).robust_selection is None
     plain = SafeDQN.load(tmp_path / "model.zip", env=SplitRewardEnv(OBS_DIM, 3), robust_selection=0.01)
-    assert plain.robust_selection == WorstCaseSafety(0.01)
+    assert plain.robust_selection == WorstCaseSafety(0.01) == WorstCaseSafety(0.01, "crown")  # a number: CROWN
     plain.fine_tune(60, robust=SARegularizer(0.03, epsilon_schedule=None))
     plain.predict(obs, deterministic=True)
     plain.save(tmp_path / "tuned.zip")
@@ -228,9 +229,9 @@ def test_decisions_are_unchanged_by_the_rule_where_every_action_is_worst_case_sa
 
 @pytest.mark.parametrize("kwargs", [{}, {"residual": True}, {"shared_trunk": True}, {"dueling_aggregation": "max"},
                                     {"activation_fn": th.nn.Tanh}, {"net_arch": []}], ids=str)  # fmt: skip
-def test_the_rules_lean_float32_pass_is_within_its_slack_of_the_exact_bounds(kwargs):
-    """The rule's IBP pass (float32, end points) against the general one in float64: every end point is within the
-    slack it reports, and that slack covers the float32 network's own rounding as well."""
+def test_the_rules_lean_float32_pass_contains_the_rounding_aware_bounds(kwargs):
+    """The rule's IBP pass (float32, end points) against the general rounding-aware one in float64: it contains
+    it, so its own float32 arithmetic loses nothing, and its slack is the heads' decision error, twice."""
     model = safe_model("mean", **kwargs)
     with th.no_grad():  # large inputs and weights, so that the rounding is not negligible
         for parameter in model.q_net.parameters():
@@ -239,10 +240,14 @@ def test_the_rules_lean_float32_pass_is_within_its_slack_of_the_exact_bounds(kwa
     x = 100 * th.rand(7, OBS_DIM, generator=th.Generator().manual_seed(0))
     low, high = x - 0.1, x + 0.1
     lean, slack = bounds.safety_bounds(low, high)
+    aware = bounds.pair_bounds(low.double(), high.double(), th.float64, safety_only=True, rounding=True)
     exact = bounds.pair_bounds(low.double(), high.double(), th.float64, safety_only=True)
     for name in ("safety", "safety_vs_mean", "safety_value"):
-        ours, theirs = getattr(lean, name), getattr(exact, name)
-        assert (ours.lower.double() - slack / 3 <= theirs.lower).all()
-        assert (theirs.upper <= ours.upper.double() + slack / 3).all()
-        assert (ours.lower.double() - theirs.lower).abs().amax() > 0  # float32 does round here
-    assert slack >= 2 * float(bounds.rounding_error(low.double(), high.double()).amax())
+        ours, theirs, plain = getattr(lean, name), getattr(aware, name), getattr(exact, name)
+        assert (ours.lower.double() <= theirs.lower).all() and (theirs.upper <= ours.upper.double()).all(), name
+        if kwargs.get("net_arch") != []:  # the hidden layers' rounding widens them (there are none without hidden layers)
+            assert (theirs.lower < plain.lower).any(), name
+    member = bounds.safety_member
+    boxes = bounds.boxes(low.double(), high.double(), th.float64, slice(member, member + 1), rounding=True)
+    expected = 2 * float(bounds.decision_error(low, high, 0.0, boxes, slice(member, member + 1)).amax())
+    assert slack == pytest.approx(expected, rel=0.05)

@@ -41,18 +41,17 @@ from sb3_safedqn.robust.layers import (
     HeadConstants,
     Interval,
     Layer,
-    LayerConstants,
     NetworkLayers,
+    activation_rounding,
     bias_magnitude,
     cast,
     check_covered,
-    forward_error,
     gamma,
     head_constants,
     head_error,
     hidden,
-    layer_constants,
     magnitude_product,
+    output_magnitude,
     read_network,
 )
 
@@ -131,18 +130,30 @@ def _ends(lower: th.Tensor, upper: th.Tensor, signed: _Signed) -> tuple[th.Tenso
 class _Constants(NamedTuple):
     """What the rounding bounds need from the weights alone."""
 
-    layers: list[list[LayerConstants]]  # per member
     heads: dict[str, HeadConstants]
     product: float  # magnitude_product
     biases: float  # bias_magnitude
     fan_in: int  # the total fan-in of the layers and heads, plus a few operations
 
 
-class _SafetyIBP(NamedTuple):
-    """The safety trunk's layers and its head's functions (pairs, vs_mean, values side by side), split by sign."""
+class _LeanLayer(NamedTuple):
+    """One layer of the rule's lean pass: weights split by sign, and ``gamma |W|``, ``gamma |b|`` for its rounding."""
 
-    layers: list[tuple[_Signed, _Signed | None, bool, nn.Module]]  # (layer, skip projection, identity skip, activation)
+    signed: _Signed
+    rounding: _Signed  # positive: gamma |W|, bias: gamma |b| (negative unused)
+    skip: _Signed | None
+    skip_rounding: th.Tensor | None  # gamma |P|
+    identity_skip: bool
+    activation: nn.Module
+    exact: bool  # the activation is evaluated exactly (ReLU, clamps) and has non-negative outputs (ReLU)
+
+
+class _SafetyIBP(NamedTuple):
+    """The safety trunk's layers and its head's functions (pairs, vs_mean, values side by side) for the lean pass."""
+
+    layers: list[_LeanLayer]
     head: _Signed
+    head_rounding: _Signed
     sizes: tuple[int, int, int]  # the widths of the pairs, vs_mean and values blocks
     safety_head: Head
     constants: _Constants
@@ -219,7 +230,6 @@ class NetworkBounds:
                 fan_in = sum(layer.weight.shape[1] + layer.weight.shape[2] for layer in network.layers)
                 fan_in += sum(sum(head.weight.shape) for head in network.heads.values()) + 4 * self.n_actions + 16
                 constants = _Constants(
-                    [layer_constants(network, member) for member in range(network.n_members)],
                     {name: head_constants(head) for name, head in network.heads.items()},
                     magnitude_product(network),
                     bias_magnitude(network),
@@ -230,11 +240,13 @@ class NetworkBounds:
 
     # ------------------------------------------------------------------ IBP
     def boxes(self, low: th.Tensor, high: th.Tensor, dtype: th.dtype = th.float32, members: slice | None = None,
-              network: NetworkLayers | None = None) -> list[Box]:  # fmt: skip
+              network: NetworkLayers | None = None, rounding: bool = False) -> list[Box]:  # fmt: skip
         """IBP's boxes, (members, batch, d) each: the input's, then every hidden layer's output.
 
         :param members: the members to bound (default all; the safety trunk alone for the worst-case rule).
+        :param rounding: the boxes also contain the float32 network's values (each layer's rounding added).
         """
+        unit = FLOAT32_UNIT if rounding else None
         network = self.network(dtype) if network is None else network
         members = slice(0, network.n_members) if members is None else members
         count = len(range(*members.indices(network.n_members)))
@@ -243,7 +255,7 @@ class NetworkBounds:
         for layer in network.layers:
             sliced = Layer(layer.weight[members], None if layer.bias is None else layer.bias[members], layer.activation,
                            None if layer.skip is None else layer.skip[members], layer.identity_skip)  # fmt: skip
-            boxes.append(hidden(sliced, boxes[-1])[1])
+            boxes.append(hidden(sliced, boxes[-1], unit=unit)[1])
         return boxes
 
     @staticmethod
@@ -300,7 +312,7 @@ class NetworkBounds:
 
     # ------------------------------------------------------------------ CROWN
     def _crown_pairs(self, prepared: _Functions, low: th.Tensor, high: th.Tensor, dtype: th.dtype, full: bool,
-                     chosen: th.Tensor | None, safety_only: bool, values: bool) -> PairBounds:  # fmt: skip
+                     chosen: th.Tensor | None, safety_only: bool, values: bool, unit: float | None) -> PairBounds:  # fmt: skip
         """The pair bounds by CROWN (``full``) or CROWN-IBP; restricted to the rows and columns of ``chosen`` if given."""
         network, functions = prepared
         n = self.n_actions
@@ -318,8 +330,11 @@ class NetworkBounds:
             return rows[chosen], offsets[chosen]  # (batch, n, h): the chosen action's row of differences
 
         def both_signs(name: str) -> tuple[th.Tensor, th.Tensor]:
-            """Rows for the lower (first n) and upper (last n, negated) bounds; restricted: the lower at ``chosen`` only."""
+            """Rows for the lower (first n) and upper (last n, negated) bounds; restricted: the lower at ``chosen`` only;
+            for the safety head alone (the worst-case rule, which needs lower ends only): the lower ones."""
             weight, bias = functions[name]
+            if safety_only:
+                return weight.T.unsqueeze(0), bias.unsqueeze(0)
             if chosen is None:
                 return th.cat([weight.T, -weight.T]).unsqueeze(0), th.cat([bias, -bias]).unsqueeze(0)
             rows, offsets = weight.T.unsqueeze(0), bias.unsqueeze(0)
@@ -328,6 +343,8 @@ class NetworkBounds:
 
         def intervals(both: th.Tensor) -> Interval:
             """The bounds of :func:`both_signs`' rows; restricted, the lower bounds off ``chosen`` are -inf."""
+            if safety_only:
+                return Interval(both, th.full_like(both, math.inf))
             if chosen is None:
                 half = both.shape[1] // 2
                 return Interval(both[:, :half], -both[:, half:])
@@ -353,10 +370,10 @@ class NetworkBounds:
                 blocks[safety.member].append(("values", *both_signs("safety_values")))
         linear: dict[str, tuple[th.Tensor, th.Tensor]] = {}
         for member, member_blocks in blocks.items():
-            relaxations = member_bounds(network, member, box, full).relaxations
+            bounds = member_bounds(network, member, box, full, unit)
             rows = th.cat([r.expand(batch, -1, -1) for _, r, _ in member_blocks], dim=1)
             offsets = th.cat([o.expand(batch, -1) for _, _, o in member_blocks], dim=1)
-            coefficients, constant = backward(network.layers, relaxations, member, rows, offsets)
+            coefficients, constant = backward(network.layers, bounds.relaxations, member, rows, offsets, bounds.roundings)
             start = 0
             for name, block_rows, _ in member_blocks:
                 k = block_rows.shape[1]
@@ -394,7 +411,7 @@ class NetworkBounds:
     # ------------------------------------------------------------------ the public bounds
     def pair_bounds(self, low: th.Tensor, high: th.Tensor, dtype: th.dtype = th.float32, method: str = "ibp",
                     chosen: th.Tensor | None = None, beta: float = 1.0, safety_only: bool = False,
-                    values: bool = True) -> PairBounds:  # fmt: skip
+                    values: bool = True, rounding: bool = False) -> PairBounds:  # fmt: skip
         """Bounds over the boxes ``[low, high]`` (batch, *obs_shape), differentiable in the network's weights.
 
         Every difference of two actions' values of one head is an affine function of its trunk's
@@ -406,13 +423,21 @@ class NetworkBounds:
             columns (what a decision's violation needs: :class:`~sb3_safedqn.robust.DecisionBounds`);
             IBP's bounds fill the rest.
         :param beta: CROWN-IBP's mixture, ``beta * CROWN + (1 - beta) * IBP`` (in [0, 1]; 1: CROWN's alone).
-        :param safety_only: bound the safety head only (``total`` is None): what the worst-case rule needs.
+        :param safety_only: bound the safety head only (``total`` is None): what the worst-case rule needs. CROWN
+            then bounds the lower ends of Q_safety and of its vs-mean only (all the rule needs); their upper
+            ends are IBP's.
         :param values: also bound Q_safety itself (``safety_value``).
+        :param rounding: bound the network's last hidden layers as float32 computes them (each
+            layer's rounding added, per unit, from the magnitudes the bounds allow), so that the
+            bounds of the affine functions of those layers hold for the float32 network's; what the
+            heads' own arithmetic adds is :meth:`decision_error`. For certificates: certify and the
+            worst-case rule use it.
         """
-        return self._pair_bounds(low, high, dtype, method, chosen, beta, safety_only, values)[0]
+        return self._pair_bounds(low, high, dtype, method, chosen, beta, safety_only, values, rounding)[0]
 
     def _pair_bounds(self, low: th.Tensor, high: th.Tensor, dtype: th.dtype, method: str, chosen: th.Tensor | None,
-                     beta: float, safety_only: bool, values: bool) -> tuple[PairBounds, list[Box], slice]:  # fmt: skip
+                     beta: float, safety_only: bool, values: bool, rounding: bool = False
+                     ) -> tuple[PairBounds, list[Box], slice]:  # fmt: skip
         """:meth:`pair_bounds`, with IBP's boxes and the members they hold."""
         check_method(method)
         prepared = self.prepared(dtype)
@@ -420,31 +445,33 @@ class NetworkBounds:
         members = slice(0, network.n_members)
         if safety_only and self.multi_head:
             members = slice(self.safety_member, self.safety_member + 1)
-        boxes = self.boxes(low, high, dtype, members, network)
+        boxes = self.boxes(low, high, dtype, members, network, rounding)
         ibp = self._ibp_pairs(prepared, boxes[-1], safety_only, values)
         if method == "ibp" or beta == 0.0:
             return ibp, boxes, members
-        crown = self._crown_pairs(prepared, low, high, dtype, method == "crown", chosen, safety_only, values)
+        unit = FLOAT32_UNIT if rounding else None
+        crown = self._crown_pairs(prepared, low, high, dtype, method == "crown", chosen, safety_only, values, unit)
         return PairBounds(*(_tighter(c, i, beta) for c, i in zip(crown, ibp, strict=True))), boxes, members
 
     def safety_bounds(self, low: th.Tensor, high: th.Tensor, method: str = "ibp", threshold_offset: float = 0.0
                       ) -> tuple[PairBounds, float]:  # fmt: skip
-        """The safety head's pair bounds over the boxes (float64, no gradients), and the rounding slack a decision on
-        them must clear: ``2 * rounding_error + 2 * bound_error`` of the safety head and the threshold (the largest
-        over the batch).
+        """The safety head's pair bounds over the boxes for the float32 network (no gradients), and the slack a
+        decision on them must clear: what the safety head's and the threshold's own arithmetic can add, twice
+        (:meth:`decision_error`), and the bounds' own rounding (the largest over the batch).
 
-        This is what the worst-case rule computes at every decision; with IBP it takes a lean path:
-        end points and sign-split weights (cached per version of the weights), in float32, the
+        This is what the worst-case rule computes at every decision. With IBP it takes a lean path:
+        end points and sign-split weights (cached per version of the weights) in float32, the
         network's own arithmetic. An end point there is a dot product of 2n terms, within
-        gamma_{2n+1}(u) <= gamma_{n+1}(2u) of its exact value, so :func:`~.layers.forward_error` with the
-        unit 2u bounds that pass's rounding E; the slack is then 3 E: E for the pass, and 2 E for
-        the float32 network's own margin (its Q-value and its threshold) at the true observation.
+        gamma_{2n+1} (|W| |h| + |b|) of its exact value; each layer is widened by
+        gamma_{3n+4} (|W| |h| + |b|), which covers that and the float32 network's own rounding
+        (gamma_{n+1}), and the widening's arithmetic. CROWN's runs in float64 with the rounding-aware
+        bounds of :meth:`pair_bounds`, and adds :meth:`bound_error`.
         """
         with th.no_grad():
             if method == "ibp":
                 return self._safety_ibp_bounds(low.flatten(1).float(), high.flatten(1).float(), threshold_offset)
-            pairs, boxes, members = self._pair_bounds(low, high, th.float64, method, None, 1.0, True, True)
-            error = self.rounding_error(low, high, threshold_offset, boxes, members)
+            pairs, boxes, members = self._pair_bounds(low, high, th.float64, method, None, 1.0, True, True, rounding=True)
+            error = self.decision_error(low, high, threshold_offset, boxes, members)
             return pairs, float(2 * error.amax() + 2 * self.bound_error(low, high).amax())
 
     def _prepare_safety_ibp(self) -> _SafetyIBP:
@@ -454,51 +481,83 @@ class NetworkBounds:
             member = self.safety_member
             layers = []
             for layer in network.layers:
+                weight = layer.weight[member]
+                fan_in = weight.shape[0]
+                scale = gamma(3 * fan_in + 4, FLOAT32_UNIT) * (1 + 2 * gamma(fan_in + 2, FLOAT32_UNIT))
                 bias = None if layer.bias is None else layer.bias[member, 0]
+                rounding = _Signed(scale * weight.abs(), weight.new_zeros(()), None if bias is None else scale * bias.abs())
                 skip = None if layer.skip is None else _split(layer.skip[member], None)
-                layers.append((_split(layer.weight[member], bias), skip, layer.identity_skip, layer.activation))
+                skip_rounding = None if layer.skip is None else scale * layer.skip[member].abs()
+                exact = type(layer.activation) is nn.ReLU
+                layers.append(_LeanLayer(_split(weight, bias), rounding, skip, skip_rounding, layer.identity_skip,
+                                         layer.activation, exact))  # fmt: skip
             blocks = [functions[name] for name in ("safety_pairs", "safety_vs_mean", "safety_values")]
             weight, bias = th.cat([w for w, _ in blocks], dim=1), th.cat([b for _, b in blocks])
+            scale = gamma(2 * weight.shape[0] + 4, FLOAT32_UNIT) * (1 + 2 * gamma(weight.shape[0] + 2, FLOAT32_UNIT))
+            head_rounding = _Signed(scale * weight.abs(), weight.new_zeros(()), scale * bias.abs())
             sizes = tuple(w.shape[1] for w, _ in blocks)
-            prepared = _SafetyIBP(layers, _split(weight, bias), sizes, network.heads["safety"], self.constants())  # type: ignore[arg-type]
+            prepared = _SafetyIBP(layers, _split(weight, bias), head_rounding, sizes, network.heads["safety"],  # type: ignore[arg-type]
+                                  self.constants())  # fmt: skip
             self._safety_ibp = (key, prepared)
         return self._safety_ibp[1]
 
     def _safety_ibp_bounds(self, lower: th.Tensor, upper: th.Tensor, threshold_offset: float) -> tuple[PairBounds, float]:
-        """IBP of the safety head on end points (float32, (batch, n_inputs)): the bounds of :meth:`pair_bounds`
-        with ``safety_only`` and IBP, and their slack (:meth:`safety_bounds`)."""
+        """IBP of the safety head on end points (float32, (batch, n_inputs)), rounding-aware: the bounds of
+        :meth:`pair_bounds` with ``safety_only``, IBP and ``rounding``, and their slack (:meth:`safety_bounds`)."""
         prepared = self._prepare_safety_ibp()
-        smallest, largest = [lower.amin()], [upper.amax()]  # of the input, then of every layer: the magnitudes
-        for signed, skip, identity, activation in prepared.layers:
-            pre_lower, pre_upper = _ends(lower, upper, signed)
-            function = th.relu if type(activation) is nn.ReLU else activation
+        magnitude = th.maximum(lower.abs(), upper.abs())
+        for layer in prepared.layers:
+            pre_lower, pre_upper = _ends(lower, upper, layer.signed)
+            widening = th.addmm(layer.rounding.bias, magnitude, layer.rounding.positive) if layer.rounding.bias is not None \
+                else magnitude @ layer.rounding.positive  # fmt: skip
+            pre_lower.sub_(widening)
+            pre_upper.add_(widening)
+            function = th.relu if layer.exact else layer.activation
             new_lower, new_upper = function(pre_lower), function(pre_upper)
-            if skip is not None:
-                skip_lower, skip_upper = _ends(lower, upper, skip)
+            if not layer.exact:  # the activation's own rounding (k u (|f| + c), with k u <= 16 u)
+                k, constant = activation_rounding(layer.activation)
+                if k:
+                    spread = 2 * k * FLOAT32_UNIT * (th.maximum(new_lower.abs(), new_upper.abs()) + constant)
+                    new_lower, new_upper = new_lower - spread, new_upper + spread
+            if layer.skip is not None or layer.identity_skip:
+                if layer.skip is not None:
+                    skip_lower, skip_upper = _ends(lower, upper, layer.skip)
+                    skip_widening = magnitude @ layer.skip_rounding
+                    skip_lower, skip_upper = skip_lower - skip_widening, skip_upper + skip_widening
+                else:
+                    skip_lower, skip_upper = lower, upper
                 new_lower, new_upper = new_lower + skip_lower, new_upper + skip_upper
-            elif identity:
-                new_lower, new_upper = new_lower + lower, new_upper + upper
+                addition = 4 * FLOAT32_UNIT * th.maximum(new_lower.abs(), new_upper.abs())  # the addition, both passes
+                new_lower, new_upper = new_lower - addition, new_upper + addition
             lower, upper = new_lower, new_upper
-            smallest.append(lower.amin())
-            largest.append(upper.amax())
+            magnitude = upper if layer.exact and layer.skip is None and not layer.identity_skip else \
+                th.maximum(lower.abs(), upper.abs())  # fmt: skip
         head_lower, head_upper = _ends(lower, upper, prepared.head)
+        widening = th.addmm(prepared.head_rounding.bias, magnitude, prepared.head_rounding.positive)
+        head_lower.sub_(widening)
+        head_upper.add_(widening)
         n, batch = self.n_actions, lower.shape[0]
         pairs, vs_mean, values = prepared.sizes
         safety = Interval(head_lower[:, :pairs].view(batch, n, n), head_upper[:, :pairs].view(batch, n, n))
         vs_mean_interval = Interval(head_lower[:, pairs:pairs + vs_mean], head_upper[:, pairs:pairs + vs_mean])
         value = self._values_from(Interval(head_lower[:, pairs + vs_mean:], head_upper[:, pairs + vs_mean:]),
                                   prepared.safety_head)  # fmt: skip
-        magnitudes = th.maximum(-th.stack(smallest), th.stack(largest)).tolist()  # the largest |value| in each box
-        error = self._errors({self.safety_member: magnitudes}, threshold_offset, prepared.constants, 2 * FLOAT32_UNIT)
-        return PairBounds(None, safety, vs_mean_interval, value), 3 * error
+        head = prepared.constants.heads["safety"]
+        error = self._decision_error({"safety": output_magnitude(head, magnitude)}, threshold_offset, prepared.constants)
+        return PairBounds(None, safety, vs_mean_interval, value), 2 * error
 
-    def q_bounds(self, low: th.Tensor, high: th.Tensor, dtype: th.dtype = th.float32, method: str = "ibp"
-                 ) -> dict[str, Interval]:  # fmt: skip
-        """Bounds of each head's Q-values over the boxes: ``"total"``, and ``"goal"`` and ``"safety"`` for a SafeDQN."""
+    def q_bounds(self, low: th.Tensor, high: th.Tensor, dtype: th.dtype = th.float32, method: str = "ibp",
+                 rounding: bool = False) -> dict[str, Interval]:  # fmt: skip
+        """Bounds of each head's Q-values over the boxes: ``"total"``, and ``"goal"`` and ``"safety"`` for a SafeDQN.
+
+        :param rounding: the bounds hold for the float32 network's Q-values (every layer's rounding
+            and the heads' own, :meth:`decision_error`, added).
+        """
         check_method(method)
         prepared = self.prepared(dtype)
         network = prepared.network
-        latent = self.boxes(low, high, dtype, network=network)[-1]
+        unit = FLOAT32_UNIT if rounding else None
+        latent = self.boxes(low, high, dtype, network=network, rounding=rounding)[-1]
         bounds: dict[str, Interval] = {}
         heads = {"total": "q"} if not self.multi_head else {"goal": "goal", "safety": "safety"}
         box = Box.of(low.flatten(1).to(dtype), high.flatten(1).to(dtype))
@@ -508,59 +567,69 @@ class NetworkBounds:
             bounds[name] = self._values_from(_functional(Box(latent.mid[head.member], latent.rad[head.member]), weight, bias),
                                              head)  # fmt: skip
             if method != "ibp":
-                relaxations = member_bounds(network, head.member, box, method == "crown").relaxations
+                member = member_bounds(network, head.member, box, method == "crown", unit)
                 rows, offsets = th.cat([weight.T, -weight.T]).unsqueeze(0), th.cat([bias, -bias]).unsqueeze(0)
                 batch = box.mid.shape[0]
-                coefficients, constant = backward(network.layers, relaxations, head.member, rows.expand(batch, -1, -1),
-                                                  offsets.expand(batch, -1))  # fmt: skip
+                coefficients, constant = backward(network.layers, member.relaxations, head.member, rows.expand(batch, -1, -1),
+                                                  offsets.expand(batch, -1), member.roundings)  # fmt: skip
                 both = concretize(coefficients, constant, box)
                 half = both.shape[1] // 2
                 crown = self._values_from(Interval(both[:, :half], -both[:, half:]), head)
                 bounds[name] = _tighter(crown, bounds[name], 1.0)  # type: ignore[assignment]
+        if rounding:  # the heads' own arithmetic, per head (the total's sum rounds once more)
+            constants = self.constants()
+            for name, head_name in heads.items():
+                member = network.heads[head_name].member
+                magnitude = output_magnitude(constants.heads[head_name], latent.mid[member].abs() + latent.rad[member])
+                error = head_error(constants.heads[head_name], magnitude)[0]
+                bounds[name] = Interval(bounds[name].lower - error, bounds[name].upper + error)
         if self.multi_head:
-            bounds["total"] = Interval(
-                bounds["goal"].lower + bounds["safety"].lower, bounds["goal"].upper + bounds["safety"].upper
-            )
+            total = Interval(bounds["goal"].lower + bounds["safety"].lower, bounds["goal"].upper + bounds["safety"].upper)
+            if rounding:
+                spread = FLOAT32_UNIT * th.maximum(total.lower.abs(), total.upper.abs())
+                total = Interval(total.lower - spread, total.upper + spread)
+            bounds["total"] = total
         return bounds
 
     # ------------------------------------------------------------------ rounding
-    def rounding_error(self, low: th.Tensor, high: th.Tensor, threshold_offset: float = 0.0,
+    def decision_error(self, low: th.Tensor, high: th.Tensor, threshold_offset: float = 0.0,
                        boxes: list[Box] | None = None, members: slice | None = None) -> th.Tensor:  # fmt: skip
-        """How far float32 arithmetic can move any decision quantity at a point of the boxes, (batch,) float64.
+        """What the heads' own float32 arithmetic can add to any decision quantity, (batch,) float64.
 
-        A bound on |float32 value - exact value| for every Q-value of every head, every total, and
-        the threshold (``threshold_offset``: the largest |constant| its rule adds, a margin's tau or a
-        fixed threshold), at any observation in the boxes, and for a float32 IBP pass over them:
-        :func:`~sb3_safedqn.robust.layers.forward_error` from the layers' magnitudes (the largest over
-        the batch), then the heads, the dueling combination, the total's sum and the threshold's
-        arithmetic (a mean, a quantile's interpolation, max - tau), each adding its rounding. Large
-        hidden units that cancel in the output raise it, as they raise the actual rounding.
+        With the rounding-aware bounds (``rounding=True``), every affine function of the last
+        hidden layers (an action's value, a difference of two) holds for the float32 network's
+        hidden layers; its heads then round once more: the output layer (gamma_{h+1} (|W| |h| + |b|)),
+        the dueling combination, the total's sum and the threshold's arithmetic (a mean, a
+        quantile's interpolation, max - tau; ``threshold_offset``: the largest |constant| the rule
+        adds). This bounds |float32 value - exact value at the float32 hidden layers| for every Q-value,
+        total and the threshold, from the largest |value| of the last hidden layers in the boxes (the
+        largest over the batch). Large hidden units that cancel raise it, as they raise the rounding.
 
-        :param boxes: IBP's float64 boxes over ``[low, high]`` for the members ``members``, if at hand;
+        :param boxes: rounding-aware float64 boxes over ``[low, high]`` for the members ``members``, if at hand;
             with only the safety trunk's, the bound covers the safety head and the threshold.
         """
         with th.no_grad():
             if boxes is None:
-                boxes, members = self.boxes(low, high, th.float64), None
-            members = slice(0, len(self.constants().layers)) if members is None else members
-            magnitudes = [(box.mid.abs() + box.rad).flatten(1).amax(dim=1).tolist() if box.mid.shape[-1] else
-                          [0.0] * box.mid.shape[0] for box in boxes]  # fmt: skip
-            by_member = {members.start + local: [m[local] for m in magnitudes] for local in range(len(magnitudes[0]))}
-            worst = self._errors(by_member, threshold_offset)
+                boxes, members = self.boxes(low, high, th.float64, rounding=True), None
+            members = slice(0, boxes[0].mid.shape[0]) if members is None else members
+            latent = boxes[-1]
+            constants = self.constants()
+            magnitude = latent.mid.abs() + latent.rad  # (members, batch, h)
+            by_head = {}
+            for name, member in self._head_members.items():
+                if members.start <= member < members.stop:
+                    by_head[name] = output_magnitude(constants.heads[name], magnitude[member - members.start])
+            worst = self._decision_error(by_head, threshold_offset, constants)
             return th.full((low.shape[0],), worst, dtype=th.float64, device=low.device)
 
-    def _errors(self, magnitudes_by_member: dict[int, list[float]], threshold_offset: float,
-                constants: _Constants | None = None, unit: float = FLOAT32_UNIT) -> float:  # fmt: skip
-        """The rounding bound of :meth:`rounding_error` from the members' magnitudes (input, then every layer)."""
+    def _decision_error(self, magnitudes: dict[str, float], threshold_offset: float, constants: _Constants | None = None
+                        ) -> float:  # fmt: skip
+        """:meth:`decision_error` from the heads' :func:`~.layers.output_magnitude` (by head name)."""
         constants = self.constants() if constants is None else constants
-        n = self.n_actions
+        unit, n = FLOAT32_UNIT, self.n_actions
         errors, sizes = {}, {}
-        for name, head in constants.heads.items():
-            along = magnitudes_by_member.get(self._head_members[name])
-            if along is None:  # this head's trunk was not bounded: the bound covers the others
-                continue
-            latent_error = forward_error(constants.layers[self._head_members[name]], along, unit)
-            errors[name], sizes[name] = head_error(head, latent_error, along[-1], unit)
+        for name, magnitude in magnitudes.items():
+            errors[name], sizes[name] = head_error(constants.heads[name], magnitude, unit)
         if not self.multi_head:
             return errors["q"]
         safety = errors["safety"]

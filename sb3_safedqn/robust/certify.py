@@ -37,11 +37,12 @@ def certify(
     mapped through its ``VecNormalize`` / ``VecFrameStack`` (as :class:`~sb3_safedqn.attacks.VecAttack`
     clips). The action is the model's deterministic one (for a SafeDQN, the safety rule's, with the
     threshold bounded too: docs/robustness.md). Sound: a certified decision cannot be flipped by
-    any attack in the ball, in exact arithmetic and for the float32 network the model acts with:
-    the violation's bound (float64, over a box widened by :data:`WIDEN`) must lie below minus twice
-    the largest float32 rounding error any decision quantity can have in the box, bounded from the
-    layers' magnitudes (:meth:`~sb3_safedqn.robust.NetworkBounds.rounding_error`), so that large
-    hidden units that cancel cannot round a certified action into another. Not complete: an
+    any attack in the ball, for the float32 network the model acts with: the violation is bounded
+    (in float64, over a box widened by :data:`WIDEN`) for the network as float32 computes it, with
+    every layer's rounding, per unit and from the magnitudes the bounds allow, inside the bounds
+    (``rounding=True``), and must lie below minus twice what the heads' own arithmetic can add
+    (:meth:`~sb3_safedqn.robust.NetworkBounds.decision_error`) and the float64 bound's rounding. So
+    large hidden units that cancel cannot round a certified action into another. Not complete: an
     uncertified decision may still be robust.
 
     :param model: a DQN (or RobustDQN, or another DQN subclass with an MLP ``q_net``) or a SafeDQN.
@@ -84,9 +85,9 @@ def certify(
                 *(th.as_tensor(np.asarray(b, np.float64), device=device) for b in (low, high)),
                 widen=WIDEN,
             )
-            violation = decision.violation_bound(box, clean, dtype=th.float64, method=method)
+            violation = decision.violation_bound(box, clean, dtype=th.float64, method=method, rounding=True)
             network = decision.network
-            slack = 2 * network.rounding_error(box.lower, box.upper, decision.threshold_offset)
+            slack = 2 * network.decision_error(box.lower, box.upper, decision.threshold_offset)
             certified = violation < -(slack + 2 * network.bound_error(box.lower, box.upper))
     finally:
         policy.set_training_mode(was_training)

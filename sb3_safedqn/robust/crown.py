@@ -36,7 +36,7 @@ from typing import NamedTuple
 import torch as th
 from torch import nn
 
-from sb3_safedqn.robust.layers import Box, Layer, NetworkLayers, activate, affine
+from sb3_safedqn.robust.layers import Box, Layer, NetworkLayers, Rounding, activate, affine, post_rounding, pre_rounding
 
 #: The bound methods: interval bound propagation, CROWN, and CROWN-IBP (IBP's intermediate bounds, CROWN's last pass).
 BOUND_METHODS = ("ibp", "crown", "crown-ibp")
@@ -169,7 +169,7 @@ def relax(activation: nn.Module, lower: th.Tensor, upper: th.Tensor) -> Relaxati
 
 
 def backward(layers: list[Layer], relaxations: list[Relaxation], member: int, coefficients: th.Tensor,
-             offset: th.Tensor) -> tuple[th.Tensor, th.Tensor]:  # fmt: skip
+             offset: th.Tensor, roundings: list[Rounding] | None = None) -> tuple[th.Tensor, th.Tensor]:  # fmt: skip
     """Push the linear lower bound ``coefficients @ h_last + offset`` back to the input: ``(A, c)`` with ``A x + c``.
 
     :param layers: the layers from the input up to the one whose output ``coefficients`` weigh.
@@ -177,16 +177,27 @@ def backward(layers: list[Layer], relaxations: list[Relaxation], member: int, co
     :param member: the member whose weights to use.
     :param coefficients: (batch, k, h_last), one row per bounded function.
     :param offset: (batch, k).
+    :param roundings: the layers' :class:`~sb3_safedqn.robust.layers.Rounding`: the bound then holds for the
+        network as float arithmetic computes it, each rounding e entering as a term of magnitude at
+        most |coefficient| e (subtracted); the relaxations must then hold on the rounding-aware boxes.
     :return: (batch, k, n_inputs) and (batch, k): for every x in the box the functions are >= ``A x + c``.
     """
-    for layer, relaxation in zip(reversed(layers), reversed(relaxations), strict=True):
+    steps = zip(reversed(layers), reversed(relaxations), reversed(roundings) if roundings else [None] * len(layers),
+                strict=True)  # fmt: skip
+    for layer, relaxation, rounding in steps:
+        if rounding is not None and rounding.post is not None:  # what rounding adds to the layer's output
+            offset = offset - (coefficients.abs() * rounding.post.unsqueeze(1)).sum(dim=-1)
         positive = th.relu(coefficients)  # relu and a subtraction: cheaper to differentiate than two clamps
-        negative = coefficients - positive
-        through = positive * relaxation.lower_slope.unsqueeze(1) + negative * relaxation.upper_slope.unsqueeze(1)
-        for side, intercept in ((positive, relaxation.lower_intercept), (negative, relaxation.upper_intercept)):
-            if intercept is not None:
-                offset = offset + (side * intercept.unsqueeze(1)).sum(dim=-1)
+        # positive * lower_slope + negative * upper_slope, with negative = coefficients - positive
+        through = coefficients * relaxation.upper_slope.unsqueeze(1)
+        through = through + positive * (relaxation.lower_slope - relaxation.upper_slope).unsqueeze(1)
+        if relaxation.lower_intercept is not None:
+            offset = offset + (positive * relaxation.lower_intercept.unsqueeze(1)).sum(dim=-1)
+        if relaxation.upper_intercept is not None:
+            offset = offset + ((coefficients - positive) * relaxation.upper_intercept.unsqueeze(1)).sum(dim=-1)
         weight = layer.weight[member]
+        if rounding is not None:  # what rounding adds to the pre-activation
+            offset = offset - (through.abs() * rounding.pre.unsqueeze(1)).sum(dim=-1)
         if layer.bias is not None:
             offset = offset + through @ layer.bias[member, 0]
         previous = through @ weight.T
@@ -208,34 +219,44 @@ def concretize(coefficients: th.Tensor, offset: th.Tensor, box: Box) -> th.Tenso
 
 
 class MemberBounds(NamedTuple):
-    """One member's relaxations and output boxes (the input box first), from :func:`member_bounds`."""
+    """One member's relaxations, output boxes (the input box first) and roundings, from :func:`member_bounds`."""
 
     relaxations: list[Relaxation]
     boxes: list[Box]
+    roundings: list[Rounding] | None
 
 
-def member_bounds(network: NetworkLayers, member: int, box: Box, full: bool) -> MemberBounds:
+def member_bounds(network: NetworkLayers, member: int, box: Box, full: bool, unit: float | None = None) -> MemberBounds:
     """Every layer's relaxation for one member over the input box (batch, n), and the layers' output boxes.
 
     The pre-activation bounds are IBP's, intersected (``full``) with CROWN's own backward bounds
     from the layers below: CROWN with ``full``, CROWN-IBP's relaxations without.
+
+    :param unit: bound the network as arithmetic of this unit roundoff computes it (each layer's
+        :class:`~sb3_safedqn.robust.layers.Rounding` in the boxes and, through ``roundings``, in the backward passes).
     """
     relaxations: list[Relaxation] = []
+    roundings: list[Rounding] | None = [] if unit is not None else None
     boxes = [box]
     for index, layer in enumerate(network.layers):
         weight = layer.weight[member]
         bias = None if layer.bias is None else layer.bias[member, 0]
         pre = affine(boxes[-1], weight, bias)
+        pre_error = None if unit is None else pre_rounding(layer, boxes[-1], unit, member)
+        if pre_error is not None:
+            pre = Box(pre.mid, pre.rad + pre_error)
         if full and index > 0:  # the first layer is affine in the input, where IBP is exact
             batch, n_out = pre.mid.shape
             rows = th.cat([weight.T, -weight.T]).unsqueeze(0).expand(batch, -1, -1)
             offsets = th.zeros(batch, 2 * n_out, dtype=pre.mid.dtype, device=pre.mid.device)
             if bias is not None:
                 offsets = offsets + th.cat([bias, -bias])
-            lowers = concretize(*backward(network.layers[:index], relaxations, member, rows, offsets), box)
-            lower = th.maximum(pre.lower, lowers[:, :n_out])
-            upper = th.minimum(pre.upper, -lowers[:, n_out:])
-            upper = th.maximum(upper, lower)  # both are sound: they can cross only by rounding
+            lowers = concretize(*backward(network.layers[:index], relaxations, member, rows, offsets, roundings), box)
+            lower, upper = lowers[:, :n_out], -lowers[:, n_out:]
+            if pre_error is not None:
+                lower, upper = lower - pre_error, upper + pre_error
+            lower = th.maximum(pre.lower, lower)
+            upper = th.maximum(th.minimum(pre.upper, upper), lower)  # both are sound: they can cross only by rounding
             pre = Box.of(lower, upper)
         relaxations.append(relax(layer.activation, pre.lower, pre.upper))
         out = activate(layer.activation, pre)
@@ -244,5 +265,10 @@ def member_bounds(network: NetworkLayers, member: int, box: Box, full: bool) -> 
             out = Box(out.mid + projected.mid, out.rad + projected.rad)
         elif layer.identity_skip:
             out = Box(out.mid + boxes[-1].mid, out.rad + boxes[-1].rad)
+        if unit is not None and roundings is not None and pre_error is not None:
+            post = post_rounding(layer, boxes[-1], pre, out, unit, member)
+            roundings.append(Rounding(pre_error, post))
+            if post is not None:
+                out = Box(out.mid, out.rad + post)
         boxes.append(out)
-    return MemberBounds(relaxations, boxes)
+    return MemberBounds(relaxations, boxes, roundings)

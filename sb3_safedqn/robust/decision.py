@@ -137,7 +137,7 @@ class DecisionBounds:
 
     # ------------------------------------------------------------------ bounds over boxes
     def violation_bound(self, box: Interval, clean: CleanDecision, dtype: th.dtype = th.float32, method: str = "ibp",
-                        beta: float = 1.0) -> th.Tensor:  # fmt: skip
+                        beta: float = 1.0, rounding: bool = False) -> th.Tensor:  # fmt: skip
         """An upper bound of R over the boxes of observations, (batch,): differentiable in the weights.
 
         :param method: ``"ibp"``, ``"crown"`` or ``"crown-ibp"`` (:class:`~sb3_safedqn.robust.NetworkBounds`).
@@ -145,12 +145,15 @@ class DecisionBounds:
             a*), which is all R needs, except for the median and quantile rules, whose threshold
             depends on every difference.
         :param beta: CROWN-IBP's mixture with IBP (1: CROWN's bound alone).
+        :param rounding: bound the float32 network's hidden layers (:meth:`~sb3_safedqn.robust.NetworkBounds.pair_bounds`);
+            the heads' own rounding is then :meth:`~sb3_safedqn.robust.NetworkBounds.decision_error`.
         """
         rule = self.rule
         restrict = rule is None or rule.kind not in ("median", "quantile")
         chosen_actions = clean.actions if method != "ibp" and restrict else None
         fixed = rule is not None and rule.kind == "fixed"
-        pairs = self.network.pair_bounds(box.lower, box.upper, dtype, method, chosen_actions, beta, values=fixed)
+        pairs = self.network.pair_bounds(box.lower, box.upper, dtype, method, chosen_actions, beta, values=fixed,
+                                         rounding=rounding)  # fmt: skip
         assert pairs.total is not None
         chosen = clean.actions.view(-1, 1)
         n = pairs.total.upper.shape[-1]

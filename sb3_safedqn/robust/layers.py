@@ -3,9 +3,9 @@
 :class:`NetworkLayers` reads SB3's ``QNetwork`` (an ``nn.Sequential`` MLP) and SafeDQN's
 ``SafeQNetwork`` (stacked members, residual layers, two dueling heads) into one description: a list
 of :class:`Layer` with weights stacked over the networks' members, and the heads' output layers.
-Interval bound propagation (IBP, here) and CROWN (:mod:`sb3_safedqn.robust.crown`) both work on it,
-and so does :func:`forward_error`, the bound on what float32 rounding can change in the network's
-outputs, from the magnitudes of its layers.
+Interval bound propagation (IBP, here) and CROWN (:mod:`sb3_safedqn.robust.crown`) both work on it.
+Both can also bound the network as float32 arithmetic computes it, by adding each layer's rounding
+(:class:`Rounding`, per unit, from the magnitudes the bounds allow) to its bounds.
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ MONOTONE_ACTIVATIONS: tuple[type[nn.Module], ...] = (
 #: Unit roundoff of float32 and float64.
 FLOAT32_UNIT, FLOAT64_UNIT = 2.0**-24, 2.0**-53
 
-_SELU_SLOPE = 1.0507009873554805 * 1.6732632423543772  # SELU's largest slope, just below 0
 
 
 class Interval(NamedTuple):
@@ -117,22 +116,7 @@ def check_activation(activation: nn.Module, where: str) -> None:
         )
 
 
-def lipschitz(activation: nn.Module) -> float:
-    """The largest slope of a covered activation."""
-    if isinstance(activation, nn.LeakyReLU):
-        return max(1.0, float(activation.negative_slope))
-    if isinstance(activation, nn.ELU):
-        return max(1.0, float(activation.alpha))
-    if isinstance(activation, nn.SELU):
-        return _SELU_SLOPE
-    if isinstance(activation, nn.Sigmoid):
-        return 0.25
-    if isinstance(activation, nn.Hardsigmoid):
-        return 1.0 / 6.0
-    return 1.0
-
-
-def _activation_rounding(activation: nn.Module) -> tuple[float, float]:
+def activation_rounding(activation: nn.Module) -> tuple[float, float]:
     """(k, c): evaluating the activation in floating point adds at most ``k * unit * (|output| + c)``.
 
     Clamps and ReLU are exact; a multiplication rounds once; the transcendental ones (exp, expm1,
@@ -251,111 +235,118 @@ def activate(activation: nn.Module, box: Box) -> Box:
     return Box((upper + lower) / 2, (upper - lower) / 2)
 
 
-def hidden(layer: Layer, box: Box, pre: Box | None = None, member: int | None = None) -> tuple[Box, Box]:
-    """(pre-activation box, output box) of one layer, for every member (box (members, batch, in)) or one.
+class Rounding(NamedTuple):
+    """Per-unit bounds of what floating-point rounding adds in one layer (same shape as its boxes).
 
-    :param pre: a (tighter) pre-activation box to use instead of IBP's.
-    :param member: compute this member alone (box (batch, in)).
+    ``pre``: |fl(z) - z| for the pre-activation z = h W + b of a float input h, at most
+    gamma_{n+1} (|h| |W| + |b|) (Higham, "Accuracy and Stability of Numerical Algorithms", ch. 3: a
+    dot product of n terms plus a bias, in any summation order). ``post``: what the activation's own
+    evaluation, a residual skip's product and the addition add to the layer's output.
     """
-    weight, bias, skip = layer.weight, layer.bias, layer.skip
-    if member is not None:
-        weight, bias = weight[member], None if bias is None else bias[member, 0]
-        skip = None if skip is None else skip[member]
-    pre = affine(box, weight, bias) if pre is None else pre
+
+    pre: th.Tensor
+    post: th.Tensor | None  # None: nothing (an exact activation such as ReLU, and no skip)
+
+
+def _member_weights(layer: Layer, member: int | None) -> tuple[th.Tensor, th.Tensor | None, th.Tensor | None]:
+    if member is None:
+        return layer.weight, layer.bias, layer.skip
+    return layer.weight[member], None if layer.bias is None else layer.bias[member, 0], (
+        None if layer.skip is None else layer.skip[member])  # fmt: skip
+
+
+def _abs_product(magnitude: th.Tensor, weight: th.Tensor) -> th.Tensor:
+    return th.bmm(magnitude, weight.abs()) if weight.dim() == 3 else magnitude @ weight.abs()
+
+
+def pre_rounding(layer: Layer, box: Box, unit: float, member: int | None = None) -> th.Tensor:
+    """:class:`Rounding`'s ``pre`` of a layer at float inputs in ``box``: gamma_{n+1} (|h| |W| + |b|)."""
+    weight, bias, _ = _member_weights(layer, member)
+    product = _abs_product(box.mid.abs() + box.rad, weight)
+    return gamma(weight.shape[-2] + 1, unit) * (product if bias is None else product + bias.abs())
+
+
+def post_rounding(layer: Layer, box: Box, pre: Box, out: Box, unit: float, member: int | None = None
+                  ) -> th.Tensor | None:  # fmt: skip
+    """:class:`Rounding`'s ``post``: the activation's evaluation on ``pre``, and a skip's product and addition (``out``:
+    the layer's output box before this rounding); None when there is none."""
+    weight, _, skip = _member_weights(layer, member)
+    k, constant = activation_rounding(layer.activation)
+    post = None
+    if k:
+        activated = activate(layer.activation, pre)
+        post = k * unit * (activated.mid.abs() + activated.rad + constant)
+    if skip is not None:
+        projected = gamma(weight.shape[-2], unit) * _abs_product(box.mid.abs() + box.rad, skip)
+        post = projected if post is None else post + projected
+    if skip is not None or layer.identity_skip:
+        addition = unit * (out.mid.abs() + out.rad)
+        post = addition if post is None else post + addition
+    return post
+
+
+def hidden(layer: Layer, box: Box, pre: Box | None = None, member: int | None = None, unit: float | None = None
+           ) -> tuple[Box, Box, Rounding | None]:  # fmt: skip
+    """(pre-activation box, output box, rounding) of one layer, for every member (box (members, batch, in)) or one.
+
+    :param pre: a (tighter) pre-activation box to use instead of IBP's (including its rounding already).
+    :param member: compute this member alone (box (batch, in)).
+    :param unit: the unit roundoff of the network's arithmetic: the boxes then also contain the values
+        that arithmetic computes at float inputs in ``box`` (each layer's :class:`Rounding` added);
+        None: the exact network's values only.
+    """
+    weight, bias, skip = _member_weights(layer, member)
+    rounding_pre = None if unit is None else pre_rounding(layer, box, unit, member)
+    if pre is None:
+        pre = affine(box, weight, bias)
+        if rounding_pre is not None:
+            pre = Box(pre.mid, pre.rad + rounding_pre)
     out = activate(layer.activation, pre)
     if skip is not None:
         projected = affine(box, skip, None)
         out = Box(out.mid + projected.mid, out.rad + projected.rad)
     elif layer.identity_skip:
         out = Box(out.mid + box.mid, out.rad + box.rad)
-    return pre, out
+    if unit is None or rounding_pre is None:
+        return pre, out, None
+    post = post_rounding(layer, box, pre, out, unit, member)
+    return pre, out if post is None else Box(out.mid, out.rad + post), Rounding(rounding_pre, post)
 
 
-# ----------------------------------------------------------------------------- rounding
-class LayerConstants(NamedTuple):
-    """What a layer's rounding bound needs from its weights (one member): see :func:`forward_error`."""
-
-    fan_in: int
-    norm: float  # largest column sum of |W|
-    bias: float  # largest |b|
-    skip_norm: float  # largest column sum of |P| (1 for an identity skip, 0 for none)
-    projected: bool  # the skip is a projection (which rounds)
-    slope: float  # the activation's largest slope
-    rounding: float  # the activation's rounding, k in k * unit * (|output| + constant)
-    constant: float
-
-
+# ----------------------------------------------------------------------------- rounding in the heads
 class HeadConstants(NamedTuple):
-    """What a head's rounding bound needs from its output layer."""
+    """What a head's rounding bound needs from its output layer: its shape and |W|, |b| (float64)."""
 
     fan_in: int
     outputs: int
-    norm: float
-    bias: float
+    abs_weight: th.Tensor  # (h, outputs)
+    abs_bias: th.Tensor  # (outputs,)
     dueling: bool
-
-
-def _column_norm(weight: th.Tensor) -> float:
-    return float(weight.detach().abs().sum(dim=-2).amax()) if weight.numel() else 0.0
-
-
-def layer_constants(network: NetworkLayers, member: int) -> list[LayerConstants]:
-    """Every hidden layer's :class:`LayerConstants` for one member."""
-    constants = []
-    for layer in network.layers:
-        weight = layer.weight[member]
-        bias = float(layer.bias[member].detach().abs().amax()) if layer.bias is not None and layer.bias.numel() else 0.0
-        skip = _column_norm(layer.skip[member]) if layer.skip is not None else 1.0 if layer.identity_skip else 0.0
-        k, c = _activation_rounding(layer.activation)
-        constants.append(LayerConstants(weight.shape[0], _column_norm(weight), bias, skip, layer.skip is not None,
-                                        lipschitz(layer.activation), k, c))  # fmt: skip
-    return constants
 
 
 def head_constants(head: Head) -> HeadConstants:
     fan_in, outputs = head.weight.shape
-    bias = float(head.bias.detach().abs().amax()) if head.bias.numel() else 0.0
-    return HeadConstants(fan_in, outputs, _column_norm(head.weight), bias, head.dueling)
+    return HeadConstants(fan_in, outputs, head.weight.detach().double().abs(), head.bias.detach().double().abs(),
+                         head.dueling)  # fmt: skip
 
 
-def forward_error(constants: list[LayerConstants], magnitudes: list[float], unit: float = FLOAT32_UNIT) -> float:
-    """A bound on how far the float network's last hidden layer can be from its exact value.
+def output_magnitude(head: HeadConstants, latent_magnitude: th.Tensor) -> float:
+    """The largest ``sum_i |W_ik| |h_i| + |b_k|`` over outputs k and batch, for |h| <= ``latent_magnitude`` (batch, h)."""
+    if not head.outputs:
+        return 0.0
+    return float((latent_magnitude.detach().double() @ head.abs_weight + head.abs_bias).amax())
 
-    Forward error analysis of each layer (Higham, "Accuracy and Stability of Numerical Algorithms",
-    ch. 3): a dot product of n terms plus a bias, in any summation order, is within
-    gamma_{n+1} (|W| |h| + |b|) of the exact one, an activation with slope at most L passes an input
-    error on times L and adds its own rounding, and a skip adds its term's. Bounded by the layers'
-    magnitudes: the largest column sum of |W|, the largest |b|, and the largest |h| that IBP allows
-    over the box. This holds at any point of the box, and for an IBP pass over it too (its centres
-    and radii have the same magnitudes): a bound that cancellations inside the network cannot fool.
 
-    :param constants: the layers' :func:`layer_constants`.
-    :param magnitudes: the largest |value| of the input, then of every layer's output, over the box.
-    :param unit: the unit roundoff of the arithmetic (float32's by default).
+def head_error(head: HeadConstants, magnitude: float, unit: float = FLOAT32_UNIT) -> tuple[float, float]:
+    """(error bound, magnitude bound) of a head's float Q-values at a float last hidden layer, against the exact
+    Q-values of that same hidden layer; ``magnitude`` is :func:`output_magnitude` there.
+
+    The output layer rounds by at most gamma_{h+1} (|W| |h| + |b|); a dueling head's Q = V + A_a -
+    agg_b A_b adds the errors of V, A_a and the baseline (a mean of n values rounds once more) and
+    two roundings of magnitude at most 3 max|output|. The hidden layers' rounding is not here: the
+    rounding-aware bounds (``rounding=True``) contain the float hidden layers already.
     """
-    error = 0.0
-    for layer, magnitude_in, magnitude_out in zip(constants, magnitudes[:-1], magnitudes[1:], strict=True):
-        activated = magnitude_out + layer.skip_norm * magnitude_in  # |act(z)| <= |h| + |skip term|
-        pre = layer.norm * error + gamma(layer.fan_in + 1, unit) * (layer.norm * (magnitude_in + error) + layer.bias)
-        new_error = layer.slope * pre + layer.rounding * unit * (activated + layer.slope * pre + layer.constant)
-        if layer.skip_norm:  # the skip term's error, and the addition's rounding
-            projection = gamma(layer.fan_in, unit) * layer.skip_norm * (magnitude_in + error) if layer.projected else 0.0
-            new_error += layer.skip_norm * error + projection
-            new_error += unit * (magnitude_out + new_error)
-        error = new_error
-    return error
-
-
-def head_error(head: HeadConstants, latent_error: float, latent_magnitude: float, unit: float = FLOAT32_UNIT
-               ) -> tuple[float, float]:  # fmt: skip
-    """(error bound, magnitude bound) of a head's Q-values from its last hidden layer's.
-
-    A dueling head's Q = V + A_a - agg_b A_b adds the errors of V, A_a and the baseline (a mean of n
-    values rounds once more) and two roundings of magnitude at most 3 max|output|.
-    """
-    magnitude = head.norm * latent_magnitude + head.bias
-    rounding = gamma(head.fan_in + 1, unit) * (head.norm * (latent_magnitude + latent_error) + head.bias)
-    error = head.norm * latent_error + rounding
+    error = gamma(head.fan_in + 1, unit) * magnitude
     if not head.dueling:
         return error, magnitude
     return 3 * error + gamma(head.outputs + 6, unit) * magnitude, 3 * magnitude

@@ -60,11 +60,14 @@ class WorstCaseSafety:
     reach, whatever wrappers clip, so the rule needs no env and is sound under any of them.
 
     :param epsilon: the l-inf radius, >= 0 (0: the plain rule, up to the rounding slack).
-    :param method: ``"ibp"`` (interval bounds, cheap) or ``"crown"`` (tighter, costlier);
-        ``"crown-ibp"`` is accepted too.
+    :param method: ``"crown"`` (default: backward linear relaxations, tight enough for naturally
+        trained networks, about 10x a plain decision for one observation), or ``"ibp"`` (interval
+        bounds, about 2.3x: on a naturally trained network they are often too loose to keep any
+        action worst-case safe, so the rule falls back everywhere; fit for networks trained with
+        interval bounds); ``"crown-ibp"`` is accepted too. docs/robustness.md has the measurements.
     """
 
-    def __init__(self, epsilon: float, method: str = "ibp") -> None:
+    def __init__(self, epsilon: float, method: str = "crown") -> None:
         self.epsilon = check_real(epsilon, "epsilon", low=0.0, meaning="the l-inf radius of the worst-case rule")
         self.method = check_method(method)
         self._bounds: NetworkBounds | None = None
@@ -124,12 +127,12 @@ class WorstCaseSafety:
 
 
 def check_robust_selection(value: Any) -> WorstCaseSafety | None:
-    """``robust_selection`` as a rule: None, a radius (IBP), or a :class:`WorstCaseSafety`; else a TypeError."""
+    """``robust_selection`` as a rule: None, a radius (CROWN bounds), or a :class:`WorstCaseSafety`; else a TypeError."""
     if value is None or isinstance(value, WorstCaseSafety):
         return value
     if is_real(value):
         return WorstCaseSafety(float(value))
     raise TypeError(
-        f"robust_selection must be None, an l-inf radius (a number >= 0, bounded with IBP) or an "
+        f"robust_selection must be None, an l-inf radius (a number >= 0, bounded with CROWN) or an "
         f"sb3_safedqn.robust.WorstCaseSafety(epsilon, method), got {value!r}"
     )

@@ -126,9 +126,9 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         None (default) trains as before. See docs/robustness.md.
     :param robust_selection: act by the worst-case safety rule: an action counts as safe only if a
         sound lower bound of its safety margin over the l-inf ball of this radius (in the units the
-        model sees, after ``VecNormalize``) clears 0 (a number: IBP bounds; or a
-        :class:`~sb3_safedqn.robust.WorstCaseSafety` with ``method="crown"``). None (default): the
-        safety rule itself. It needs no retraining, and can be set on a trained model
+        model sees, after ``VecNormalize``) clears 0 (a number: CROWN bounds; or a
+        :class:`~sb3_safedqn.robust.WorstCaseSafety`, for instance with the cheaper ``method="ibp"``).
+        None (default): the safety rule itself. It needs no retraining, and can be set on a trained model
         (``model.robust_selection = 0.01``, or ``SafeDQN.load(path, robust_selection=0.01)``); see
         docs/robustness.md.
 
