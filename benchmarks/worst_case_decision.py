@@ -5,12 +5,16 @@ trunks; the weights of ``--model``, a trained checkpoint, if given, else fresh o
 the cost does not depend on the weights) and on FreeFlight observations:
 
 * **per decision**: ``model.predict(obs, deterministic=True)`` with the plain safety rule, and with
-  ``robust_selection`` at epsilon 0.01 by IBP and by CROWN, for one observation (acting in one env)
+  ``robust_selection`` at epsilon 0.01 by IBP, CROWN-IBP and CROWN, for one observation (acting in one env)
   and for a batch of 50 (evaluation's); the ratio to the plain decision is the issue's measure
   (target <= 3x);
 * **per bound**: ``certify`` on 128 observations (float64, the certificate) by IBP and by CROWN, and
   the training bound of ``SARegularizer`` on a batch of 128 (float32, forward and backward through
-  the violation bound), by IBP, CROWN-IBP and CROWN.
+  the violation bound), by IBP, CROWN-IBP and CROWN;
+* **what the bounds buy** (with ``--model``, a trained network): on the model's own decisions (20
+  clean episodes' first 15 steps), at epsilon 0.003, 0.01 and 0.03 (2.4, 8 and 24 px), the fraction
+  certified, and with the worst-case rule the mean size of the worst-case safe set against the
+  safety rule's, the share of decisions where it is empty, and the share whose action changes.
 
 Each candidate runs ``--calls`` times per measurement, the candidates take turns for ``--repeats``
 rounds, and the medians of wall time per call are printed with their ratios.
@@ -73,6 +77,7 @@ def load(path: str | None) -> SafeDQN:
 
 def decisions(model: SafeDQN, repeats: int, calls: int) -> None:
     rules = {"plain": None, "worst-case, IBP": WorstCaseSafety(EPSILON, "ibp"),
+             "worst-case, CROWN-IBP": WorstCaseSafety(EPSILON, "crown-ibp"),
              "worst-case, CROWN": WorstCaseSafety(EPSILON, "crown")}  # fmt: skip
     for batch in (1, 50):
         obs = observations(batch)
@@ -121,6 +126,31 @@ def bounds(model: SafeDQN, repeats: int, calls: int) -> None:
         print(f"  {'':<56} {name:<10} {seconds * 1e3:>9,.2f} {seconds / times['ibp']:>7.2f}", flush=True)
 
 
+def tightness(model: SafeDQN) -> None:
+    env = FreeFlightVecEnv(20, n_routes=10, relative_positions=True)
+    env.seed(5)
+    obs, seen = env.reset(), []
+    for _ in range(15):
+        seen.append(obs)
+        obs, *_ = env.step(model.predict(obs, deterministic=True)[0])
+    batch = np.concatenate(seen).astype(np.float32)
+    plain = model.predict(batch, deterministic=True)[0]
+    print(f"  what the bounds buy, on {len(batch)} of the model's own decisions:")
+    print(f"  {'epsilon':<16} {'method':<10} {'certified':>9} {'safe set':>14} {'empty':>7} {'changed':>8}")
+    for epsilon in (0.003, 0.01, 0.03):
+        for method in ("ibp", "crown-ibp", "crown"):
+            certified = certify(model, batch, epsilon, method=method).mean()
+            model.robust_selection = WorstCaseSafety(epsilon, method)
+            explanation = model.explain(batch)
+            safe, plain_safe = explanation.worst_case_safe.sum(axis=1).mean(), explanation.safe_actions.sum(axis=1).mean()
+            empty = (~explanation.worst_case_safe.any(axis=1)).mean()
+            changed = (explanation.action != plain).mean()
+            sets = f"{safe:.2f} of {plain_safe:.2f}"
+            print(f"  {f'{epsilon} ({epsilon * 800:g} px)':<16} {method:<10} {100 * certified:>8.1f}% {sets:>14} "
+                  f"{100 * empty:>6.1f}% {100 * changed:>7.1f}%", flush=True)  # fmt: skip
+    model.robust_selection = None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
@@ -134,6 +164,8 @@ def main() -> None:
     print(f"  model: {args.model or 'fresh SafeDQN-X weights'}, threshold {model.safety_threshold!r}")
     decisions(model, args.repeats, args.calls)
     bounds(model, args.repeats, args.calls)
+    if args.model:
+        tightness(model)
 
 
 if __name__ == "__main__":

@@ -1,16 +1,28 @@
-"""Harden SafeDQN-X against observation attacks: train it plainly and with SA-DQN's regulariser, then attack both.
+"""Harden SafeDQN-X against observation attacks, then attack every version: plain, defended, and with the worst-case rule.
 
-Both models train with the experiments' settings (hyperparams/safedqn.yml) and the same seed; the
-robust one adds ``robust=SARegularizer(epsilon)`` (interval bounds, the budget ramped up over the
-first half of training). Each is then evaluated on the same paired scenarios with 10 routes:
-clean (with the fraction of decisions certified at epsilon), and under PGD on every decision, aimed
-at the goal, the safety and the total Q in turn (the strongest of the three is the one to read).
+1. The natural model: trained here with the experiments' settings (hyperparams/safedqn.yml), or,
+   with ``--fine-tune PATH``, a trained checkpoint (for instance
+   results/checkpoints/SafeDQN-X-seed0.selected.zip).
+2. Each defence: from scratch with ``robust=...`` for ``--timesteps`` transitions or, with
+   ``--fine-tune``, the checkpoint robustly fine-tuned (``model.fine_tune``) for them: SA-DQN's
+   regulariser (``sa-ibp``, ``sa-crown-ibp``: CROWN-IBP mixed with IBP as SA-DQN does, ``sa-pgd``)
+   or adversarial training (``adversarial``), each at ``--epsilon`` with the ramp ``--schedule``.
+3. Every model is evaluated on the same paired scenarios with 10 routes: clean, and under PGD on
+   every decision, aimed at the goal, the safety and the total Q in turn (read the strongest of
+   the three); with ``--robust-selection``, every model again with the worst-case safety rule at
+   that radius. The fraction of decisions certified at epsilon, by IBP and by CROWN, is measured
+   on the decisions of 20 clean episodes' first 15 steps.
 
-This is a short sanity run, not the issue's experiment (which trains at the default budget, with
-several seeds, and evaluates 1000 scenarios): see docs/robustness.md, "Results".
+FreeFlight divides positions by its 800 px airspace: epsilon 0.01 moves an intruder's apparent
+position by 8 px, 0.03 by 24 px (the NMAC distance is 5 px, the conflict distance 18.5 px).
+
+This is a short sanity run, not the issue's study (several seeds, 1000 scenarios): see
+docs/robustness.md. A smoke run: ``--timesteps 2000 --scenarios 4 --warm-up 500``.
 
     python examples/harden_safedqn_freeflight.py [--timesteps 50000] [--epsilon 0.03] [--scenarios 100] [--seed 0]
-        [--defences sa-ibp sa-pgd adversarial] [--kappa 0.1] [--weight 0.005]
+        [--defences sa-ibp sa-crown-ibp sa-pgd adversarial] [--kappa 0.1] [--weight 0.005] [--schedule 0.25 0.9]
+        [--fine-tune results/checkpoints/SafeDQN-X-seed0.selected.zip] [--warm-up 5000]
+        [--robust-selection 0.01] [--selection-method crown]
 """
 
 import argparse
@@ -19,81 +31,129 @@ import time
 from pathlib import Path
 
 import freeflight
+import numpy as np
 from freeflight import FreeFlightVecEnv
 from stable_baselines3.common.vec_env import VecMonitor
 
 from sb3_safedqn import SafeDQN
 from sb3_safedqn.attacks import PGD, VecAttack
 from sb3_safedqn.evaluation import evaluate_safety
-from sb3_safedqn.robust import AdversarialTraining, SARegularizer
+from sb3_safedqn.robust import AdversarialTraining, SARegularizer, WorstCaseSafety, certify
 
 # The experiments package sits at the repository root, next to examples/; it reads hyperparams/*.yml.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from experiments.settings import load_settings  # noqa: E402
 
 SETTINGS = load_settings("safedqn")
+AIRSPACE_PX = 800  # FreeFlight's positions are divided by it
 
 
-def train(robust, timesteps: int, seed: int) -> tuple[SafeDQN, float]:
-    env = VecMonitor(FreeFlightVecEnv(SETTINGS.n_envs, n_routes=(3, 25), **SETTINGS.env_kwargs))
-    model = SafeDQN(SETTINGS.policy, env, seed=seed, robust=robust, **SETTINGS.model_kwargs())
-    start = time.process_time()
-    model.learn(timesteps)
-    return model, time.process_time() - start
+def px(epsilon: float) -> str:
+    return f"{epsilon} ({epsilon * AIRSPACE_PX:g} px)"
 
 
-def defences(names: list[str], epsilon: float, kappa: float, weight: float) -> dict[str, object]:
+def training_env() -> VecMonitor:
+    return VecMonitor(FreeFlightVecEnv(SETTINGS.n_envs, n_routes=(3, 25), **SETTINGS.env_kwargs))
+
+
+def defences(args: argparse.Namespace) -> dict[str, object]:
+    schedule = tuple(args.schedule)
+
+    def sa(solver: str, **extra: object) -> SARegularizer:
+        return SARegularizer(args.epsilon, kappa=args.kappa, weight=args.weight, solver=solver, epsilon_schedule=schedule,
+                             **extra)  # fmt: skip
+
     every = {
-        "sa-ibp": (f"SA (IBP, kappa {kappa}, weight {weight})", lambda: SARegularizer(epsilon, kappa=kappa, weight=weight)),
-        "sa-pgd": (
-            f"SA (PGD-5, kappa {kappa}, weight {weight})",
-            lambda: SARegularizer(epsilon, kappa=kappa, weight=weight, solver="pgd", pgd_steps=5),
+        "sa-ibp": (f"SA (IBP, kappa {args.kappa}, weight {args.weight})", lambda: sa("ibp")),
+        "sa-crown-ibp": (f"SA (CROWN-IBP, kappa {args.kappa}, weight {args.weight})", lambda: sa("crown-ibp")),
+        "sa-pgd": (f"SA (PGD-5, kappa {args.kappa}, weight {args.weight})", lambda: sa("pgd", pgd_steps=5)),
+        "adversarial": (
+            "adversarial (PGD-5, half the batch)",
+            lambda: AdversarialTraining(PGD(args.epsilon, steps=5), epsilon_schedule=schedule),
         ),
-        "adversarial": ("adversarial (PGD-5, half the batch)", lambda: AdversarialTraining(PGD(epsilon, steps=5))),
     }
-    return {f"SafeDQN-X + {every[name][0]}": every[name][1]() for name in names}
+    return {f"SafeDQN-X + {every[name][0]}": every[name][1]() for name in args.defences}
 
 
-def main(timesteps: int, epsilon: float, n_scenarios: int, seed: int, names: list[str], kappa: float, weight: float) -> None:
-    scenarios = freeflight.paired_scenarios(n_scenarios, n_routes=10, base_seed=20_000)
-    models = {}
-    for name, robust in {"SafeDQN-X": None, **defences(names, epsilon, kappa, weight)}.items():
-        models[name], cpu = train(robust, timesteps, seed)
-        print(f"trained {name}: {timesteps:,} transitions, seed {seed}, {cpu:.0f} s CPU", flush=True)
-    print(f"\n{n_scenarios} paired scenarios with 10 routes; PGD: {epsilon}, 20 steps, random start, every decision")
-    print(f"| model | attack | collision | success | max-step | certified at {epsilon} |")
+def natural_model(args: argparse.Namespace) -> SafeDQN:
+    if args.fine_tune:
+        return SafeDQN.load(args.fine_tune, env=training_env())
+    model = SafeDQN(SETTINGS.policy, training_env(), seed=args.seed, **SETTINGS.model_kwargs())
+    return model.learn(args.timesteps)
+
+
+def defended_model(args: argparse.Namespace, robust: object) -> SafeDQN:
+    if args.fine_tune:  # the warm start: the trained model, fine-tuned robustly with exploration nearly off
+        model = SafeDQN.load(args.fine_tune, env=training_env(), seed=args.seed)
+        return model.fine_tune(args.timesteps, robust=robust, learning_starts=args.warm_up)
+    model = SafeDQN(SETTINGS.policy, training_env(), seed=args.seed, robust=robust, **SETTINGS.model_kwargs())
+    return model.learn(args.timesteps)
+
+
+def certified_rates(model: SafeDQN, epsilon: float) -> str:
+    """The fraction of the model's own clean decisions (20 episodes, 15 steps each) certified by IBP and by CROWN."""
+    env = FreeFlightVecEnv(20, **SETTINGS.eval_env_kwargs)
+    env.seed(30_000)
+    obs, seen = env.reset(), []
+    for _ in range(15):
+        seen.append(obs)
+        obs, *_ = env.step(model.predict(obs, deterministic=True)[0])
+    batch = np.concatenate(seen)
+    return " / ".join(f"{100 * certify(model, batch, epsilon, method=m).mean():.1f}%" for m in ("ibp", "crown"))
+
+
+def evaluate(name: str, model: SafeDQN, args: argparse.Namespace, scenarios: list) -> None:
+    clean = evaluate_safety(model, FreeFlightVecEnv(50, **SETTINGS.eval_env_kwargs), scenarios=scenarios, n_bootstrap=0)
+    rows = [("clean", clean)]
+    for target in ("goal", "safety", "total"):
+        env = VecAttack(FreeFlightVecEnv(50, **SETTINGS.eval_env_kwargs), model, PGD(args.epsilon, steps=20), target=target,
+                        seed=0)  # fmt: skip
+        rows.append((f"PGD on {target}", evaluate_safety(model, env, scenarios=scenarios, n_bootstrap=0)))
+    certified = certified_rates(model, args.epsilon) if model.robust_selection is None else ""
+    for attack, metrics in rows:
+        print(f"| {name} | {attack} | {100 * metrics.collision_rate:.1f}% | {100 * metrics.success_rate:.1f}% | "
+              f"{100 * metrics.max_step_rate:.1f}% | {certified if attack == 'clean' else ''} |", flush=True)  # fmt: skip
+
+
+def main(args: argparse.Namespace) -> None:
+    scenarios = freeflight.paired_scenarios(args.scenarios, n_routes=10, base_seed=20_000)
+    start = time.process_time()
+    models = {"SafeDQN-X": natural_model(args)}
+    print(f"natural model: {args.fine_tune or f'{args.timesteps:,} transitions, seed {args.seed}'}", flush=True)
+    for name, robust in defences(args).items():
+        start = time.process_time()
+        models[name] = defended_model(args, robust)
+        how = "fine-tuned" if args.fine_tune else "trained"
+        print(f"{how} {name}: {args.timesteps:,} transitions, {time.process_time() - start:.0f} s CPU", flush=True)
+    print(f"\n{args.scenarios} paired scenarios with 10 routes; epsilon {px(args.epsilon)}; PGD-20 with a random start on "
+          "every decision")  # fmt: skip
+    print(f"| model | attack | collision | success | max-step | certified at {args.epsilon} (IBP / CROWN) |")
     print("|---|---|---|---|---|---|")
     for name, model in models.items():
-        clean = evaluate_safety(
-            model,
-            FreeFlightVecEnv(50, **SETTINGS.eval_env_kwargs),
-            scenarios=scenarios,
-            certify_epsilon=epsilon,
-            n_bootstrap=0,
-        )
-        rows = [("clean", clean)]
-        for target in ("goal", "safety", "total"):
-            env = VecAttack(
-                FreeFlightVecEnv(50, **SETTINGS.eval_env_kwargs), model, PGD(epsilon, steps=20), target=target, seed=0
-            )
-            rows.append((f"PGD on {target}", evaluate_safety(model, env, scenarios=scenarios, n_bootstrap=0)))
-        for attack, metrics in rows:
-            certified = f"{100 * metrics.certified_rate:.1f}%" if metrics.certified_rate is not None else ""
-            print(
-                f"| {name} | {attack} | {100 * metrics.collision_rate:.1f}% | {100 * metrics.success_rate:.1f}% | "
-                f"{100 * metrics.max_step_rate:.1f}% | {certified} |",
-                flush=True,
-            )
+        model.robust_selection = None
+        evaluate(name, model, args, scenarios)
+        if args.robust_selection is not None:
+            model.robust_selection = WorstCaseSafety(args.robust_selection, args.selection_method)
+            rule = f"{name}, worst-case rule at {px(args.robust_selection)} ({args.selection_method.upper()})"
+            evaluate(rule, model, args, scenarios)
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--timesteps", type=int, default=50_000, help="training transitions (all envs together)")
-    parser.add_argument("--epsilon", type=float, default=0.03)
+    parser.add_argument("--timesteps", type=int, default=50_000, help="training (or fine-tuning) transitions, all envs")
+    parser.add_argument("--epsilon", type=float, default=0.03, help="the l-inf budget of the defences and attacks")
     parser.add_argument("--scenarios", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--defences", nargs="+", choices=["sa-ibp", "sa-pgd", "adversarial"], default=["sa-ibp"])
+    parser.add_argument("--defences", nargs="*", choices=["sa-ibp", "sa-crown-ibp", "sa-pgd", "adversarial"],
+                        default=["sa-ibp"])  # fmt: skip
     parser.add_argument("--kappa", type=float, default=0.1, help="SARegularizer's hinge margin")
-    parser.add_argument("--weight", type=float, default=0.005, help="SARegularizer's weight")
+    parser.add_argument("--weight", type=float, default=0.005, help="SARegularizer's weight (SA-DQN's kappa)")
+    parser.add_argument("--schedule", type=float, nargs=2, default=[0.25, 0.9], metavar=("START", "END"),
+                        help="the defences' epsilon is 0 until START of the budget, then ramps to --epsilon at END")
+    parser.add_argument("--fine-tune", default=None, metavar="PATH", help="fine-tune this trained SafeDQN-X instead")
+    parser.add_argument("--warm-up", type=int, default=5000, help="fine-tuning: transitions collected before training")
+    parser.add_argument("--robust-selection", type=float, default=None, metavar="EPSILON",
+                        help="also evaluate every model with the worst-case safety rule at this radius")  # fmt: skip
+    parser.add_argument("--selection-method", choices=["crown", "ibp"], default="crown")
     args = parser.parse_args()
-    main(args.timesteps, args.epsilon, args.scenarios, args.seed, args.defences, args.kappa, args.weight)
+    main(args)

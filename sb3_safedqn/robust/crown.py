@@ -218,6 +218,14 @@ def concretize(coefficients: th.Tensor, offset: th.Tensor, box: Box) -> th.Tenso
     )
 
 
+def _unstable(activation: nn.Module, pre: Box) -> th.Tensor:
+    """The units whose relaxation CROWN's own bounds can tighten: for ReLU and LeakyReLU, those whose interval
+    straddles 0 in some sample of the batch; for other activations, every unit."""
+    if _convexity(activation) not in ("convex-kink", "concave-kink"):
+        return th.arange(pre.mid.shape[1], device=pre.mid.device)
+    return th.nonzero(((pre.lower < 0) & (pre.upper > 0)).any(dim=0)).flatten()
+
+
 class MemberBounds(NamedTuple):
     """One member's relaxations, output boxes (the input box first) and roundings, from :func:`member_bounds`."""
 
@@ -245,19 +253,25 @@ def member_bounds(network: NetworkLayers, member: int, box: Box, full: bool, uni
         pre_error = None if unit is None else pre_rounding(layer, boxes[-1], unit, member)
         if pre_error is not None:
             pre = Box(pre.mid, pre.rad + pre_error)
-        if full and index > 0:  # the first layer is affine in the input, where IBP is exact
-            batch, n_out = pre.mid.shape
-            rows = th.cat([weight.T, -weight.T]).unsqueeze(0).expand(batch, -1, -1)
-            offsets = th.zeros(batch, 2 * n_out, dtype=pre.mid.dtype, device=pre.mid.device)
+        # The first layer is affine in the input, where IBP is exact. A ReLU-type unit that IBP finds stable
+        # (its interval on one side of the kink) is relaxed exactly already: only the unstable ones, over
+        # the batch, get CROWN's own bounds.
+        units = _unstable(layer.activation, pre) if full and index > 0 else None
+        if units is not None and len(units):
+            batch, chosen = pre.mid.shape[0], weight.T[units]
+            rows = th.cat([chosen, -chosen]).unsqueeze(0).expand(batch, -1, -1)
+            offsets = th.zeros(batch, 2 * len(units), dtype=pre.mid.dtype, device=pre.mid.device)
             if bias is not None:
-                offsets = offsets + th.cat([bias, -bias])
+                offsets = offsets + th.cat([bias[units], -bias[units]])
             lowers = concretize(*backward(network.layers[:index], relaxations, member, rows, offsets, roundings), box)
-            lower, upper = lowers[:, :n_out], -lowers[:, n_out:]
+            lower, upper = lowers[:, : len(units)], -lowers[:, len(units):]
             if pre_error is not None:
-                lower, upper = lower - pre_error, upper + pre_error
-            lower = th.maximum(pre.lower, lower)
-            upper = th.maximum(th.minimum(pre.upper, upper), lower)  # both are sound: they can cross only by rounding
-            pre = Box.of(lower, upper)
+                lower, upper = lower - pre_error[:, units], upper + pre_error[:, units]
+            lower = th.maximum(pre.lower[:, units], lower)
+            upper = th.maximum(th.minimum(pre.upper[:, units], upper), lower)  # both sound: they cross only by rounding
+            pre_lower, pre_upper = pre.lower.clone(), pre.upper.clone()
+            pre_lower[:, units], pre_upper[:, units] = lower, upper
+            pre = Box.of(pre_lower, pre_upper)
         relaxations.append(relax(layer.activation, pre.lower, pre.upper))
         out = activate(layer.activation, pre)
         if layer.skip is not None:
