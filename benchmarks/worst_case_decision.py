@@ -20,7 +20,7 @@ Each candidate runs ``--calls`` times per measurement, the candidates take turns
 rounds, and the medians of wall time per call are printed with their ratios.
 
     python benchmarks/worst_case_decision.py [--repeats 7] [--calls 50] [--threads 1]
-        [--model results/checkpoints/SafeDQN-X-seed0.selected.zip]
+        [--model results/checkpoints/SafeDQN-X-seed0.selected.zip] [--parts decisions bounds tightness]
 """
 
 from __future__ import annotations
@@ -157,14 +157,18 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=50, help="calls per measurement (certify: a tenth, training: a fifth)")
     parser.add_argument("--model", default=None, help="a saved SafeDQN-X (default: fresh weights of its shape)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--parts", nargs="+", choices=["decisions", "bounds", "tightness"],
+                        default=["decisions", "bounds", "tightness"], help="tightness needs --model")  # fmt: skip
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     model = load(args.model)
     print(f"worst-case rule and bounds at epsilon {EPSILON}, medians of {args.repeats} interleaved rounds ({machine()})")
     print(f"  model: {args.model or 'fresh SafeDQN-X weights'}, threshold {model.safety_threshold!r}")
-    decisions(model, args.repeats, args.calls)
-    bounds(model, args.repeats, args.calls)
-    if args.model:
+    if "decisions" in args.parts:
+        decisions(model, args.repeats, args.calls)
+    if "bounds" in args.parts:
+        bounds(model, args.repeats, args.calls)
+    if args.model and "tightness" in args.parts:
         tightness(model)
 
 

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch as th
 
 from sb3_safedqn._checks import check_real
 from sb3_safedqn.common.safety import SafeDecision
-from sb3_safedqn.robust.selection import WorstCaseDecision
+from sb3_safedqn.robust.selection import WorstCaseDecision, WorstCaseSafety
 
 
 class SafetyExplanation(NamedTuple):
@@ -59,7 +59,7 @@ def build_explanation(
     temperature: float,
     batched: bool,
     worst_case: WorstCaseDecision | None = None,
-    rule: Any = None,
+    rule: WorstCaseSafety | None = None,
 ) -> SafetyExplanation:
     """Assemble a :class:`SafetyExplanation` from one forward pass (and the worst-case rule's decision, if it acts)."""
     temperature = check_real(temperature, "temperature", 0.0, low_open=True, meaning="of the softmax")
@@ -87,7 +87,7 @@ def build_explanation(
         goal_probabilities=out(th.softmax(q_goal / temperature, dim=-1)),
         safety_probabilities=out(th.softmax(q_safety / temperature, dim=-1)),
         temperature=float(temperature),
-        worst_case_epsilon=None if worst_case is None else float(rule.epsilon),
+        worst_case_epsilon=None if worst_case is None or rule is None else float(rule.epsilon),
         safety_lower=None if worst_case is None else out(worst_case.safety_lower),
         safety_upper=None if worst_case is None else out(worst_case.safety_upper),
         margin_lower=None if worst_case is None else out(worst_case.margin_lower),
