@@ -706,3 +706,28 @@ def test_n_step_models_save_load_resume_and_take_the_other_options(tmp_path):
         SafeDQN("MultiInputPolicy", DictSplitRewardEnv(), n_steps=3, **SMALL)
     with pytest.raises(ValueError, match="n_steps must be an int >= 1"):
         SafeDQN("MlpPolicy", SplitRewardEnv(), n_steps=0, **SMALL)
+
+
+@pytest.mark.parametrize("defence", ["sa-crown-ibp", "adversarial", "worst-case", "fine-tune"])
+def test_n_step_models_train_with_every_defence_on_the_n_step_targets(defence, tmp_path):
+    from sb3_safedqn.attacks import FGSM
+    from sb3_safedqn.common.buffers import SafetyNStepReplayBuffer
+    from sb3_safedqn.robust import AdversarialTraining, SARegularizer
+
+    robust = {"sa-crown-ibp": SARegularizer(0.05, solver="crown-ibp"), "adversarial": AdversarialTraining(FGSM(0.05))}
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(n_actions=5), n_steps=3, gamma=0.9, robust=robust.get(defence),
+                    robust_selection=0.01 if defence == "worst-case" else None, **SMALL)  # fmt: skip
+    if defence == "fine-tune":
+        model.learn(120).fine_tune(80, robust=SARegularizer(0.05, epsilon_schedule=(0.0, 0.5)))
+        assert model.robust is not None and model.num_timesteps == 80
+    else:
+        model.learn(150)
+    assert isinstance(model.replay_buffer, SafetyNStepReplayBuffer) and model.replay_buffer.n_steps == 3
+    if model.robust is not None:  # the defence ran at its target epsilon by the end
+        assert model.robust_epsilon == pytest.approx(0.05)
+    # The defences change the observations or add a loss; the n-step discounts reach the TD targets unchanged.
+    data = _batch(model)
+    assert set(np.round(data.discounts.flatten().tolist(), 6)) <= {0.9, 0.81, 0.729}
+    model.save(tmp_path / "m")
+    loaded = SafeDQN.load(tmp_path / "m", env=SplitRewardEnv(n_actions=5))
+    assert loaded.n_steps == 3 and loaded.robust == model.robust and loaded.robust_selection == model.robust_selection
