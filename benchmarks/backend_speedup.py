@@ -1,4 +1,4 @@
-"""The Ray backend against the local backend on the same jobs, on this machine (issue 13's speedup).
+"""The Ray backend against the local backend on the same jobs, on this machine.
 
 Each round runs the same small set of FreeFlight jobs (SafeDQN-X and DQN-X training runs, then
 their evaluations) through ``LocalBackend(processes=N)`` and through ``RayBackend`` on a local Ray
@@ -26,18 +26,18 @@ sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).res
 
 from _timing import machine, median  # noqa: E402
 
-from experiments import paper  # noqa: E402
-from experiments.runner import LocalBackend, RayBackend  # noqa: E402
-from experiments.specs import ScenarioSet, evaluation_of, training_spec  # noqa: E402
+from experiments.jobs.runner import LocalBackend, RayBackend  # noqa: E402
+from experiments.jobs.specs import ScenarioSet, evaluation_of, training_spec  # noqa: E402
+from experiments.studies import common  # noqa: E402
 
 
 def jobs(timesteps: int, runs: int, scenarios: int) -> list:
     """``runs`` training specs (SafeDQN-X and DQN-X, alternately, over seeds), evaluated twice at the end."""
-    validation = ScenarioSet(scenarios, 10, paper.VALIDATION_BASE_SEED)
+    validation = ScenarioSet(scenarios, 10, common.VALIDATION_BASE_SEED)
     specs = []
     for i in range(runs):
         model = ("SafeDQN-X", "DQN-X")[i % 2]
-        definition = paper.MODELS[model]
+        definition = common.MODELS[model]
         specs.append(
             training_spec(
                 f"{model}-seed{i // 2}",
@@ -65,7 +65,7 @@ def one_round(backend_name: str, processes: int, specs: list, scenarios: int) ->
         with backend:
             runs = backend.run(specs, folder, "training")
             tests = [
-                evaluation_of(run, routes, ScenarioSet(scenarios, routes, paper.TABLE_BASE_SEEDS[routes]))
+                evaluation_of(run, routes, ScenarioSet(scenarios, routes, common.TABLE_BASE_SEEDS[routes]))
                 for run in runs
                 for routes in (5, 10)
             ]

@@ -1,9 +1,9 @@
-"""CPU-hours of each budget of ``python -m experiments.paper``, from the job CPU time of short training runs.
+"""CPU-hours of each budget of ``python -m experiments paper``, from the job CPU time of short training runs.
 
 Trains each Table 1 model (the YAML's settings, validated on 100 scenarios at half and at the end)
 for ``--timesteps`` transitions on ``LocalBackend(processes=1)``, reads the jobs' CPU time
 (``backend.job_cpu_seconds``), and multiplies each model's CPU seconds per transition by the
-transitions every budget trains it for (``experiments.paper.training_specs``). The k-curve runs
+transitions every budget trains it for (``experiments.studies.common.training_specs``). The k-curve runs
 count at SafeDQN-X's rate. Evaluations are not counted (a few percent; docs/scaling.md).
 
     python benchmarks/budget_cpu_hours.py                 # 6 models x 65,536 transitions: a few minutes on 2 cores
@@ -22,14 +22,14 @@ sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).res
 
 from _timing import machine  # noqa: E402
 
-from experiments import paper  # noqa: E402
-from experiments.runner import LocalBackend  # noqa: E402
-from experiments.specs import ScenarioSet, training_spec  # noqa: E402
+from experiments.jobs.runner import LocalBackend  # noqa: E402
+from experiments.jobs.specs import ScenarioSet, training_spec  # noqa: E402
+from experiments.studies import common  # noqa: E402
 
 
 def cpu_seconds_per_transition(model: str, timesteps: int) -> float:
-    definition = paper.MODELS[model]
-    validation = ScenarioSet(100, definition.validation_routes, paper.VALIDATION_BASE_SEED)
+    definition = common.MODELS[model]
+    validation = ScenarioSet(100, definition.validation_routes, common.VALIDATION_BASE_SEED)
     spec = training_spec(
         f"{model}-seed0", definition.algorithm, timesteps, 0, validation, timesteps // 2,
         env_kwargs=definition.env_kwargs, hyperparameters=definition.hyperparameters,
@@ -46,7 +46,7 @@ def cpu_seconds_per_transition(model: str, timesteps: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--timesteps", type=int, default=65_536, help="training transitions per model (a multiple of 32)")
-    parser.add_argument("--models", default=",".join(paper.MODELS), help=f"comma-separated, from {','.join(paper.MODELS)}")
+    parser.add_argument("--models", default=",".join(common.MODELS), help=f"comma-separated, from {','.join(common.MODELS)}")
     args = parser.parse_args()
     models = [m for m in args.models.split(",") if m]
     print(f"{machine()}; load average {os.getloadavg()[0]:.1f} at the start")
@@ -57,8 +57,8 @@ def main() -> None:
     print(f"load average {os.getloadavg()[0]:.1f} at the end\n")
     print("| budget | training jobs | transitions | CPU-hours |")
     print("|---|---|---|---|")
-    for name, budget in paper.budgets().items():
-        specs = paper.training_specs(budget)
+    for name, budget in common.budgets().items():
+        specs = common.training_specs(budget)
         missing = sorted({s.tags["model"] for s in specs} - set(rates))
         if missing:
             print(f"| {name} | {len(specs)} | {sum(s.timesteps for s in specs) / 1e6:.2f} M | (not measured: {missing}) |")

@@ -8,7 +8,7 @@ the same network ([128, 64, 32]), optimizer (Adam, fused kernel) and hyperparame
 * ``SafeDQN + SA (PGD-10)``: ``robust=SARegularizer(0.03, solver="pgd", pgd_steps=10)``;
 * ``SafeDQN + adversarial``: ``robust=AdversarialTraining(PGD(0.03, steps=10))``;
 * ``SafeDQN + adversarial (PGD-5)``: ``robust=AdversarialTraining(PGD(0.03, steps=5))``, the
-  configuration of ``experiments.robustness``;
+  configuration of ``experiments.studies.robustness``;
 * ``DQN`` and ``RobustDQN + SA (IBP)``, for plain-DQN users.
 
 Two settings, as in ``safedqn_learn.py``: "one-env" (``FreeFlight-v0``, batch 64, ``train_freq`` 4,

@@ -29,7 +29,7 @@ from sb3_safedqn.robust import AdversarialTraining, SARegularizer
 
 # The experiments package sits at the repository root, next to examples/; it reads hyperparams/*.yml.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from experiments.settings import load_settings  # noqa: E402
+from experiments.jobs.settings import load_settings  # noqa: E402
 
 SETTINGS = load_settings("safedqn")
 

@@ -26,10 +26,10 @@ from stable_baselines3.common.vec_env import VecMonitor  # noqa: E402
 from sb3_safedqn import SafeDQN  # noqa: E402
 from sb3_safedqn.evaluation import evaluate_safety  # noqa: E402
 
-# The training settings live in hyperparams/*.yml (rl-zoo3's format); experiments.settings is
+# The training settings live in hyperparams/*.yml (rl-zoo3's format); experiments.jobs.settings is
 # their one reader. The experiments package sits at the repository root, next to examples/.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from experiments.settings import load_settings  # noqa: E402
+from experiments.jobs.settings import load_settings  # noqa: E402
 
 SETTINGS = load_settings("safedqn")
 

@@ -1,4 +1,4 @@
-"""The experiments package: specs, the YAML settings, training with resume, the runner, aggregation, figures."""
+"""The experiments: specs, the YAML settings, training with resume, the runner, the studies, their reports and figures."""
 
 from __future__ import annotations
 
@@ -16,12 +16,14 @@ import numpy as np
 import pytest
 from stable_baselines3.common.callbacks import BaseCallback
 
-from experiments import aggregate, paper
-from experiments.records import ResultsLayout, read_json, record_algorithm, write_json
-from experiments.runner import JobsFailed, LocalBackend
-from experiments.schedules import ExponentialSchedule, build_learning_rate
-from experiments.settings import REWARD_PARAMETERS, evaluation_env_kwargs, load_settings, parse_kwargs_string
-from experiments.specs import (
+from experiments import command
+from experiments.analysis import table1
+from experiments.analysis.comparison import compare_evaluations
+from experiments.jobs.records import ResultsLayout, read_json, record_algorithm, write_json
+from experiments.jobs.runner import JobsFailed, LocalBackend
+from experiments.jobs.schedules import ExponentialSchedule, build_learning_rate
+from experiments.jobs.settings import REWARD_PARAMETERS, evaluation_env_kwargs, load_settings, parse_kwargs_string
+from experiments.jobs.specs import (
     AttackSpec,
     EvalSpec,
     ScenarioSet,
@@ -32,15 +34,25 @@ from experiments.specs import (
     spec_to_dict,
     training_spec,
 )
-from experiments.training import train
+from experiments.jobs.training import train
+from experiments.studies import STUDIES, common, paper
+from experiments.studies.study import run
 from tests.callbacks import Interrupt, InterruptAfter
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ROOT / "results"
 TINY = {"learning_starts": 64, "buffer_size": 2000, "batch_size": 16}
-TINY_BUDGET = paper.Budget(
+TINY_BUDGET = common.Budget(
     "tiny", 256, (0,), 128, 256, 128, 4, table_scenarios=4, validation_scenarios=4, hyperparameters=TINY
 )
+
+
+def study_args(name: str, *argv: str, **fields):
+    """A study's options as its command line parses them, with ``fields`` set after (a tiny budget)."""
+    _, args = command.parse(STUDIES[name], list(argv), f"python -m experiments {name}")
+    for key, value in fields.items():
+        setattr(args, key, value)
+    return args
 
 
 @pytest.fixture(autouse=True)
@@ -56,18 +68,32 @@ def one_torch_thread():
 
 def tiny_spec(name: str = "SafeDQN-X-seed0", timesteps: int = 512, **overrides) -> TrainSpec:
     spec = training_spec(
-        name, "SafeDQN", timesteps, 0, ScenarioSet(4, 10, 300_000), 128,
-        env_kwargs=paper.X_ENV, hyperparameters={**paper.PAPER_RULE, **TINY}, tags={"model": "SafeDQN-X", "k": None},
-    )  # fmt: skip
+        name,
+        "SafeDQN",
+        timesteps,
+        0,
+        ScenarioSet(4, 10, 300_000),
+        128,
+        env_kwargs=common.X_ENV,
+        hyperparameters={**common.PAPER_RULE, **TINY},
+        tags={"model": "SafeDQN-X", "k": None},
+    )
     return dataclasses.replace(spec, **overrides)
 
 
 # ----------------------------------------------------------------------------- specs
 def test_specs_round_trip_through_json_and_pickle():
-    train_spec = paper.training_specs(paper.budgets()["default"], ["SafeDQN-X"])[0]
+    train_spec = common.training_specs(common.budgets()["default"], ["SafeDQN-X"])[0]
     attack = AttackSpec(0.03, "st", "safety", 0.005)
-    eval_spec = EvalSpec("SafeDQN-X-seed0", "SafeDQN", {"n_routes": 10, "observation": "knn"}, ScenarioSet(20, 10, 1),
-                         attack=attack, probe_steps=3, tags={"model": "SafeDQN-X", "routes": (5, 10)})  # fmt: skip
+    eval_spec = EvalSpec(
+        "SafeDQN-X-seed0",
+        "SafeDQN",
+        {"n_routes": 10, "observation": "knn"},
+        ScenarioSet(20, 10, 1),
+        attack=attack,
+        probe_steps=3,
+        tags={"model": "SafeDQN-X", "routes": (5, 10)},
+    )
     for spec in (train_spec, eval_spec):
         data = json.loads(json.dumps(spec_to_dict(spec)))
         assert spec_from_dict(data) == spec
@@ -117,13 +143,13 @@ def test_the_yaml_is_the_single_source_of_the_training_settings():
     module_spec.loader.exec_module(demo)  # defines main() and SETTINGS; trains nothing
     assert settings == demo.SETTINGS
     # ... as the experiments do: every Table 1 model trains with the YAML's values, plus only its own.
-    for spec in paper.training_specs(paper.budgets()["default"]):
-        model = paper.MODELS[spec.tags["model"]]
+    for spec in common.training_specs(common.budgets()["default"]):
+        model = common.MODELS[spec.tags["model"]]
         assert spec.hyperparameters == {**settings.hyperparameters, **model.hyperparameters}
         k = {} if spec.tags["k"] is None else {"k_neighbors": spec.tags["k"]}
         assert spec.env_kwargs == {**settings.env_kwargs, **model.env_kwargs, **k}
         assert spec.n_envs == settings.n_envs and spec.policy == settings.policy
-    assert paper.budgets()["default"].timesteps == settings.n_timesteps
+    assert common.budgets()["default"].timesteps == settings.n_timesteps
 
 
 def test_evaluation_settings_are_derived_from_the_training_ones():
@@ -183,7 +209,7 @@ def test_paper_scale_rescoring_matches_the_env_with_that_penalty():
         (score, conflict_steps, collided), (true_score, _, _) = episode
         scores.append(score), conflicts.append(conflict_steps), collisions.append(collided), truth.append(true_score)
     assert any(collisions) and sum(conflicts) > sum(collisions)  # both kinds of safety event occurred
-    rescored = aggregate.rescored(np.array(scores), np.array(conflicts), np.array(collisions), -0.1, measured.conflict_penalty)
+    rescored = table1.rescored(np.array(scores), np.array(conflicts), np.array(collisions), -0.1, measured.conflict_penalty)
     np.testing.assert_allclose(rescored, truth, atol=1e-9)
 
 
@@ -233,17 +259,35 @@ def aggregate_selected(curve):
     return {"timesteps": first["timesteps"], "mean_score": first["mean_score"]}
 
 
+def reproduce(results: str, backend) -> list[str]:
+    """The paper study's Table 1 on the tiny budget, DQN-X and SafeDQN-X only."""
+    args = study_args(
+        "paper",
+        "--results",
+        results,
+        "--stages",
+        "train,evaluate,table",
+        "--parts",
+        "table1",
+        budget=TINY_BUDGET,
+        models=["DQN-X", "SafeDQN-X"],
+        k_curves=False,
+    )
+    return run(STUDIES["paper"], args, backend)
+
+
 def test_pipeline_end_to_end_on_the_local_backend(tmp_path):
     results = str(tmp_path)
     with LocalBackend(processes=2, progress=False) as backend:
-        paper.reproduce(TINY_BUDGET, backend, results, ("train", "table"), models=("DQN-X", "SafeDQN-X"), k_curves=False)
+        written = reproduce(results, backend)
     layout = ResultsLayout(results)
+    assert written == [layout.output("table1.json"), layout.output("table1.md")]
     runs = {r["name"]: r for r in layout.run_records()}
     assert sorted(runs) == ["DQN-X-seed0", "SafeDQN-X-seed0"]
-    for name, run in runs.items():
-        assert [p["timesteps"] for p in run["curve"]] == [128, 256]
+    for name, run_record in runs.items():
+        assert [p["timesteps"] for p in run_record["curve"]] == [128, 256]
         assert os.path.exists(layout.checkpoint(name, "selected")) and os.path.exists(layout.checkpoint(name, "last"))
-        assert record_algorithm(run) == spec_from_dict(run["spec"]).algorithm
+        assert record_algorithm(run_record) == spec_from_dict(run_record["spec"]).algorithm
     assert runs["SafeDQN-X-seed0"]["hyperparameters"]["safety_threshold"] == "mean"
     rows = read_json(layout.output("table1.json"))
     assert [(r["model"], r["routes"]) for r in rows] == [("DQN-X", 5), ("SafeDQN-X", 5), ("DQN-X", 10), ("SafeDQN-X", 10)]
@@ -252,7 +296,7 @@ def test_pipeline_end_to_end_on_the_local_backend(tmp_path):
     # Run again: everything is skipped (training records and evaluation caches), with the same outputs.
     mtimes = {name: os.path.getmtime(layout.run_record(name)) for name in runs}
     with LocalBackend(processes=1, progress=False) as backend:
-        paper.reproduce(TINY_BUDGET, backend, results, ("train", "table"), models=("DQN-X", "SafeDQN-X"), k_curves=False)
+        reproduce(results, backend)
     assert {name: os.path.getmtime(layout.run_record(name)) for name in runs} == mtimes
     assert json.dumps(read_json(layout.output("table1.json"))) == json.dumps(rows)
     assert all(r["training_episodes"] == runs[f"{r['model']}-seed0"]["training_episodes"] for r in rows)
@@ -261,7 +305,7 @@ def test_pipeline_end_to_end_on_the_local_backend(tmp_path):
     for folder, budget in ((both, "default"), (other, "paper")):
         folder.mkdir()
         write_json(str(folder / "table1.json"), [{**row, "budget": budget} for row in rows])
-    paper.main(["--tables-only", "--results", str(both), "--include", str(other)])
+    command.main(["paper", "--tables-only", "--results", str(both), "--include", str(other)])
     merged = read_json(str(both / "table1.json"))
     assert [(r["budget"], r["model"], r["routes"]) for r in merged] == [
         (budget, r["model"], r["routes"]) for r in rows for budget in ("default", "paper")
@@ -270,34 +314,51 @@ def test_pipeline_end_to_end_on_the_local_backend(tmp_path):
     assert "Budget `default`: 800,000" in text and "Budget `paper`: 1,600,000" in text
     assert "| SafeDQN-X10 | default, 1 seed |" in text and "| SafeDQN-X10 | paper, 1 seed |" in text
     # Merging again replaces the other budget's rows rather than adding them twice.
-    paper.main(["--tables-only", "--results", str(both), "--include", str(other)])
+    command.main(["paper", "--tables-only", "--results", str(both), "--include", str(other)])
     assert read_json(str(both / "table1.json")) == merged
     write_json(str(other / "table1.json"), [{**rows[0], "budget": "huge"}])
     with pytest.raises(ValueError, match="unknown budgets \\['huge'\\]"):
-        paper.main(["--tables-only", "--results", str(both), "--include", str(other)])
+        command.main(["paper", "--tables-only", "--results", str(both), "--include", str(other)])
     # A comparison under attack meets every model with every target it has, and keeps the strongest.
-    from experiments import comparison
-    from experiments.specs import AttackSpec
-
-    with LocalBackend(processes=1, progress=False) as backend:
-        output = comparison.evaluate_and_compare(
-            results, ["DQN-X", "SafeDQN-X"], "DQN-X", backend, ScenarioSet(4, 10, 200_000), ("last",),
-            attack=AttackSpec(0.05, "always", "total"),
-        )  # fmt: skip
-    targets = sorted((e["model"], e["target"]) for e in output["evaluations"])
+    command.main(
+        [
+            "comparison",
+            "--results",
+            results,
+            "--models",
+            "DQN-X",
+            "SafeDQN-X",
+            "--baseline",
+            "DQN-X",
+            "--attack-epsilon",
+            "0.05",
+            "--scenarios",
+            "4",
+            "--name",
+            "attacked",
+            "--processes",
+            "1",
+        ]
+    )
+    output = read_json(layout.output("attacked.json"))
+    last = [e for e in output["evaluations"] if e["checkpoint"] == "last"]
+    targets = sorted((e["model"], e["target"]) for e in last)
     assert targets == [("DQN-X", "total"), ("SafeDQN-X", "goal"), ("SafeDQN-X", "safety"), ("SafeDQN-X", "total")]
     strongest = output["strongest_target"]["SafeDQN-X"]["last"]
-    collisions = {e["target"]: e["metrics"]["collision_rate"] for e in output["evaluations"] if e["model"] == "SafeDQN-X"}
+    collisions = {e["target"]: e["metrics"]["collision_rate"] for e in last if e["model"] == "SafeDQN-X"}
     assert collisions[strongest] == max(collisions.values())
     assert output["comparisons"]["last"]["models"]["SafeDQN-X"]["pooled"]["collision_rate"] == collisions[strongest]
+    assert "Regenerate with `python -m experiments.comparison --results" in Path(layout.output("attacked.md")).read_text()
     # A model whose runs another study named: its evaluations carry the model's label (and are the cached ones).
+    chosen = common.comparison_runs(layout.run_records(), ["DQN-X", "Renamed"], run_stems={"Renamed": "SafeDQN-X"})
     with LocalBackend(processes=1, progress=False) as backend:
-        aliased = comparison.evaluate_and_compare(
-            results, ["DQN-X", "Renamed"], "DQN-X", backend, ScenarioSet(4, 10, 200_000), ("last",),
-            run_stems={"Renamed": "SafeDQN-X"}, pairs=[("Renamed", "DQN-X")],
-        )  # fmt: skip
+        evaluations = backend.run(
+            common.comparison_specs(chosen, ["DQN-X", "Renamed"], ScenarioSet(4, 10, 200_000), ("last",)), results
+        )
+    aliased = compare_evaluations(evaluations, ["DQN-X", "Renamed"], "DQN-X", ("last",), pairs=[("Renamed", "DQN-X")])
     assert sorted({(e["model"], e["name"]) for e in aliased["evaluations"]}) == [
-        ("DQN-X", "DQN-X-seed0"), ("Renamed", "SafeDQN-X-seed0")
+        ("DQN-X", "DQN-X-seed0"),
+        ("Renamed", "SafeDQN-X-seed0"),
     ]
     assert {(i["model"], i["baseline"]) for i in aliased["comparisons"]["last"]["improvements"]} == {("Renamed", "DQN-X")}
 
@@ -316,7 +377,7 @@ def test_a_study_varies_the_algorithm_settings_env_and_evaluated_checkpoint(tmp_
 
     from sb3_safedqn import SafeDQN
 
-    paper_env = {**paper.X_ENV, "relative_positions": False, "progress_reward": 0.0, "conflict_penalty": -0.5}
+    paper_env = {**common.X_ENV, "relative_positions": False, "progress_reward": 0.0, "conflict_penalty": -0.5}
     decay = {"schedule": "exponential", "initial": 1e-4, "decay": 0.5, "every": 128}
     overrides = {**TINY, "safety_threshold": "median", "learning_rate": decay, "policy_kwargs": {"residual": True}}
     validation = ScenarioSet(2, 10, 300_000)
@@ -331,10 +392,10 @@ def test_a_study_varies_the_algorithm_settings_env_and_evaluated_checkpoint(tmp_
             3,
             validation,
             128,
-            env_kwargs=paper.X_ENV,
+            env_kwargs=common.X_ENV,
             hyperparameters=TINY,
             settings_algorithm="dqn",
-        ),  # fmt: skip
+        ),
     ]
     with LocalBackend(processes=1, progress=False) as backend:
         runs = backend.run(specs, str(tmp_path))
@@ -350,41 +411,16 @@ def test_a_study_varies_the_algorithm_settings_env_and_evaluated_checkpoint(tmp_
     assert tests[0].env_kwargs == {"n_routes": 10, "observation": "knn", "k_neighbors": 3, "relative_positions": False}
 
 
-# ----------------------------------------------------------------------------- the old script's results
-def test_records_of_the_old_script_are_read_and_skipped_not_retrained(tmp_path):
+# ----------------------------------------------------------------------------- the first run records
+def test_the_first_run_records_without_a_spec_are_read_and_skipped_not_retrained(tmp_path):
     os.makedirs(tmp_path / "runs")
     shutil.copy(COMMITTED / "runs" / "DQN-X-seed0.json", tmp_path / "runs")
-    old = read_json(str(tmp_path / "runs" / "DQN-X-seed0.json"))
-    assert "spec" not in old and record_algorithm(old) == "DQN"
-    spec = next(s for s in paper.training_specs(paper.budgets()["default"], ["DQN-X"]) if s.name == "DQN-X-seed0")
-    assert json.dumps(train(spec, str(tmp_path), callback=InterruptAfter(0))) == json.dumps(old)
-    evaluation = evaluation_of(old, 10, ScenarioSet(2, 10, 0))
+    first = read_json(str(tmp_path / "runs" / "DQN-X-seed0.json"))
+    assert "spec" not in first and record_algorithm(first) == "DQN"
+    spec = next(s for s in common.training_specs(common.budgets()["default"], ["DQN-X"]) if s.name == "DQN-X-seed0")
+    assert json.dumps(train(spec, str(tmp_path), callback=InterruptAfter(0))) == json.dumps(first)
+    evaluation = evaluation_of(first, 10, ScenarioSet(2, 10, 0))
     assert evaluation.env_kwargs == {"n_routes": 10, "observation": "knn", "relative_positions": True, "k_neighbors": 3}
-
-
-def test_an_interrupted_run_of_the_old_script_is_adopted_and_resumed(tmp_path):
-    spec = tiny_spec(timesteps=384)
-    # What the old script left behind at 256 transitions: <run>.zip, .buffer.pkl, .partial.json, .selected.zip.
-    with pytest.raises(Interrupt):
-        train(spec, str(tmp_path / "new"), callback=InterruptAfter(256))
-    work = ResultsLayout(str(tmp_path / "new")).work_dir(spec.name)
-    state = read_json(os.path.join(work, "state.json"))
-    old = tmp_path / "old" / "checkpoints"
-    os.makedirs(old)
-    shutil.copy(os.path.join(work, f"{spec.name}_256_steps.zip"), old / f"{spec.name}.zip")
-    shutil.copy(os.path.join(work, f"{spec.name}_replay_buffer_256_steps.pkl"), old / f"{spec.name}.buffer.pkl")
-    shutil.copy(os.path.join(work, "best_model.zip"), old / f"{spec.name}.selected.zip")
-    selected = aggregate_selected(state["curve"])
-    write_json(str(old / f"{spec.name}.partial.json"), {"curve": state["curve"], "seconds": 1.0, "selected": selected})
-    start = RecordStart()
-    record = train(spec, str(tmp_path / "old"), callback=start)
-    assert start.start[:2] == (256, 16)
-    assert json.dumps(record["curve"][:2]) == json.dumps(state["curve"]) and [p["timesteps"] for p in record["curve"]] == [
-        128,
-        256,
-        384,
-    ]
-    assert not any(name.startswith(f"{spec.name}.partial") for name in os.listdir(old))
 
 
 # ----------------------------------------------------------------------------- figures
@@ -400,7 +436,7 @@ def test_figures_only_redraws_the_committed_figures_byte_for_byte(tmp_path, monk
         shutil.copy(COMMITTED / name, tmp_path / name)
     shutil.copytree(COMMITTED / "runs", tmp_path / "runs")
     monkeypatch.setitem(matplotlib.rcParams, "lines.linewidth", 7.0)  # a user's matplotlibrc must not matter
-    paper.main(["--figures-only", "--results", str(tmp_path)])
+    command.main(["paper", "--figures-only", "--results", str(tmp_path)])
     committed = sorted((COMMITTED / "figures").glob("*.png"))
     assert [p.name for p in committed] == sorted(p.name for p in (tmp_path / "figures").glob("*.png"))
     for path in committed:
@@ -410,7 +446,7 @@ def test_figures_only_redraws_the_committed_figures_byte_for_byte(tmp_path, monk
 def test_the_heat_maps_data_is_what_the_checkpoint_gives_to_the_precision_stored(tmp_path):
     """The heat maps' numbers come from the SafeDQN-X checkpoint: rerun, they match the committed file up to
     the last stored digit (the network's float results differ in their last bits between CPUs)."""
-    from experiments import heatmaps
+    from experiments.jobs import heatmaps
 
     os.makedirs(tmp_path / "runs")
     os.makedirs(tmp_path / "checkpoints")
@@ -450,7 +486,7 @@ def _synthetic_evaluation(name: str, seed: int, collisions: int, episodes: int =
 
 
 def test_a_comparison_pools_the_episodes_of_all_seeds_and_ranks_the_models_across_seeds():
-    from experiments import comparison
+    from experiments.analysis import comparison
 
     groups = {
         "safe": [_synthetic_evaluation(f"safe-seed{s}", s, collisions=1) for s in range(3)],
@@ -473,14 +509,20 @@ def test_a_comparison_pools_the_episodes_of_all_seeds_and_ranks_the_models_acros
         comparison.pooled_metrics([{"name": "x", "metrics": {}}])
 
 
-def test_the_threshold_study_shares_the_paper_studys_mean_and_dqn_runs(tmp_path):
-    from experiments import threshold_rules
+def test_the_threshold_study_shares_the_paper_studys_mean_and_dqn_runs():
+    from experiments.studies import threshold_rules
 
     specs = threshold_rules.study_specs([0], ["mean", "mean-margin:5%"])
     names = [spec.name for spec in specs]
-    assert names == ["DQN-X-seed0", "SafeDQN-X-seed0", "SafeDQN-X-meanmargin5pct-seed0",
-                     "DQN-10-seed0", "SafeDQN-10-seed0", "SafeDQN-10-meanmargin5pct-seed0"]  # fmt: skip
-    paper_specs = {spec.name: spec for spec in paper.training_specs(paper.budgets()["default"], k_curves=False)}
+    assert names == [
+        "DQN-X-seed0",
+        "SafeDQN-X-seed0",
+        "SafeDQN-X-meanmargin5pct-seed0",
+        "DQN-10-seed0",
+        "SafeDQN-10-seed0",
+        "SafeDQN-10-meanmargin5pct-seed0",
+    ]
+    paper_specs = {spec.name: spec for spec in common.training_specs(common.budgets()["default"], k_curves=False)}
     by_name = {spec.name: spec for spec in specs}
     # The mean-rule and DQN runs are the paper study's, so their finished runs are reused.
     for name in ("DQN-X-seed0", "SafeDQN-X-seed0", "DQN-10-seed0", "SafeDQN-10-seed0"):
@@ -489,18 +531,18 @@ def test_the_threshold_study_shares_the_paper_studys_mean_and_dqn_runs(tmp_path)
     assert margin.hyperparameters == {**paper_specs["SafeDQN-X-seed0"].hyperparameters, "safety_threshold": "mean-margin:5%"}
     assert threshold_rules.rule_tag("margin:0.05") == "margin0p05"
     # The Markdown names the command that regenerates it: these seeds and rules, not the defaults.
-    threshold_rules.write_markdown({"comparisons": {}}, str(tmp_path / "rules.md"), specs)
-    command = "`python -m experiments.threshold_rules --seeds 0 --rules mean mean-margin:5%`"
-    assert command in (tmp_path / "rules.md").read_text()
+    text = threshold_rules.markdown({"scenarios": dataclasses.asdict(common.TEST_SCENARIOS), "comparisons": {}}, specs)
+    assert "`python -m experiments.threshold_rules --seeds 0 --rules mean mean-margin:5%`" in text
 
 
 def test_path_length_takes_the_env_steps_apart_into_path_and_speed():
     import freeflight
     from freeflight.pilots import HeuristicPilot
 
-    from experiments import path_length
+    from experiments.jobs.paths import fly
+    from experiments.studies import path_length
 
-    episodes = path_length.fly(HeuristicPilot(), {"n_routes": 10}, freeflight.paired_scenarios(3, 10, 200_000))
+    episodes = fly(HeuristicPilot(), {"n_routes": 10}, freeflight.paired_scenarios(3, 10, 200_000))
     summary = path_length.summarize(episodes)
     assert summary["episodes"] == 3 and summary["success_rate"] > 0
     for e in (e for e in episodes if e["success"]):
@@ -510,20 +552,32 @@ def test_path_length_takes_the_env_steps_apart_into_path_and_speed():
         assert e["detour"] == pytest.approx(e["path"] / e["straight"])
         assert 0 <= e["near_goal_path"] <= e["path"] and 0 <= e["turn_fraction"] <= 1
     assert "| heuristic pilot |" in path_length.markdown(
-        {"scenarios": 3, "routes": 10, "base_seed": 200_000, "action_repeat": 5,
-         "rows": [{"source": "heuristic pilot", "model": "heuristic pilot", "seed": None, "timesteps": None, **summary}]}
-    )  # fmt: skip
+        {
+            "scenarios": 3,
+            "routes": 10,
+            "base_seed": 200_000,
+            "action_repeat": 5,
+            "rows": [{"source": "heuristic pilot", "model": "heuristic pilot", "seed": None, "timesteps": None, **summary}],
+        }
+    )
 
 
 # ----------------------------------------------------------------------------- robustness
 def test_a_robust_spec_round_trips_and_trains_a_model_with_its_robust_config(tmp_path):
-    from experiments.defences import build_robust
+    from experiments.jobs.defences import build_robust
     from sb3_safedqn import SafeDQN
     from sb3_safedqn.attacks import PGD
     from sb3_safedqn.robust import AdversarialTraining, SARegularizer
 
-    robust = {"defence": "adversarial", "epsilon": 0.05, "perturbation": "pgd", "steps": 3, "probability": 0.25,
-              "target": "safety", "epsilon_schedule": [0.0, 0.5]}  # fmt: skip
+    robust = {
+        "defence": "adversarial",
+        "epsilon": 0.05,
+        "perturbation": "pgd",
+        "steps": 3,
+        "probability": 0.25,
+        "target": "safety",
+        "epsilon_schedule": [0.0, 0.5],
+    }
     spec = tiny_spec("SafeDQN-X-adv-seed0", 256, hyperparameters={**tiny_spec().hyperparameters, "robust": robust})
     assert spec_from_dict(json.loads(json.dumps(spec_to_dict(spec)))) == spec
     expected = AdversarialTraining(PGD(0.05, steps=3), probability=0.25, target="safety", epsilon_schedule=(0.0, 0.5))
@@ -573,17 +627,87 @@ def test_attack_steps_and_certify_epsilon_leave_the_older_cache_keys_as_they_wer
         dataclasses.replace(spec, certify_epsilon=-0.1)
 
 
+def _earlier_key(data: dict) -> str:
+    """A spec's digest as the code that wrote the committed results computed it from the spec's dict."""
+    data = {key: value for key, value in data.items() if key != "tags" and not (key == "certify_epsilon" and value is None)}
+    if isinstance(data.get("attack"), dict):
+        data["attack"] = {k: v for k, v in data["attack"].items() if not (k in ("steps", "restarts", "label") and v is None)}
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _specs_in(data) -> list[dict]:
+    if isinstance(data, dict):
+        found = [data["spec"]] if isinstance(data.get("spec"), dict) and "kind" in data["spec"] else []
+        return found + [spec for value in data.values() for spec in _specs_in(value)]
+    return [spec for value in data for spec in _specs_in(value)] if isinstance(data, list) else []
+
+
+def test_the_committed_specs_keep_their_digests_and_the_studies_still_name_the_committed_runs():
+    """The caches and run records are found by the specs' digests: every spec the committed results hold
+    (run records and evaluation records) still digests as it did, reads back equal, and every study's run
+    of the committed ones is the same spec (so it is skipped, not retrained or refused)."""
+    specs = [spec for path in sorted(COMMITTED.rglob("*.json")) for spec in _specs_in(read_json(str(path)))]
+    assert len(specs) > 200 and {spec["kind"] for spec in specs} == {"train", "evaluate"}
+    for data in specs:
+        assert spec_key(spec_from_dict(data)) == _earlier_key(data), data
+    committed = {}
+    for folder in ("runs", "paper/runs", "multi_agent/runs"):
+        for path in sorted((COMMITTED / folder).glob("*.json")):
+            record = read_json(str(path))
+            committed[(folder, record["name"])] = record
+    studies = [
+        ("runs", common.training_specs(common.budgets()["default"])),
+        ("paper/runs", common.training_specs(common.budgets()["paper"])),
+        (
+            "runs",
+            STUDIES["threshold_rules"].training_specs(study_args("threshold_rules", "--rules", "mean", "mean-margin:5%")),
+        ),
+        ("runs", STUDIES["robustness"].training_specs(study_args("robustness"))),
+        ("runs", STUDIES["networks"].training_specs(study_args("networks"))),
+        (
+            "paper/runs",
+            STUDIES["networks"].training_specs(
+                study_args("networks", "--variant", "dueling", "--seeds", "0", "1", "2", "--budget", "paper")
+            ),
+        ),
+        (
+            "paper/runs",
+            STUDIES["paper_settings"].training_specs(
+                study_args(
+                    "paper_settings", "--seeds", "0", "1", "--without", "relative", "shaping", "conflict", "plain", "lr"
+                )
+            ),
+        ),
+        ("multi_agent/runs", STUDIES["multi_agent"].training_specs(study_args("multi_agent", "--timesteps", "400000"))),
+    ]
+    matched = 0
+    for folder, study_specs in studies:
+        for spec in study_specs:
+            record = committed.get((folder, spec.name))
+            if record is None:
+                continue
+            matched += 1
+            ours = {k: v for k, v in spec_to_dict(spec).items() if k != "tags"}
+            if "spec" in record:
+                assert ours == {k: v for k, v in record["spec"].items() if k != "tags"}, spec.name
+            else:  # the first records carry no spec: they are matched on what they record
+                assert (record["timesteps"], record["seed"], record["env"]) == (spec.timesteps, spec.seed, spec.env_kwargs)
+    assert matched >= 90
+
+
 def test_the_robustness_study_reuses_the_vanilla_runs_of_the_paper_and_threshold_rules_studies():
-    from experiments import robustness, threshold_rules
+    from experiments.studies import robustness, threshold_rules
 
     specs = robustness.study_specs([0], TINY_BUDGET)
     assert [(s.name, s.algorithm, s.tags["model"]) for s in specs] == [
-        ("DQN-X-seed0", "DQN", "DQN-X"), ("SafeDQN-X-seed0", "SafeDQN", "SafeDQN-X"),
+        ("DQN-X-seed0", "DQN", "DQN-X"),
+        ("SafeDQN-X-seed0", "SafeDQN", "SafeDQN-X"),
         ("SafeDQN-X-meanmargin5pct-seed0", "SafeDQN", "SafeDQN-X-margin"),
-        ("SafeDQN-X-adv-seed0", "SafeDQN", "SafeDQN-X-adv"), ("SafeDQN-X-margin-adv-seed0", "SafeDQN", "SafeDQN-X-margin-adv"),
+        ("SafeDQN-X-adv-seed0", "SafeDQN", "SafeDQN-X-adv"),
+        ("SafeDQN-X-margin-adv-seed0", "SafeDQN", "SafeDQN-X-margin-adv"),
         ("DQN-X-adv-seed0", "RobustDQN", "DQN-X-adv"),
-    ]  # fmt: skip
-    dqn, safedqn = paper.training_specs(TINY_BUDGET, ["DQN-X", "SafeDQN-X"], k_curves=False)
+    ]
+    dqn, safedqn = common.training_specs(TINY_BUDGET, ["DQN-X", "SafeDQN-X"], k_curves=False)
     # The same specs as the other studies' runs (tags aside), so finished ones are reused.
     assert specs[0] == dqn and specs[1] == safedqn
     # At the default budget, SafeDQN-X-margin is the threshold-rules study's run.
@@ -594,41 +718,76 @@ def test_the_robustness_study_reuses_the_vanilla_runs_of_the_paper_and_threshold
     assert specs[4].hyperparameters == {**specs[2].hyperparameters, "robust": robustness.ROBUST}
     assert specs[5].hyperparameters == {**dqn.hyperparameters, "robust": robustness.ROBUST}
     assert robustness._pairs([s.tags["model"] for s in specs]) == [
-        ("DQN-X", "SafeDQN-X"), ("SafeDQN-X-margin", "SafeDQN-X"), ("SafeDQN-X-adv", "SafeDQN-X"),
-        ("SafeDQN-X-margin-adv", "SafeDQN-X"), ("DQN-X-adv", "SafeDQN-X"),
-        ("SafeDQN-X-margin-adv", "SafeDQN-X-margin"), ("DQN-X-adv", "DQN-X"),
-    ]  # fmt: skip
+        ("DQN-X", "SafeDQN-X"),
+        ("SafeDQN-X-margin", "SafeDQN-X"),
+        ("SafeDQN-X-adv", "SafeDQN-X"),
+        ("SafeDQN-X-margin-adv", "SafeDQN-X"),
+        ("DQN-X-adv", "SafeDQN-X"),
+        ("SafeDQN-X-margin-adv", "SafeDQN-X-margin"),
+        ("DQN-X-adv", "DQN-X"),
+    ]
     shorter = robustness.study_specs([0], TINY_BUDGET, 128, ["DQN-X-adv"])
     assert [(s.name, s.timesteps, s.tags["model"], s.algorithm) for s in shorter] == [
-        ("DQN-X-seed0", 256, "DQN-X", "DQN"), ("SafeDQN-X-seed0", 256, "SafeDQN-X", "SafeDQN"),
+        ("DQN-X-seed0", 256, "DQN-X", "DQN"),
+        ("SafeDQN-X-seed0", 256, "SafeDQN-X", "SafeDQN"),
         ("DQN-X-adv128-seed0", 128, "DQN-X-adv128", "RobustDQN"),
-    ]  # fmt: skip
+    ]
     assert robustness.study_run_name("SafeDQN-X-margin", 1) == "SafeDQN-X-meanmargin5pct-seed1"
     with pytest.raises(ValueError, match="unknown robust models \\['SafeDQN-X'\\]"):
         robustness.study_specs([0], TINY_BUDGET, models=["SafeDQN-X"])
 
 
+def robustness_study(results: str, backend) -> dict:
+    """The robustness study of DQN-X-adv on the tiny budget, on 3 scenarios, 2 PGD steps; its robustness.json."""
+    args = study_args(
+        "robustness",
+        "--results",
+        results,
+        "--seeds",
+        "0",
+        "--models",
+        "DQN-X-adv",
+        "--epsilons",
+        "0.05",
+        "--scenarios",
+        "3",
+        "--probe-scenarios",
+        "2",
+        "--checkpoints",
+        "last",
+        "--pgd-steps",
+        "2",
+        "--pgd-restarts",
+        "2",
+        "--reps",
+        "10",
+        budget=TINY_BUDGET,
+    )
+    run(STUDIES["robustness"], args, backend)
+    return read_json(ResultsLayout(results).output("robustness.json"))
+
+
 def test_the_robustness_study_trains_evaluates_and_reports_the_strongest_attacks(tmp_path):
-    from experiments import robustness
+    from experiments.studies import robustness
 
     specs = robustness.study_specs([0], TINY_BUDGET, models=["DQN-X-adv"])
     assert [s.name for s in specs] == ["DQN-X-seed0", "SafeDQN-X-seed0", "DQN-X-adv-seed0"]
     results = str(tmp_path)
     with LocalBackend(processes=1, progress=False) as backend:
-        output = robustness.run_study(
-            specs, backend, results, epsilons=(0.05,), scenarios=ScenarioSet(3, 10, 200_000),
-            probe_scenarios=ScenarioSet(2, 10, 400_000), checkpoints=("last",), pgd_steps=2, pgd_restarts=2, reps=10,
-        )  # fmt: skip
+        output = robustness_study(results, backend)
     layout = ResultsLayout(results)
-    assert read_json(layout.output("robustness.json")) == json.loads(json.dumps(output))
     rows = output["rows"]
     attacks = sorted({(r["attack"], r["epsilon"]) for r in rows})
     assert attacks == [("clean", 0.0), ("fgsm", 0.05), ("pgd-2", 0.05), ("pgd-2x2", 0.03), ("st-pgd-2", 0.03)]
     assert all(r["restarts"] == 2 for r in rows if r["attack"] == "pgd-2x2")
     pgd = [r for r in rows if r["attack"] == "pgd-2"]
     assert sorted((r["model"], r["target"]) for r in pgd) == [
-        ("DQN-X", "total"), ("DQN-X-adv", "total"), ("SafeDQN-X", "goal"), ("SafeDQN-X", "safety"), ("SafeDQN-X", "total"),
-    ]  # fmt: skip
+        ("DQN-X", "total"),
+        ("DQN-X-adv", "total"),
+        ("SafeDQN-X", "goal"),
+        ("SafeDQN-X", "safety"),
+        ("SafeDQN-X", "total"),
+    ]
     assert all(r["steps"] == 2 and r["certified_rate"] is not None for r in pgd)
     assert all(r["checkpoint_path"] == f"checkpoints/{r['run']}.last.zip" for r in rows)
     # The strongest target per model is the one with the most collisions.
@@ -638,7 +797,9 @@ def test_the_robustness_study_trains_evaluates_and_reports_the_strongest_attacks
     # The robust model is compared with SafeDQN-X and with the vanilla model it defends.
     improvements = output["comparisons"]["last pgd-2 0.05"]["improvements"]
     assert sorted({(i["model"], i["baseline"]) for i in improvements}) == [
-        ("DQN-X", "SafeDQN-X"), ("DQN-X-adv", "DQN-X"), ("DQN-X-adv", "SafeDQN-X")
+        ("DQN-X", "SafeDQN-X"),
+        ("DQN-X-adv", "DQN-X"),
+        ("DQN-X-adv", "SafeDQN-X"),
     ]
     assert output["algorithms"]["DQN-X-adv"] == "RobustDQN"
     st = [r for r in rows if r["attack"] == "st-pgd-2"]
@@ -653,35 +814,51 @@ def test_the_robustness_study_trains_evaluates_and_reports_the_strongest_attacks
     assert "## Issue 10's targets (last checkpoints" in text and "| DQN-X-adv | met? | DQN-X (vanilla) |" in text
     assert "| collisions under the strongest every-decision attack at epsilon 0.03 | <= 3.0% |" in text
     assert os.path.exists(os.path.join(layout.figures, "robustness_epsilon.png"))
-    # Run again: every job is cached, the output is the same.
+    # Run again: every job is cached, the output is the same; and the Markdown regenerates from the JSON alone.
     with LocalBackend(processes=1, progress=False) as backend:
-        again = robustness.run_study(
-            specs, backend, results, epsilons=(0.05,), scenarios=ScenarioSet(3, 10, 200_000),
-            probe_scenarios=ScenarioSet(2, 10, 400_000), checkpoints=("last",), pgd_steps=2, pgd_restarts=2, reps=10,
-        )  # fmt: skip
+        again = robustness_study(results, backend)
     assert json.dumps(again["rows"]) == json.dumps(output["rows"])
+    os.remove(layout.output("robustness.md"))
+    command.main(["robustness", "--results", results, "--tables-only"])
+    assert Path(layout.output("robustness.md")).read_text() == text
 
 
 # ----------------------------------------------------------------------------- attack labels
 def test_the_attack_label_study_runs_the_goal_attack_both_ways(tmp_path):
-    from experiments import attack_labels
+    from experiments.studies import attack_labels
 
     results = str(tmp_path)
     specs = [tiny_spec(f"SafeDQN-X-seed{seed}", 256, seed=seed) for seed in (0, 1)]
     with LocalBackend(processes=1, progress=False) as backend:
         backend.run(specs, results)
-        output = attack_labels.run_study(
-            backend, results, [0, 1], ScenarioSet(3, 10, 400_000), models=["SafeDQN-X"], epsilons=(0.0, 0.1), reps=10
+        args = study_args(
+            "attack_labels",
+            "--results",
+            results,
+            "--seeds",
+            "0",
+            "1",
+            "--scenarios",
+            "3",
+            "--models",
+            "SafeDQN-X",
+            "--epsilons",
+            "0.0",
+            "0.1",
+            "--reps",
+            "10",
         )
+        run(STUDIES["attack_labels"], args, backend)
     layout = ResultsLayout(results)
-    assert read_json(layout.output("attack_labels.json")) == json.loads(json.dumps(output))
+    output = read_json(layout.output("attack_labels.json"))
     assert [(c["model"], c["epsilon"]) for c in output["cells"]] == [("SafeDQN-X", 0.0), ("SafeDQN-X", 0.1)]
     clean, attacked = (c["comparison"] for c in output["cells"])
     ours, paper_label = attack_labels.LABELS
     # Without a perturbation the label changes nothing; with one, the labels are compared across seeds.
     assert clean["models"][ours]["pooled"] == clean["models"][paper_label]["pooled"] and not clean["improvements"]
     assert {(i["model"], i["baseline"]) for i in attacked["improvements"]} == {(paper_label, ours)}
-    cached = attack_labels.study_specs(results, [0], ScenarioSet(3, 10, 400_000), ["SafeDQN-X"], (0.1,))
+    runs = {record["name"]: record for record in layout.run_records()}
+    cached = attack_labels.study_specs(runs, [0], ScenarioSet(3, 10, 400_000), ["SafeDQN-X"], (0.1,))
     assert [s.attack.label for s in cached] == [None, "safety"]
     assert f"| SafeDQN-X | 0.1 | {paper_label} |" in Path(layout.output("attack_labels.md")).read_text()
     assert os.path.exists(os.path.join(layout.figures, "attack_labels.png"))
@@ -691,7 +868,7 @@ def test_the_attack_label_study_runs_the_goal_attack_both_ways(tmp_path):
 def test_the_residual_study_trains_residual_dqn_and_safedqn_beside_the_plain_ones(tmp_path):
     from stable_baselines3 import DQN
 
-    from experiments import networks
+    from experiments.studies import networks
     from sb3_safedqn import SafeDQN
     from sb3_safedqn.common.torch_layers import ResidualMlpExtractor
 
@@ -699,12 +876,18 @@ def test_the_residual_study_trains_residual_dqn_and_safedqn_beside_the_plain_one
     assert [s.name for s in specs] == ["DQN-X-seed0", "SafeDQN-X-seed0", "DQN-X-res-seed0", "SafeDQN-X-res-seed0"]
     plain_arch = specs[0].hyperparameters["policy_kwargs"]["net_arch"]
     assert specs[2].hyperparameters["policy_kwargs"] == {
-        **specs[0].hyperparameters["policy_kwargs"], "net_arch": [], "features_extractor_class": "ResidualMlpExtractor",
+        **specs[0].hyperparameters["policy_kwargs"],
+        "net_arch": [],
+        "features_extractor_class": "ResidualMlpExtractor",
         "features_extractor_kwargs": {"net_arch": plain_arch},
-    }  # fmt: skip
+    }
     assert specs[3].hyperparameters["policy_kwargs"] == {**specs[1].hyperparameters["policy_kwargs"], "residual": True}
     with LocalBackend(processes=1, progress=False) as backend:
-        output = networks.run_study(specs, backend, str(tmp_path), ScenarioSet(3, 10, 200_000), reps=10)
+        args = study_args(
+            "networks", "--results", str(tmp_path), "--seeds", "0", "--scenarios", "3", "--reps", "10", budget=TINY_BUDGET
+        )
+        run(STUDIES["networks"], args, backend)
+    output = read_json(str(tmp_path / "residual.json"))
     layout = ResultsLayout(str(tmp_path))
     dqn = DQN.load(layout.checkpoint("DQN-X-res-seed0", "last"), device="cpu")
     extractor = dqn.q_net.features_extractor
@@ -715,28 +898,45 @@ def test_the_residual_study_trains_residual_dqn_and_safedqn_beside_the_plain_one
     assert {(i["model"], i["baseline"]) for i in improvements} == {("DQN-X-res", "DQN-X"), ("SafeDQN-X-res", "SafeDQN-X")}
     assert "| SafeDQN-X-res | 1 |" in Path(layout.output("residual.md")).read_text()
     with pytest.raises(ValueError, match="features_extractor_class"):
-        dataclasses.replace(specs[2], hyperparameters={**specs[2].hyperparameters, "policy_kwargs": {
-            "features_extractor_class": "not a class"}})  # fmt: skip
+        dataclasses.replace(
+            specs[2],
+            hyperparameters={**specs[2].hyperparameters, "policy_kwargs": {"features_extractor_class": "not a class"}},
+        )
 
 
 def test_the_dueling_study_compares_a_dueling_dqn_with_dqn_and_safedqn_with_it(tmp_path):
     from stable_baselines3 import DQN
 
-    from experiments import networks
+    from experiments.studies import networks
     from sb3_safedqn import DuelingDQNPolicy
 
     specs = networks.study_specs([0], TINY_BUDGET, "dueling")
     assert [s.name for s in specs] == ["DQN-X-seed0", "SafeDQN-X-seed0", "DQN-X-dueling-seed0"]
     assert specs[2].policy == "DuelingMlpPolicy" and specs[2].hyperparameters == specs[0].hyperparameters
     with LocalBackend(processes=1, progress=False) as backend:
-        output = networks.run_study(specs, backend, str(tmp_path), ScenarioSet(3, 10, 200_000), reps=10, variant="dueling")
+        args = study_args(
+            "networks",
+            "--results",
+            str(tmp_path),
+            "--seeds",
+            "0",
+            "--scenarios",
+            "3",
+            "--reps",
+            "10",
+            "--variant",
+            "dueling",
+            budget=TINY_BUDGET,
+        )
+        run(STUDIES["networks"], args, backend)
+    output = read_json(str(tmp_path / "dueling.json"))
     layout = ResultsLayout(str(tmp_path))
     dqn = DQN.load(layout.checkpoint("DQN-X-dueling-seed0", "last"), device="cpu")
     assert isinstance(dqn.policy, DuelingDQNPolicy)
     improvements = output["comparisons"]["selected"]["improvements"]
     assert {(i["model"], i["baseline"]) for i in improvements} == {("DQN-X-dueling", "DQN-X"), ("SafeDQN-X", "DQN-X-dueling")}
     text = Path(layout.output("dueling.md")).read_text()
-    assert "| DQN-X-dueling | 1 |" in text and "--variant dueling --seeds 0 --results" in text
+    assert "| DQN-X-dueling | 1 |" in text and "--variant dueling --seeds 0 --budget tiny --results" in text
     with pytest.raises(ValueError, match="unknown network variant 'wide'"):
         networks.study_specs([0], TINY_BUDGET, "wide")
     with pytest.raises(ValueError, match="TrainSpec.policy must be"):
@@ -745,35 +945,73 @@ def test_the_dueling_study_compares_a_dueling_dqn_with_dqn_and_safedqn_with_it(t
 
 # ----------------------------------------------------------------------------- analysis
 def test_the_analysis_marks_each_claim_from_the_probability_of_improvement_across_seeds(tmp_path):
-    from experiments import analysis
+    from experiments.studies import analysis
 
     def model(collisions, conflicts=(0.002, 0.002, 0.002)):
-        per_seed = {"collision_rate": list(collisions), "conflict_rate": list(conflicts),
-                    "success_rate": [0.9] * len(collisions), "max_step_rate": [0.05] * len(collisions)}  # fmt: skip
+        per_seed = {
+            "collision_rate": list(collisions),
+            "conflict_rate": list(conflicts),
+            "success_rate": [0.9] * len(collisions),
+            "max_step_rate": [0.05] * len(collisions),
+        }
         pooled = {name: sum(values) / len(values) for name, values in per_seed.items()}
         pooled["ci"] = {"collision_rate": [pooled["collision_rate"] - 0.005, pooled["collision_rate"] + 0.005]}
         return {"per_seed": per_seed, "pooled": pooled}
 
-    write_json(str(tmp_path / "threshold_rules.json"), {"scenarios": {"n": 1000, "n_routes": 10, "base_seed": 200_000},
-                                                        "comparisons": {
-        # SafeDQN-X collides less on every seed; SafeDQN-10 more on every seed; conflicts overlap.
-        "X selected": {"models": {"DQN-X": model((0.03, 0.02, 0.025), (0.002, 0.003, 0.001)),
-                                  "SafeDQN-X mean": model((0.01, 0.012, 0.015), (0.0025, 0.0015, 0.002))}},
-        "10 selected": {"models": {"DQN-10": model((0.10, 0.11, 0.12)), "SafeDQN-10 mean": model((0.15, 0.16, 0.17))}},
-        "X last": {"models": {"DQN-X": model((0.03,), (0.002,)), "SafeDQN-X mean": model((0.01,), (0.002,))}},
-    }})  # fmt: skip
+    write_json(
+        str(tmp_path / "threshold_rules.json"),
+        {
+            "scenarios": {"n": 1000, "n_routes": 10, "base_seed": 200_000},
+            "comparisons": {
+                # SafeDQN-X collides less on every seed; SafeDQN-10 more on every seed; conflicts overlap.
+                "X selected": {
+                    "models": {
+                        "DQN-X": model((0.03, 0.02, 0.025), (0.002, 0.003, 0.001)),
+                        "SafeDQN-X mean": model((0.01, 0.012, 0.015), (0.0025, 0.0015, 0.002)),
+                    }
+                },
+                "10 selected": {"models": {"DQN-10": model((0.10, 0.11, 0.12)), "SafeDQN-10 mean": model((0.15, 0.16, 0.17))}},
+                "X last": {"models": {"DQN-X": model((0.03,), (0.002,)), "SafeDQN-X mean": model((0.01,), (0.002,))}},
+            },
+        },
+    )
     # Five-route scenarios: paired with the five-route models only, and not SafeDQN-X10's target.
     os.makedirs(tmp_path / "paper")
-    write_json(str(tmp_path / "paper" / "paper_budget_5.json"), {"scenarios": {"n": 1000, "n_routes": 5, "base_seed": 200_000},
-                                                                 "comparisons": {"selected": {"models": {
-        "DQN-5": model((0.05, 0.06, 0.07)), "SafeDQN-5": model((0.03, 0.035, 0.04)), "SafeDQN-X": model((0.05,) * 3),
-    }}}})  # fmt: skip
+    write_json(
+        str(tmp_path / "paper" / "paper_budget_5.json"),
+        {
+            "scenarios": {"n": 1000, "n_routes": 5, "base_seed": 200_000},
+            "comparisons": {
+                "selected": {
+                    "models": {
+                        "DQN-5": model((0.05, 0.06, 0.07)),
+                        "SafeDQN-5": model((0.03, 0.035, 0.04)),
+                        "SafeDQN-X": model((0.05,) * 3),
+                    }
+                }
+            },
+        },
+    )
     # The dueling study measured SafeDQN-X again on the paper comparison's scenarios: the first study's entry is kept.
     ten_routes = {"n": 1000, "n_routes": 10, "base_seed": 200_000}
-    write_json(str(tmp_path / "paper" / "paper_budget_x.json"), {"scenarios": ten_routes, "comparisons": {"selected": {
-        "models": {"DQN-X": model((0.03, 0.02, 0.025)), "SafeDQN-X": model((0.01, 0.012, 0.015))}}}})  # fmt: skip
-    write_json(str(tmp_path / "paper" / "dueling.json"), {"scenarios": ten_routes, "comparisons": {"selected": {
-        "models": {"SafeDQN-X": model((0.5, 0.5, 0.5)), "DQN-X-dueling": model((0.011, 0.013, 0.014))}}}})  # fmt: skip
+    write_json(
+        str(tmp_path / "paper" / "paper_budget_x.json"),
+        {
+            "scenarios": ten_routes,
+            "comparisons": {
+                "selected": {"models": {"DQN-X": model((0.03, 0.02, 0.025)), "SafeDQN-X": model((0.01, 0.012, 0.015))}}
+            },
+        },
+    )
+    write_json(
+        str(tmp_path / "paper" / "dueling.json"),
+        {
+            "scenarios": ten_routes,
+            "comparisons": {
+                "selected": {"models": {"SafeDQN-X": model((0.5, 0.5, 0.5)), "DQN-X-dueling": model((0.011, 0.013, 0.014))}}
+            },
+        },
+    )
     claims = analysis.collect(str(tmp_path), reps=200)
     marks = {claim: analysis.mark(evidence) for claim, evidence in claims.items()}
     assert marks == {
@@ -797,7 +1035,8 @@ def test_the_analysis_marks_each_claim_from_the_probability_of_improvement_acros
     ]
     one_seed = [e for e in claims["SafeDQN-X is safer than DQN-X (fewer collisions)"] if e.seeds == 1]
     assert len(one_seed) == 1 and one_seed[0].verdict == "one seed: not tested"
-    text = Path(analysis.write_analysis(str(tmp_path), reps=200)).read_text()
+    command.main(["analysis", "--results", str(tmp_path), "--reps", "200"])
+    text = (tmp_path / "analysis.md").read_text()
     assert "| SafeDQN-10 is safer than DQN-10 (fewer collisions) | **not reproduced** |" in text
     assert "selected checkpoints, 3 seeds (`threshold_rules.json`) | 1.2% [0.73%, 1.7%] | met |" in text
     assert "paper_budget_5" not in text.split("| claim | mark |")[0]  # the target table: ten routes only
@@ -805,18 +1044,25 @@ def test_the_analysis_marks_each_claim_from_the_probability_of_improvement_acros
 
 # ----------------------------------------------------------------------------- the paper's settings
 def test_the_paper_settings_study_changes_one_setting_at_a_time_from_the_papers_to_ours(tmp_path):
-    from experiments import paper_settings
+    from experiments.studies import paper_settings
 
     specs = paper_settings.study_specs([0], TINY_BUDGET, ["lr"])
     names = [s.name for s in specs]
-    assert names == ["DQN-X-seed0", "SafeDQN-X-seed0", "DQN-X-papersettings-seed0", "SafeDQN-X-papersettings-seed0",
-                     "DQN-X-papersettings-lr-seed0", "SafeDQN-X-papersettings-lr-seed0"]  # fmt: skip
+    assert names == [
+        "DQN-X-seed0",
+        "SafeDQN-X-seed0",
+        "DQN-X-papersettings-seed0",
+        "SafeDQN-X-papersettings-seed0",
+        "DQN-X-papersettings-lr-seed0",
+        "SafeDQN-X-papersettings-lr-seed0",
+    ]
     ours, paper_x = specs[1], specs[3]
-    assert ours == paper.training_specs(TINY_BUDGET, ["SafeDQN-X"], k_curves=False)[0]  # the paper study's run
+    assert ours == common.training_specs(TINY_BUDGET, ["SafeDQN-X"], k_curves=False)[0]  # the paper study's run
     # The paper's settings: the env's defaults for the three env deviations, residual layers, the decayed rate.
     assert not {"relative_positions", "progress_reward", "conflict_penalty"} & set(paper_x.env_kwargs)
-    assert {k: v for k, v in ours.env_kwargs.items() if k not in ("relative_positions", "progress_reward",
-            "conflict_penalty")} == paper_x.env_kwargs  # fmt: skip
+    assert {
+        k: v for k, v in ours.env_kwargs.items() if k not in ("relative_positions", "progress_reward", "conflict_penalty")
+    } == paper_x.env_kwargs
     assert paper_x.hyperparameters["policy_kwargs"]["residual"] is True
     assert paper_x.hyperparameters["learning_rate"] == paper_settings.PAPER_LEARNING_RATE
     assert specs[2].hyperparameters["policy_kwargs"]["features_extractor_class"] == "ResidualMlpExtractor"
@@ -829,8 +1075,11 @@ def test_the_paper_settings_study_changes_one_setting_at_a_time_from_the_papers_
     with pytest.raises(ValueError, match="unknown changes \\['speed'\\]"):
         paper_settings.paper_spec(ours, ["speed"])
     # Ours without one change: the paper's setting for it, ours for the rest.
-    (no_shaping,) = [s for s in paper_settings.study_specs([0], TINY_BUDGET, [], ["shaping"]) if "without" in s.name
-                     and s.algorithm == "SafeDQN"]  # fmt: skip
+    (no_shaping,) = [
+        s
+        for s in paper_settings.study_specs([0], TINY_BUDGET, [], ["shaping"])
+        if "without" in s.name and s.algorithm == "SafeDQN"
+    ]
     assert no_shaping.name == "SafeDQN-X-without-shaping-seed0"
     assert no_shaping.tags["setting"] == "ours without progress shaping"
     assert no_shaping.env_kwargs == {k: v for k, v in ours.env_kwargs.items() if k != "progress_reward"}
@@ -838,12 +1087,108 @@ def test_the_paper_settings_study_changes_one_setting_at_a_time_from_the_papers_
     with pytest.raises(ValueError, match="unknown change 'speed'"):
         paper_settings.without_spec(ours, "speed")
     with LocalBackend(processes=1, progress=False) as backend:
-        output = paper_settings.run_study(specs, backend, str(tmp_path), scenarios=ScenarioSet(3, 10, 200_000), reps=10)
+        args = study_args(
+            "paper_settings",
+            "--results",
+            str(tmp_path),
+            "--seeds",
+            "0",
+            "--changes",
+            "lr",
+            "--scenarios",
+            "3",
+            "--reps",
+            "10",
+            budget=TINY_BUDGET,
+        )
+        run(STUDIES["paper_settings"], args, backend)
+    output = read_json(str(tmp_path / "paper_settings.json"))
     assert output["not_finished"] == []
-    assert set(output["comparisons"]["SafeDQN-X"]["models"]) == {"SafeDQN-X", "SafeDQN-X-papersettings",
-                                                                  "SafeDQN-X-papersettings-lr"}  # fmt: skip
+    assert set(output["comparisons"]["SafeDQN-X"]["models"]) == {
+        "SafeDQN-X",
+        "SafeDQN-X-papersettings",
+        "SafeDQN-X-papersettings-lr",
+    }
     layout = ResultsLayout(str(tmp_path))
     text = Path(layout.output("paper_settings.md")).read_text()
     assert "`SafeDQN-X-papersettings-lr`: paper's settings + constant learning rate 3e-4" in text
     assert "Regenerate with `python -m experiments.paper_settings --seeds 0 --changes lr`." in text
     assert os.path.exists(os.path.join(layout.figures, "paper_settings_curves.png"))
+
+
+# ----------------------------------------------------------------------------- the command line
+def test_the_paper_studys_help_says_everything_and_each_budgets_cost(capsys):
+    with pytest.raises(SystemExit) as done:
+        command.main(["paper", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert done.value.code == 0
+    assert " ".join(paper.__doc__.split()) in text  # the whole description, not its first line cut off
+    for name, budget in common.budgets().items():
+        assert f"{name} {len(common.training_specs(budget))} runs" in text
+    assert "CPU-hours of training" in text and "CPU-minutes of training" in text
+    with pytest.raises(SystemExit) as done:
+        command.main(["--help"])
+    listing = capsys.readouterr().out
+    assert done.value.code == 0 and all(f"  {name} " in listing for name in STUDIES)
+
+
+def test_the_smoke_budget_has_its_own_results_folder_which_git_ignores():
+    args = study_args("paper", "--budget", "smoke")
+    assert args.results == "results-smoke" and study_args("paper").results == "results"
+    assert "results-smoke/" in (ROOT / ".gitignore").read_text().split()
+
+
+def test_jobs_that_fail_for_one_reason_are_summed_up_in_one_line(tmp_path, capsys):
+    missing = [EvalSpec(f"Nobody-seed{seed}", "DQN", {"n_routes": 10}, ScenarioSet(2, 10, 0)) for seed in range(3)]
+    with LocalBackend(processes=1, progress=False) as backend, pytest.raises(JobsFailed) as failed:
+        backend.run(missing, str(tmp_path))
+    [line] = failed.value.summary()
+    assert line.startswith("3 of 3 job(s) failed with FileNotFoundError: run 'Nobody-seed0' has no selected checkpoint")
+    assert line.endswith("(the first of them, Nobody-seed0.selected; the others alike)")
+    # The command line prints that line, and keeps every traceback in a file.
+    write_json(str(tmp_path / "runs" / "DQN-X-seed0.json"), {**read_json(str(COMMITTED / "runs" / "DQN-X-seed0.json"))})
+    with pytest.raises(SystemExit) as done:
+        command.main(
+            [
+                "comparison",
+                "--results",
+                str(tmp_path),
+                "--models",
+                "DQN-X",
+                "--baseline",
+                "DQN-X",
+                "--scenarios",
+                "2",
+                "--processes",
+                "1",
+            ]
+        )
+    message = str(done.value.code)
+    assert "1 of 2 job(s) failed with FileNotFoundError: run 'DQN-X-seed0' has no last checkpoint" in message
+    assert "Traceback" not in message
+    assert "Traceback" in (tmp_path / "failed_jobs.log").read_text()
+
+
+@pytest.mark.slow
+def test_every_stage_of_the_paper_study_on_a_tiny_budget(tmp_path):
+    """What the smoke budget runs, smaller: every model, the k-curves, Table 1, the route counts, the
+    attacks, the heat maps' states, and the figures, into a fresh folder."""
+    results = str(tmp_path / "results-tiny")
+    args = study_args("paper", "--results", results, budget=dataclasses.replace(TINY_BUDGET, attack_scenarios=4))
+    assert args.stages == ["train", "evaluate", "table", "figures"]
+    with LocalBackend(processes=2, progress=False) as backend:
+        written = run(STUDIES["paper"], args, backend)
+    layout = ResultsLayout(results)
+    for name in ("table1.json", "table1.md", "routes.json", "attacks.json", "heatmaps.json"):
+        assert layout.output(name) in written
+    assert sorted(os.path.basename(p) for p in written if p.endswith(".png")) == sorted(
+        [
+            "fig4_routes.png",
+            "training_curves_k.png",
+            "attack_epsilon.png",
+            "attack_frequency.png",
+            "st_vs_uniform.png",
+            "st_all_models.png",
+            "heatmaps.png",
+        ]
+    )

@@ -1,14 +1,29 @@
-"""The multi-agent metrics (experiments.multi_agent_metrics) and the attack on one aircraft per scenario."""
+"""The multi-agent study: its metrics (experiments.analysis.multi_agent_metrics), its jobs, and the attack on one
+aircraft per scenario."""
+
+import dataclasses
+import os
 
 import freeflight
 import numpy as np
 import pytest
 from freeflight.multi_agent_vec_env import ScenarioSummary
-from freeflight.pilots import HeuristicPilot
 from stable_baselines3 import DQN
 
-from experiments.multi_agent import ATTACKED_AIRCRAFT, GRADIENT_STEPS, aircraft_rows, play_flights, training_specs
-from experiments.multi_agent_metrics import flight_metrics, paired_difference
+from experiments.analysis.multi_agent_metrics import flight_metrics, paired_difference
+from experiments.jobs.evaluation import cache_file, evaluate
+from experiments.jobs.records import ResultsLayout
+from experiments.jobs.specs import AttackSpec, spec_key
+from experiments.jobs.vec_envs import aircraft_rows
+from experiments.studies.multi_agent import (
+    ATTACKED_AIRCRAFT,
+    GRADIENT_STEPS,
+    VEC_ENV,
+    entries_of,
+    evaluation_spec,
+    flights,
+    training_specs,
+)
 from sb3_safedqn.attacks import FGSM, Always, VecAttack
 from sb3_safedqn.evaluation import EpisodeRecords, evaluate_safety
 
@@ -16,11 +31,17 @@ from sb3_safedqn.evaluation import EpisodeRecords, evaluate_safety
 def records_of(seeds, collision, success, env_steps, conflict_steps, truncated=None):
     n = len(seeds)
     return EpisodeRecords(
-        seeds=list(seeds), collision=list(collision), success=list(success),
+        seeds=list(seeds),
+        collision=list(collision),
+        success=list(success),
         truncated=list(truncated or [not (c or s) for c, s in zip(collision, success, strict=True)]),
-        env_steps=list(env_steps), conflict_steps=list(conflict_steps), score=[0.0] * n, decisions=[10] * n,
-        attacked=[0] * n, attack_reported=[False] * n,
-    )  # fmt: skip
+        env_steps=list(env_steps),
+        conflict_steps=list(conflict_steps),
+        score=[0.0] * n,
+        decisions=[10] * n,
+        attacked=[0] * n,
+        attack_reported=[False] * n,
+    )
 
 
 def test_flight_metrics_by_hand():
@@ -62,15 +83,33 @@ def test_paired_difference_resamples_scenarios():
         paired_difference(a, records_of([0, 1, 2, 4], [False] * 4, [True] * 4, [1] * 4, [0] * 4), 2)
 
 
-def test_play_flights_measures_every_scenario_of_the_plan():
-    records, summaries = play_flights(HeuristicPilot(), {"max_steps": 300}, 4, 5, 70)
-    assert records.seeds == list(range(280, 300)) and [s.airspace_seed for s in sorted(summaries, key=str)] != []
-    assert sorted(s.airspace_seed for s in summaries) == [70, 71, 72, 73, 74]
+def test_a_pilots_evaluation_job_plays_every_flight_of_the_plan_and_keeps_the_scenarios(tmp_path):
+    spec = dataclasses.replace(
+        evaluation_spec("heuristic pilot", None, None, 4, 5),
+        env_kwargs={"max_steps": 300, "n_aircraft": 4},
+        scenarios=flights(5, 70, 4),
+    )
+    record = evaluate(spec, str(tmp_path))
+    assert record["records"]["seeds"] == list(range(280, 300))
+    assert sorted(s["airspace_seed"] for s in record["scenario_summaries"]) == [70, 71, 72, 73, 74]
+    records = EpisodeRecords(**record["records"])
+    summaries = [ScenarioSummary(**{**s, "tags": tuple(s["tags"])}) for s in record["scenario_summaries"]]
     m = flight_metrics(records, summaries, 4)
     assert m["flights"] == 20 and 0 <= m["nmac_per_flight"] <= 1 and m["largest_cluster"] >= 1
+    # A pilot needs no checkpoint: its evaluation is cached by its spec, and read back as it was written.
+    assert os.path.exists(cache_file(spec, str(tmp_path))) and not os.path.exists(
+        ResultsLayout(str(tmp_path)).checkpoint(spec.run, "selected")
+    )
+    assert evaluate(spec, str(tmp_path))["records"] == record["records"]
+    assert spec_key(dataclasses.replace(spec, pilot={"k_neighbors": 1})) != spec_key(spec)
+    entries = entries_of([{**record, "model": "heuristic pilot", "seed": None, "aircraft": 4}], [], [], [4])
+    assert [e["model"] for e in entries["entries"]] == ["heuristic pilot"] and entries["comparisons"] == []
 
 
 def test_one_compromised_aircraft_per_scenario():
+    assert AttackSpec(0.05, "always", "total", aircraft=ATTACKED_AIRCRAFT).aircraft == 0
+    with pytest.raises(ValueError, match="AttackSpec.aircraft"):
+        AttackSpec(0.05, "always", "total", aircraft=-1)
     n = 4
     venv = freeflight.FreeFlightMultiAgentVecEnv(3, n, max_steps=200)
     model = DQN("MlpPolicy", venv, buffer_size=10, seed=0)
@@ -86,7 +125,7 @@ def test_training_specs_share_one_model_over_every_aircraft():
     specs = training_specs(400_000, seeds=[0], models=["SafeDQN-X", "DQN-X"])
     safe, dqn = specs
     assert [s.name for s in specs] == ["MA-SafeDQN-X-seed0", "MA-DQN-X-seed0"]
-    assert safe.n_envs == dqn.n_envs == 40 and safe.vec_env == "experiments.multi_agent:aircraft_rows"
+    assert safe.n_envs == dqn.n_envs == 40 and safe.vec_env == VEC_ENV == "experiments.multi_agent:aircraft_rows"
     assert safe.hyperparameters["safety_threshold"] == "mean" and "safety_threshold" not in dqn.hyperparameters
     assert safe.hyperparameters["gradient_steps"] == GRADIENT_STEPS == 5  # one update per 8 transitions, as the YAML
     assert safe.env_kwargs["n_aircraft"] == 10 and safe.env_kwargs["n_routes"] == 0

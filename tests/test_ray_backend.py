@@ -10,23 +10,37 @@ from pathlib import Path
 
 import pytest
 
-from experiments import cli, paper
-from experiments.records import ResultsLayout, read_json, write_json
-from experiments.runner import JobsFailed, LocalBackend, RayBackend, execute, make_backend
-from experiments.specs import EvalSpec, ScenarioSet, TrainSpec, training_spec
-from experiments.training import train
+from experiments import command
+from experiments.jobs import cli
+from experiments.jobs.records import ResultsLayout, read_json, write_json
+from experiments.jobs.runner import JobsFailed, LocalBackend, RayBackend, execute, make_backend
+from experiments.jobs.specs import EvalSpec, ScenarioSet, TrainSpec, training_spec
+from experiments.jobs.training import train
+from experiments.studies import STUDIES, common
+from experiments.studies.study import run
 from tests.callbacks import Interrupt, InterruptAfter
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {"learning_starts": 64, "buffer_size": 2000, "batch_size": 16}
-TINY_BUDGET = paper.Budget(
+TINY_BUDGET = common.Budget(
     "tiny", 256, (0,), 128, 256, 128, 4, table_scenarios=4, validation_scenarios=4, hyperparameters=TINY
 )
-MODELS = ("SafeDQN-X",)
+MODELS = ["SafeDQN-X"]
+
+
+def reproduce(results: str, backend) -> None:
+    """The paper study's Table 1 of SafeDQN-X on the tiny budget."""
+    _, args = command.parse(
+        STUDIES["paper"],
+        ["--results", results, "--stages", "train,evaluate,table", "--parts", "table1"],
+        "python -m experiments paper",
+    )
+    args.budget, args.models, args.k_curves = TINY_BUDGET, MODELS, False
+    run(STUDIES["paper"], args, backend)
 
 
 def test_importing_the_experiments_does_not_import_ray():
-    code = "import sys, experiments.paper, experiments.runner; sys.exit('ray' in sys.modules)"
+    code = "import sys, experiments.command, experiments.jobs.runner; sys.exit('ray' in sys.modules)"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "envs"), os.environ.get("PYTHONPATH", "")])}
     assert subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env).returncode == 0
 
@@ -46,9 +60,16 @@ def local_ray():
 
 def tiny_spec(name: str = "SafeDQN-X-seed0", timesteps: int = 256) -> TrainSpec:
     return training_spec(
-        name, "SafeDQN", timesteps, 0, ScenarioSet(4, 10, 300_000), 128,
-        env_kwargs=paper.X_ENV, hyperparameters={**paper.PAPER_RULE, **TINY}, tags={"model": "SafeDQN-X", "k": None},
-    )  # fmt: skip
+        name,
+        "SafeDQN",
+        timesteps,
+        0,
+        ScenarioSet(4, 10, 300_000),
+        128,
+        env_kwargs=common.X_ENV,
+        hyperparameters={**common.PAPER_RULE, **TINY},
+        tags={"model": "SafeDQN-X", "k": None},
+    )
 
 
 def without_times(records: list[dict]) -> str:
@@ -71,7 +92,7 @@ def outputs(results: Path) -> dict[str, str]:
 def local_outputs(tmp_path_factory):
     results = tmp_path_factory.mktemp("local")
     with LocalBackend(processes=1, progress=False) as backend:
-        paper.reproduce(TINY_BUDGET, backend, str(results), ("train", "table"), models=MODELS, k_curves=False)
+        reproduce(str(results), backend)
     assert backend.job_cpu_seconds > 0
     return outputs(results)
 
@@ -80,7 +101,7 @@ def local_outputs(tmp_path_factory):
 def test_the_ray_backend_gives_the_local_backends_records(storage, local_outputs, tmp_path):
     results, workers = tmp_path / "results", tmp_path / "workers"
     with RayBackend(storage=storage, progress=False, worker_dir=str(workers)) as backend:
-        paper.reproduce(TINY_BUDGET, backend, str(results), ("train", "table"), models=MODELS, k_curves=False)
+        reproduce(str(results), backend)
     assert outputs(results) == local_outputs and backend.job_cpu_seconds > 0
     layout = ResultsLayout(str(results))
     for which in ("selected", "last"):
@@ -91,7 +112,7 @@ def test_the_ray_backend_gives_the_local_backends_records(storage, local_outputs
     record = layout.run_record("SafeDQN-X-seed0")
     mtime = os.path.getmtime(record)
     with RayBackend(storage=storage, progress=False, worker_dir=str(workers)) as backend:
-        paper.reproduce(TINY_BUDGET, backend, str(results), ("train", "table"), models=MODELS, k_curves=False)
+        reproduce(str(results), backend)
     assert os.path.getmtime(record) == mtime and outputs(results) == local_outputs
 
 
@@ -159,18 +180,18 @@ def test_bad_options_are_refused_with_clear_errors():
     with pytest.raises(ValueError, match="already initialised"):
         RayBackend(num_cpus=2)
     with pytest.raises(ValueError, match="not the repository's root"):
-        from experiments.runner import working_dir_runtime_env
+        from experiments.jobs.runner import working_dir_runtime_env
 
         working_dir_runtime_env(str(ROOT / "tests"))
 
 
 def test_the_command_line_selects_the_backend_and_refuses_options_of_the_other(capsys, tmp_path):
     with pytest.raises(SystemExit):
-        paper.main(["--backend", "local", "--address", "auto"])
+        command.main(["paper", "--backend", "local", "--address", "auto"])
     with pytest.raises(SystemExit):
-        paper.main(["--backend", "local", "--storage", "driver"])
+        command.main(["paper", "--backend", "local", "--storage", "driver"])
     with pytest.raises(SystemExit):
-        paper.main(["--backend", "ray", "--address", "auto", "--processes", "4"])
+        command.main(["paper", "--backend", "ray", "--address", "auto", "--processes", "4"])
     import argparse
 
     args = argparse.Namespace(backend="ray", address=None, processes=2, storage="driver", working_dir=str(ROOT))
@@ -179,15 +200,15 @@ def test_the_command_line_selects_the_backend_and_refuses_options_of_the_other(c
     assert options["runtime_env"]["working_dir"] == str(ROOT)
     assert options["runtime_env"]["py_modules"] == [str(ROOT / "envs" / "freeflight")]
     # Every study's command line takes the same options, with the same checks.
-    from experiments import comparison, multi_agent, robustness, threshold_rules
-
-    for main, required in ((comparison.main, ["--models", "DQN-X", "--baseline", "DQN-X"]), (multi_agent.main, []),
-                           (robustness.main, []), (threshold_rules.main, [])):  # fmt: skip
+    for name, study in STUDIES.items():
+        if not study.jobs:
+            continue
+        required = ["--models", "DQN-X", "--baseline", "DQN-X"] if name == "comparison" else []
         capsys.readouterr()
         with pytest.raises(SystemExit):
-            main([*required, "--results", str(tmp_path), "--backend", "local", "--address", "auto"])
+            command.main([name, *required, "--results", str(tmp_path), "--backend", "local", "--address", "auto"])
         assert "--address is for --backend ray" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # refused before anything was written
     # Subsets of the paper's runs are for training: a subset's table would replace the full one.
     with pytest.raises(SystemExit):
-        paper.main(["--models", "DQN-X", "--stages", "train,table"])
+        command.main(["paper", "--models", "DQN-X", "--stages", "train,table"])

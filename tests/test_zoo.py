@@ -13,8 +13,8 @@ import pytest
 pytest.importorskip("rl_zoo3")
 optuna = pytest.importorskip("optuna")
 
-from sb3_safedqn import SafeDQN  # noqa: E402
-from sb3_safedqn.zoo import ALGORITHMS, HYPERPARAMS_DIR, default_conf_file, register  # noqa: E402
+from sb3_safedqn import SafeDQN, hyperparams  # noqa: E402
+from sb3_safedqn.zoo import ALGORITHMS, default_conf_file, register  # noqa: E402
 from sb3_safedqn.zoo.__main__ import main  # noqa: E402
 from sb3_safedqn.zoo.hyperparams_opt import (  # noqa: E402
     available_rules,
@@ -46,7 +46,7 @@ def trained(tmp_path_factory) -> Path:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "envs"), os.environ.get("PYTHONPATH", "")])}
     done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    assert f"Loading hyperparameters from: {HYPERPARAMS_DIR / 'safedqn.yml'}" in done.stdout
+    assert f"Loading hyperparameters from: {ROOT / 'sb3_safedqn' / 'hyperparams' / 'safedqn.yml'}" in done.stdout
     return logs
 
 
@@ -80,8 +80,23 @@ def test_optimize_tunes_safedqns_own_parameters_into_a_shared_study(tmp_path, ca
     storage = f"sqlite:///{tmp_path / 'study.db'}"  # an RDB URL: several machines can tune this one study
     common = ["train", "--algo", "safedqn", *ENV, "-f", str(tmp_path / "logs"), "--seed", "0", "--num-threads", "1"]
     common += ["-params", "learning_starts:200", "--storage", storage, "--study-name", "ff"]
-    main([*common, "-n", "1000", "-optimize", "--n-trials", "2", "--n-startup-trials", "2", "--n-evaluations", "1",
-          "--eval-episodes", "2", "--no-optim-plots"])  # fmt: skip
+    main(
+        [
+            *common,
+            "-n",
+            "1000",
+            "-optimize",
+            "--n-trials",
+            "2",
+            "--n-startup-trials",
+            "2",
+            "--n-evaluations",
+            "1",
+            "--eval-episodes",
+            "2",
+            "--no-optim-plots",
+        ]
+    )
     study = optuna.load_study(study_name="ff", storage=storage)
     assert len(study.trials) == 2 and all(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials)
     assert all({"safety_threshold_rule", "bootstrap", "safe_exploration"} <= set(t.params) for t in study.trials)
@@ -109,9 +124,16 @@ def test_the_sampler_adds_safedqns_parameters_to_dqns_and_converts_them_back():
     rules = available_rules()
     assert {"mean", "median", "quantile"} <= set(rules)
     dqn = {
-        "one_minus_gamma": 0.01, "batch_size_pow": 7, "learning_rate": 1e-4, "train_freq": 4, "subsample_steps": 2,
-        "exploration_final_eps": 0.05, "exploration_fraction": 0.2, "target_update_interval": 1000, "net_arch": "small",
-    }  # fmt: skip
+        "one_minus_gamma": 0.01,
+        "batch_size_pow": 7,
+        "learning_rate": 1e-4,
+        "train_freq": 4,
+        "subsample_steps": 2,
+        "exploration_final_eps": 0.05,
+        "exploration_fraction": 0.2,
+        "target_update_interval": 1000,
+        "net_arch": "small",
+    }
     cases = {
         ("quantile", 0.25): "quantile:0.25",
         ("mean", None): "mean",
@@ -145,18 +167,36 @@ def test_safedqn_is_registered_in_rl_zoos_tables():
     assert HYPERPARAMS_CONVERTER["safedqn"] is convert_safedqn_params
 
 
-def test_train_reads_the_repositorys_yaml_by_default(monkeypatch, tmp_path):
-    assert default_conf_file("safedqn") == HYPERPARAMS_DIR / "safedqn.yml" == ROOT / "hyperparams" / "safedqn.yml"
-    assert default_conf_file("dqn") == ROOT / "hyperparams" / "dqn.yml"  # the DQN baseline: the same settings
+def test_train_reads_the_packages_yaml_by_default(monkeypatch, tmp_path):
+    assert default_conf_file("safedqn") == ROOT / "sb3_safedqn" / "hyperparams" / "safedqn.yml"
+    assert default_conf_file("dqn") == ROOT / "sb3_safedqn" / "hyperparams" / "dqn.yml"  # the DQN baseline: the same settings
+    assert (ROOT / "hyperparams" / "safedqn.yml").read_text() == default_conf_file(
+        "safedqn"
+    ).read_text()  # the checkout's link
     assert default_conf_file("ppo") is None  # rl-zoo3's own algorithms: rl-zoo3's own files
-    monkeypatch.setattr("sb3_safedqn.zoo.HYPERPARAMS_DIR", tmp_path)
+    monkeypatch.setattr(hyperparams, "folder", lambda: tmp_path)
     with pytest.raises(FileNotFoundError, match="pass -conf/--conf-file"):
         default_conf_file("safedqn")
     with pytest.raises(SystemExit, match="usage: python -m sb3_safedqn.zoo"):
         main(["fly"])
 
 
-def test_the_experiments_and_the_zoo_read_the_same_file():
-    from experiments.settings import HYPERPARAMS_DIR as EXPERIMENTS_DIR
+def test_the_experiments_and_the_zoo_read_the_same_file(monkeypatch, tmp_path):
+    from experiments.jobs.settings import load_settings
 
-    assert EXPERIMENTS_DIR == HYPERPARAMS_DIR
+    changed = default_conf_file("safedqn").read_text().replace("n_timesteps: !!float 8e5", "n_timesteps: 1234", 1)
+    (tmp_path / "safedqn.yml").write_text(changed)
+    monkeypatch.setattr(hyperparams, "folder", lambda: tmp_path)
+    assert default_conf_file("safedqn") == tmp_path / "safedqn.yml"
+    assert load_settings("safedqn").n_timesteps == 1234
+
+
+def test_the_help_lists_the_commands_and_points_to_rl_zoos_own(capsys):
+    main(["--help"])
+    text = capsys.readouterr().out
+    assert all(name in text for name in ("train", "enjoy", "record_video", "plot_train")) and "COMMAND --help" in text
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "envs"), os.environ.get("PYTHONPATH", "")])}
+    done = subprocess.run(
+        [sys.executable, "-m", "sb3_safedqn.zoo", "--help"], cwd=ROOT, env=env, capture_output=True, text=True
+    )
+    assert done.returncode == 0 and "usage: python -m sb3_safedqn.zoo COMMAND" in done.stdout

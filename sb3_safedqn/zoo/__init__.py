@@ -5,9 +5,10 @@ Optuna's ``HYPERPARAMS_SAMPLER`` and ``HYPERPARAMS_CONVERTER``) the way rl-zoo3'
 and then rl-zoo3's own command runs. Envs come in through rl-zoo3's ``--gym-packages`` (for
 FreeFlight: ``--gym-packages freeflight``); this package imports no env.
 
-The hyperparameters are the repository's ``hyperparams/<algo>.yml`` (rl-zoo3's format; the
-experiments read the same file), unless ``-conf``/``--conf-file`` names another: rl-zoo3 alone would
-look in its own package, which has no SafeDQN file (see :func:`default_conf_file`).
+The hyperparameters are this package's ``<algo>.yml`` (:mod:`sb3_safedqn.hyperparams`, rl-zoo3's
+format; the repository's experiments read the same file), unless ``-conf``/``--conf-file`` names
+another: rl-zoo3 alone would look in its own package, which has no SafeDQN file (see
+:func:`default_conf_file`). They ship with the package, so this works from an installed wheel too.
 
 Requires the ``zoo`` extra: ``pip install "sb3-safedqn[zoo]"``. See docs/zoo.md.
 """
@@ -15,8 +16,10 @@ Requires the ``zoo`` extra: ``pip install "sb3-safedqn[zoo]"``. See docs/zoo.md.
 from __future__ import annotations
 
 import importlib
-from pathlib import Path
 from typing import Any
+
+from sb3_safedqn import hyperparams
+from sb3_safedqn.hyperparams import Traversable
 
 #: The algorithms this package adds to rl-zoo3, by the name ``--algo`` takes: "package.module:Class".
 #: A DQN subclass without a sampler of its own (in :data:`SAMPLERS`) tunes with rl-zoo3's DQN sampler.
@@ -32,9 +35,6 @@ SAMPLERS: dict[str, tuple[str, str]] = {
         "sb3_safedqn.zoo.hyperparams_opt:convert_safedqn_params",
     ),
 }
-
-#: The repository's hyperparameter folder (a source checkout or an editable install has it next to the package).
-HYPERPARAMS_DIR = Path(__file__).resolve().parents[2] / "hyperparams"
 
 
 def _load(path: str) -> Any:
@@ -66,21 +66,20 @@ def register() -> None:
         zoo_opt.HYPERPARAMS_CONVERTER[name] = converter
 
 
-def default_conf_file(algo: str) -> Path | None:
-    """The hyperparameters ``train`` reads unless ``--conf-file`` is given: the repository's
-    ``hyperparams/<algo>.yml`` when it has one (``safedqn``, ``dqn``); for another of rl-zoo3's own
+def default_conf_file(algo: str) -> Traversable | None:
+    """The hyperparameters ``train`` reads unless ``--conf-file`` is given: this package's
+    ``<algo>.yml`` when it has one (``safedqn``, ``dqn``, ``robustdqn``); for another of rl-zoo3's own
     algorithms None, and rl-zoo3 reads its own file.
 
     :raises FileNotFoundError: for an algorithm of :data:`ALGORITHMS` whose file this installation
-        lacks (installed from a wheel, say): rl-zoo3 has none for it either.
+        lacks: rl-zoo3 has none for it either.
     """
-    path = HYPERPARAMS_DIR / f"{algo}.yml"
+    path = hyperparams.file(algo)
     if path.is_file():
         return path
     if algo in ALGORITHMS:
-        available = sorted(p.stem for p in HYPERPARAMS_DIR.glob("*.yml"))
         raise FileNotFoundError(
-            f"no hyperparameter file {path} for --algo {algo} (files there: {available or 'none'}); "
+            f"no hyperparameter file {path} for --algo {algo} (files there: {hyperparams.available() or 'none'}); "
             "pass -conf/--conf-file FILE (rl-zoo3's YAML format)"
         )
     return None

@@ -11,22 +11,28 @@ See docs/zoo.md.
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import importlib
+import os
 import runpy
 import sys
 from collections.abc import Callable, Sequence
+from importlib import resources
 
-from sb3_safedqn.zoo import default_conf_file, register
+import yaml
+
+from sb3_safedqn.zoo import ALGORITHMS, default_conf_file, register
 
 
 def _train() -> None:
-    from rl_zoo3.train import train
+    from rl_zoo3.train import train  # the zoo extra's: imported when the command runs
 
     train()
 
 
 def _enjoy() -> None:
-    from rl_zoo3.enjoy import enjoy
+    from rl_zoo3.enjoy import enjoy  # the zoo extra's: imported when the command runs
 
     enjoy()
 
@@ -41,7 +47,7 @@ def _script(module: str) -> Callable[[], None]:
 
 def _plots(name: str) -> Callable[[], None]:
     def run() -> None:
-        import rl_zoo3.plots
+        import rl_zoo3.plots  # the zoo extra's: imported when the command runs
 
         getattr(rl_zoo3.plots, name)()
 
@@ -58,6 +64,26 @@ COMMANDS: dict[str, Callable[[], None]] = {
     "all_plots": _plots("all_plots"),
 }
 
+
+HELP = f"""usage: python -m sb3_safedqn.zoo COMMAND [rl-zoo3's arguments]
+
+rl-zoo3's commands, with {", ".join(ALGORITHMS)} added to its algorithms (--algo).
+
+commands:
+  train            train (or tune with -optimize); reads this package's hyperparameters unless -conf is given
+  enjoy            run a trained agent
+  record_video     record a video of a trained agent
+  record_training  record a video of the training's checkpoints
+  plot_train       plot the training curves
+  plot_from_file   plot from a saved post-processed file
+  all_plots        plot the evaluations of several runs
+
+Each command takes rl-zoo3's own options: python -m sb3_safedqn.zoo COMMAND --help lists them.
+Envs come in through --gym-packages (FreeFlight: --gym-packages freeflight). Example:
+
+  python -m sb3_safedqn.zoo train --algo safedqn --env freeflight/FreeFlight-v0 --gym-packages freeflight -n 20000
+
+See docs/zoo.md."""
 
 #: The commands whose rl-zoo3 parser has ``--gym-packages``; for the others this module imports the packages itself.
 _TAKE_GYM_PACKAGES = ("train", "enjoy")
@@ -88,10 +114,7 @@ def _with_saved_env_kwargs(arguments: list[str]) -> list[str]:
     """
     if "--env-kwargs" in arguments:
         return arguments
-    import argparse
-    import os
-
-    import yaml
+    # rl-zoo3 is the zoo extra's, imported where a command needs it.
     from huggingface_sb3 import EnvironmentName
     from rl_zoo3.utils import get_latest_run_id
 
@@ -133,6 +156,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     this function imports the packages for them).
     """
     arguments = list(sys.argv[1:] if argv is None else argv)
+    if arguments and arguments[0] in ("-h", "--help"):
+        print(HELP)
+        return
     if not arguments or arguments[0] not in COMMANDS:
         given = repr(arguments[0]) if arguments else "nothing"
         raise SystemExit(f"usage: python -m sb3_safedqn.zoo {{{','.join(COMMANDS)}}} [rl-zoo3's arguments]; got {given}")
@@ -141,18 +167,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     if command not in _TAKE_GYM_PACKAGES:
         for package in _pop_gym_packages(arguments):
             importlib.import_module(package)  # registers its envs, as rl-zoo3's --gym-packages does
-    if command == "train" and _option(arguments, "-conf", "--conf-file") is None:
-        conf_file = default_conf_file(_option(arguments, "--algo") or "ppo")  # rl-zoo3's default algorithm
-        if conf_file is not None:
-            arguments += ["--conf-file", str(conf_file)]
-    if command == "record_video":
-        arguments = _with_saved_env_kwargs(arguments)
-    saved = sys.argv
-    sys.argv = [f"sb3_safedqn.zoo {command}", *arguments]
-    try:
-        COMMANDS[command]()
-    finally:
-        sys.argv = saved
+    with contextlib.ExitStack() as stack:
+        if command == "train" and _option(arguments, "-conf", "--conf-file") is None:
+            conf_file = default_conf_file(_option(arguments, "--algo") or "ppo")  # rl-zoo3's default algorithm
+            if conf_file is not None:  # a file on disk for rl-zoo3, also where the package is zipped
+                arguments += ["--conf-file", str(stack.enter_context(resources.as_file(conf_file)))]
+        if command == "record_video":
+            arguments = _with_saved_env_kwargs(arguments)
+        saved = sys.argv
+        sys.argv = [f"sb3_safedqn.zoo {command}", *arguments]
+        try:
+            COMMANDS[command]()
+        finally:
+            sys.argv = saved
 
 
 if __name__ == "__main__":

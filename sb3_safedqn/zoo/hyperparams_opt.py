@@ -35,8 +35,12 @@ QUANTILE_RANGE = (0.1, 0.9)
 MARGIN_PERCENT_RANGE = (1.0, 50.0)
 #: The names of SafeDQN's own parameters in ``trial.params``.
 SAFETY_PARAMS = (
-    "safety_threshold_rule", "safety_threshold_quantile", "safety_threshold_margin_percent", "bootstrap", "safe_exploration",
-)  # fmt: skip
+    "safety_threshold_rule",
+    "safety_threshold_quantile",
+    "safety_threshold_margin_percent",
+    "bootstrap",
+    "safe_exploration",
+)
 
 
 def available_rules() -> tuple[str, ...]:

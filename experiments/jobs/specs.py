@@ -1,0 +1,443 @@
+"""Job specs: what one training or evaluation job does, as plain data.
+
+A spec is a frozen dataclass of JSON data, so it pickles to a worker process (or a Ray task),
+round-trips through JSON (``spec_to_dict`` / ``spec_from_dict``) and is stored with the record it
+produces. A job is a pure function of its spec and a results folder (:func:`experiments.jobs.runner.execute`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import math
+import re
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, ClassVar
+
+import freeflight
+
+from experiments.jobs.defences import validate_robust
+from experiments.jobs.records import record_algorithm
+from experiments.jobs.schedules import validate_learning_rate
+from experiments.jobs.settings import as_json_data, evaluation_env_kwargs, load_settings
+from sb3_safedqn.attacks.wrapper import TARGET_LABELS
+
+#: Algorithms by name; any other class is named ``"package.module:Class"``.
+ALGORITHMS = {"DQN": "stable_baselines3:DQN", "SafeDQN": "sb3_safedqn:SafeDQN", "RobustDQN": "sb3_safedqn:RobustDQN"}
+#: VecEnv classes by name, called as ``cls(n_envs, **env_kwargs)``; any other is ``"package.module:Class"``.
+#: The multi-agent runs' specs name their VecEnv by the path it had when they were trained (their digests).
+VEC_ENVS = {
+    "FreeFlightVecEnv": "freeflight:FreeFlightVecEnv",
+    "experiments.multi_agent:aircraft_rows": "experiments.jobs.vec_envs:aircraft_rows",
+}
+#: SB3 features extractors by name, for ``policy_kwargs["features_extractor_class"]`` (a class cannot be JSON data).
+FEATURES_EXTRACTORS = {"ResidualMlpExtractor": "sb3_safedqn.common.torch_layers:ResidualMlpExtractor"}
+#: Policies beyond the algorithms' own aliases (``"MlpPolicy"``, ...), for ``TrainSpec.policy``.
+POLICIES = {"DuelingMlpPolicy": "sb3_safedqn.common.dueling:DuelingDQNPolicy"}
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+TIMINGS = ("always", "uniform", "st")
+TARGETS = ("goal", "safety", "total")
+PERTURBATIONS = ("fgsm", "pgd")
+
+
+def _resolve(name: str, aliases: dict[str, str], what: str) -> type:
+    path = aliases.get(name, name) if isinstance(name, str) else ""
+    module_name, _, class_name = path.partition(":")
+    if not class_name:
+        raise ValueError(f"{what} must be one of {sorted(aliases)} or 'package.module:Class', got {name!r}")
+    return getattr(importlib.import_module(module_name), class_name)
+
+
+def resolve_algorithm(name: str) -> type:
+    """The SB3 algorithm class for ``"DQN"``, ``"SafeDQN"`` or ``"package.module:Class"``."""
+    return _resolve(name, ALGORITHMS, "algorithm")
+
+
+def resolve_vec_env(name: str) -> type:
+    """The VecEnv class for ``"FreeFlightVecEnv"`` or ``"package.module:Class"``."""
+    return _resolve(name, VEC_ENVS, "vec_env")
+
+
+def resolve_policy(name: str) -> str | type:
+    """The policy for ``TrainSpec.policy``: a class for a name of :data:`POLICIES` or ``"package.module:Class"``,
+    else the name itself (one of the algorithm's ``policy_aliases``, which the algorithm checks)."""
+    if name in POLICIES or ":" in name:
+        return _resolve(name, POLICIES, "policy")
+    return name
+
+
+def resolve_policy_kwargs(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``policy_kwargs`` with a named ``features_extractor_class`` replaced by the class."""
+    name = policy_kwargs.get("features_extractor_class")
+    if name is None:
+        return policy_kwargs
+    return {**policy_kwargs, "features_extractor_class": _resolve(name, FEATURES_EXTRACTORS, "features_extractor_class")}
+
+
+def _check_class_name(what: str, value: Any, aliases: dict[str, str]) -> None:
+    """The form of a class name, checked when a spec is made (the import happens in the job)."""
+    if not (isinstance(value, str) and (value in aliases or re.match(r"^[\w.]+:\w+$", value))):
+        raise ValueError(f"{what} must be one of {sorted(aliases)} or 'package.module:Class', got {value!r}")
+
+
+def _check_int(name: str, value: Any, minimum: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+
+
+def _check_name(name: str, value: Any) -> None:
+    if not isinstance(value, str) or not _NAME.match(value):
+        raise ValueError(f"{name} must be a file-name-safe string (letters, digits, '.', '_', '-'), got {value!r}")
+
+
+def _normalise(spec: Any, *names: str) -> None:
+    """Store dict fields as JSON reads them back (tuples as lists), so that a spec equals its round trip."""
+    for name in names:
+        object.__setattr__(spec, name, as_json_data(getattr(spec, name), f"{type(spec).__name__}.{name}"))
+
+
+@dataclass(frozen=True)
+class ScenarioSet:
+    """Paired scenarios: ``freeflight.paired_scenarios(n, n_routes, base_seed)``, the same cases for every model.
+
+    :param n: number of scenarios.
+    :param n_routes: route count of every scenario; None lets the env draw it from its own range
+        (the seed still fixes the scenario).
+    :param base_seed: seed of the first one.
+    """
+
+    n: int
+    n_routes: int | None
+    base_seed: int
+
+    def __post_init__(self) -> None:
+        _check_int("ScenarioSet.n", self.n, 1)
+        if self.n_routes is not None:
+            _check_int("ScenarioSet.n_routes", self.n_routes, 1)
+        _check_int("ScenarioSet.base_seed", self.base_seed, 0)
+
+    def pairs(self) -> list[tuple[int, dict[str, Any] | None]]:
+        if self.n_routes is None:
+            return [(self.base_seed + i, None) for i in range(self.n)]
+        return freeflight.paired_scenarios(self.n, self.n_routes, self.base_seed)
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """Train one model on FreeFlight, checkpointing and evaluating on the validation scenarios every ``eval_every``.
+
+    :param name: the run's name (file names in the results folder).
+    :param algorithm: ``"DQN"``, ``"SafeDQN"`` or ``"package.module:Class"``.
+    :param timesteps: training transitions, all envs together.
+    :param seed: the model's seed.
+    :param env_kwargs: the training env's settings.
+    :param hyperparameters: the algorithm's constructor arguments (``learning_rate`` may be a
+        schedule, see :mod:`experiments.schedules`; ``robust`` a defence, see :mod:`experiments.defences`).
+    :param validation: the scenarios of the training curve and of checkpoint selection.
+    :param eval_every: transitions between evaluations (and checkpoints); a multiple of ``n_envs``
+        that divides ``timesteps``.
+    :param n_envs: training envs stepped together.
+    :param policy: the policy: one of the algorithm's aliases (``"MlpPolicy"``), of :data:`POLICIES`
+        (``"DuelingMlpPolicy"``), or ``"package.module:Class"``.
+    :param validation_n_envs: envs of the validation evaluation.
+    :param vec_env: the VecEnv class of training and validation, ``cls(n_envs, **env_kwargs)``.
+    :param tags: labels copied into the run record (``model``, ``k``, ...); they do not change training.
+    """
+
+    kind: ClassVar[str] = "train"
+    name: str
+    algorithm: str
+    timesteps: int
+    seed: int
+    env_kwargs: dict[str, Any]
+    hyperparameters: dict[str, Any]
+    validation: ScenarioSet
+    eval_every: int
+    n_envs: int = 16
+    policy: str = "MlpPolicy"
+    validation_n_envs: int = 50
+    vec_env: str = "FreeFlightVecEnv"
+    tags: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _check_name("TrainSpec.name", self.name)
+        _check_class_name("TrainSpec.algorithm", self.algorithm, ALGORITHMS)
+        _check_class_name("TrainSpec.vec_env", self.vec_env, VEC_ENVS)
+        if not (isinstance(self.policy, str) and re.match(r"^[\w.]+(:\w+)?$", self.policy)):
+            raise ValueError(
+                f"TrainSpec.policy must be an algorithm's policy alias, one of {sorted(POLICIES)} or 'package.module:Class', "
+                f"got {self.policy!r}"
+            )
+        for name, minimum in (("timesteps", 1), ("seed", 0), ("eval_every", 1), ("n_envs", 1), ("validation_n_envs", 1)):
+            _check_int(f"TrainSpec.{name}", getattr(self, name), minimum)
+        if self.eval_every % self.n_envs or self.timesteps % self.eval_every:
+            raise ValueError(
+                f"TrainSpec {self.name}: eval_every ({self.eval_every}) must be a multiple of n_envs ({self.n_envs}) "
+                f"and divide timesteps ({self.timesteps}), so that every evaluation and checkpoint falls on a step "
+                "and the last one on the end of training"
+            )
+        if not isinstance(self.validation, ScenarioSet):
+            raise TypeError(f"TrainSpec.validation must be a ScenarioSet, got {self.validation!r}")
+        if "seed" in self.hyperparameters:
+            raise ValueError("TrainSpec: pass the seed as TrainSpec.seed, not in hyperparameters")
+        if "learning_rate" in self.hyperparameters:
+            validate_learning_rate(self.hyperparameters["learning_rate"])
+        if "robust" in self.hyperparameters:
+            validate_robust(self.hyperparameters["robust"])
+        extractor = (self.hyperparameters.get("policy_kwargs") or {}).get("features_extractor_class")
+        if extractor is not None:
+            _check_class_name("TrainSpec policy_kwargs['features_extractor_class']", extractor, FEATURES_EXTRACTORS)
+        _normalise(self, "env_kwargs", "hyperparameters", "tags")
+
+    @property
+    def validation_env_kwargs(self) -> dict[str, Any]:
+        """The validation env: the evaluation settings of ``env_kwargs`` with the validation route count."""
+        env = evaluation_env_kwargs(self.env_kwargs)
+        return env if self.validation.n_routes is None else {**env, "n_routes": self.validation.n_routes}
+
+
+@dataclass(frozen=True)
+class AttackSpec:
+    """An observation attack around the evaluation env (:class:`sb3_safedqn.attacks.VecAttack`).
+
+    :param epsilon: the l-infinity budget.
+    :param timing: ``"always"``, ``"uniform"`` (``value`` is the frequency) or ``"st"`` (strategically
+        timed, ``value`` is beta).
+    :param target: the scores the attack aims at: ``"goal"``, ``"safety"`` or ``"total"``.
+    :param value: the timing's parameter.
+    :param perturbation: ``"fgsm"`` or ``"pgd"``.
+    :param seed: the attack's seed (uniform timing).
+    :param steps: PGD's steps (None: the library's default, 10); FGSM takes none.
+    :param restarts: PGD's random restarts (None: one start); FGSM takes none.
+    :param label: the action the untargeted loss pushes away from, :class:`~sb3_safedqn.attacks.VecAttack`'s
+        ``label`` (None: its default, the model's clean action; ``"safety"``: the paper's goal-attack label).
+    :param aircraft: attack only this aircraft of every airspace of a multi-agent VecEnv (its rows
+        ``airspace * n_aircraft + aircraft``); None: every row.
+    """
+
+    epsilon: float
+    timing: str
+    target: str
+    value: float | None = None
+    perturbation: str = "fgsm"
+    seed: int = 0
+    steps: int | None = None
+    restarts: int | None = None
+    label: str | None = None
+    aircraft: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.timing not in TIMINGS:
+            raise ValueError(f"AttackSpec.timing must be one of {TIMINGS}, got {self.timing!r}")
+        if self.target not in TARGETS:
+            raise ValueError(f"AttackSpec.target must be one of {TARGETS}, got {self.target!r}")
+        if self.perturbation not in PERTURBATIONS:
+            raise ValueError(f"AttackSpec.perturbation must be one of {PERTURBATIONS}, got {self.perturbation!r}")
+        if self.steps is not None:
+            if self.perturbation != "pgd":
+                raise ValueError(f"AttackSpec.steps is PGD's; {self.perturbation!r} takes none, got steps={self.steps!r}")
+            _check_int("AttackSpec.steps", self.steps, 1)
+        if self.restarts is not None:
+            if self.perturbation != "pgd":
+                raise ValueError(
+                    f"AttackSpec.restarts is PGD's; {self.perturbation!r} takes none, got restarts={self.restarts!r}"
+                )
+            _check_int("AttackSpec.restarts", self.restarts, 1)
+        if self.label is not None and self.label not in TARGET_LABELS:
+            raise ValueError(f"AttackSpec.label must be None or one of {TARGET_LABELS}, got {self.label!r}")
+        if self.aircraft is not None:
+            _check_int("AttackSpec.aircraft", self.aircraft, 0)
+        if (self.value is None) != (self.timing == "always"):
+            raise ValueError(
+                f"AttackSpec: timing {self.timing!r} {'takes no' if self.timing == 'always' else 'needs a'} value"
+            )
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """Evaluate one checkpoint of a finished run (or a pilot that needs no training) on paired
+    scenarios, clean or under attack.
+
+    :param run: the run's name (with ``pilot``: a name for the pilot).
+    :param algorithm: its algorithm (to load the checkpoint); with ``pilot``, the pilot's class.
+    :param env_kwargs: the evaluation env's settings.
+    :param scenarios: the paired scenarios.
+    :param checkpoint: ``"selected"`` (best validation score) or ``"last"``.
+    :param n_envs: envs of the evaluation.
+    :param attack: an attack, or None for a clean evaluation.
+    :param keep_episodes: keep the per-episode records (Table 1 pools them over seeds).
+    :param probe_steps: also record the attack's clean preference values over this many steps of
+        seeded episodes (the strategically-timed attacks set beta from them).
+    :param vec_env: the VecEnv class, ``cls(n_envs, **env_kwargs)``.
+    :param tags: labels copied into the record (``model``, ``routes``, ``figure``, ...).
+    :param certify_epsilon: also certify every evaluated decision at this l-inf radius and record the
+        certified rate (``evaluate_safety``'s ``certify_epsilon``); None: not measured.
+    :param pilot: evaluate ``algorithm(**pilot)`` (a hand-written pilot, such as
+        :class:`freeflight.pilots.HeuristicPilot`) instead of a run's checkpoint; None: the checkpoint.
+    :param keep_scenarios: also keep the multi-agent VecEnv's summary of every airspace scenario it
+        played (``completed_scenarios``).
+    :param probe_seed: the seed of the probe's episodes (``VecEnv.seed``); None: the scenarios' base seed.
+    """
+
+    kind: ClassVar[str] = "evaluate"
+    run: str
+    algorithm: str
+    env_kwargs: dict[str, Any]
+    scenarios: ScenarioSet
+    checkpoint: str = "selected"
+    n_envs: int = 100
+    attack: AttackSpec | None = None
+    keep_episodes: bool = False
+    probe_steps: int = 0
+    vec_env: str = "FreeFlightVecEnv"
+    tags: dict[str, Any] = field(default_factory=dict)
+    certify_epsilon: float | None = None
+    pilot: dict[str, Any] | None = None
+    keep_scenarios: bool = False
+    probe_seed: int | None = None
+
+    def __post_init__(self) -> None:
+        _check_name("EvalSpec.run", self.run)
+        _check_class_name("EvalSpec.algorithm", self.algorithm, ALGORITHMS)
+        _check_class_name("EvalSpec.vec_env", self.vec_env, VEC_ENVS)
+        if self.checkpoint not in ("selected", "last"):
+            raise ValueError(f"EvalSpec.checkpoint must be 'selected' or 'last', got {self.checkpoint!r}")
+        _check_int("EvalSpec.n_envs", self.n_envs, 1)
+        _check_int("EvalSpec.probe_steps", self.probe_steps, 0)
+        if self.probe_steps and self.attack is None:
+            raise ValueError("EvalSpec: probe_steps needs an attack (its preference values are what is probed)")
+        if self.certify_epsilon is not None and not (
+            isinstance(self.certify_epsilon, (int, float))
+            and not isinstance(self.certify_epsilon, bool)
+            and math.isfinite(self.certify_epsilon)
+            and self.certify_epsilon >= 0
+        ):
+            raise ValueError(f"EvalSpec.certify_epsilon must be None or a finite number >= 0, got {self.certify_epsilon!r}")
+        if self.pilot is not None and not isinstance(self.pilot, dict):
+            raise TypeError(f"EvalSpec.pilot must be None or the pilot's keyword arguments (a dict), got {self.pilot!r}")
+        if not isinstance(self.keep_scenarios, bool):
+            raise TypeError(f"EvalSpec.keep_scenarios must be a bool, got {self.keep_scenarios!r}")
+        if self.probe_seed is not None:
+            _check_int("EvalSpec.probe_seed", self.probe_seed, 0)
+        _normalise(self, "env_kwargs", "tags", *(("pilot",) if self.pilot is not None else ()))
+
+
+Spec = TrainSpec | EvalSpec
+_KINDS: dict[str, type] = {TrainSpec.kind: TrainSpec, EvalSpec.kind: EvalSpec}
+
+
+#: Fields added after the first results were written, with their defaults: a spec's dict leaves them out
+#: while they have their default, so that it reads (and digests) as before they existed.
+_RECORD_DEFAULTS = {"pilot": None, "keep_scenarios": False, "probe_seed": None}
+_ATTACK_RECORD_DEFAULTS = {"aircraft": None}
+
+
+def _without_defaults(data: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    return {
+        key: value
+        for key, value in data.items()
+        if not (key in defaults and value == defaults[key] and type(value) is type(defaults[key]))
+    }
+
+
+def attack_to_dict(attack: AttackSpec) -> dict[str, Any]:
+    """The attack as JSON data."""
+    return _without_defaults(asdict(attack), _ATTACK_RECORD_DEFAULTS)
+
+
+def spec_to_dict(spec: Spec) -> dict[str, Any]:
+    """The spec as JSON data, with its ``kind``."""
+    data = {"kind": spec.kind, **asdict(spec)}
+    if isinstance(spec, EvalSpec):
+        data = _without_defaults(data, _RECORD_DEFAULTS)
+        if spec.attack is not None:
+            data["attack"] = attack_to_dict(spec.attack)
+    return data
+
+
+def spec_from_dict(data: dict[str, Any]) -> Spec:
+    """The spec that :func:`spec_to_dict` wrote."""
+    data = dict(data)
+    kind = data.pop("kind", None)
+    if kind not in _KINDS:
+        raise ValueError(f"spec kind must be one of {sorted(_KINDS)}, got {kind!r}")
+    cls = _KINDS[kind]
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no fields {unknown}")
+    if isinstance(data.get("validation"), dict):
+        data["validation"] = ScenarioSet(**data["validation"])
+    if isinstance(data.get("scenarios"), dict):
+        data["scenarios"] = ScenarioSet(**data["scenarios"])
+    if isinstance(data.get("attack"), dict):
+        data["attack"] = AttackSpec(**data["attack"])
+    return cls(**data)
+
+
+#: Fields added after the first caches were written but before the records left them out (see
+#: :func:`spec_to_dict`): the digest leaves them out while they have these defaults, as it did before they existed.
+_DIGEST_DEFAULTS = {"certify_epsilon": None}
+_ATTACK_DIGEST_DEFAULTS = {"steps": None, "restarts": None, "label": None}
+
+
+def spec_key(spec: Spec) -> str:
+    """A stable digest of what the job computes (tags excluded), for caches and equality across processes."""
+    data = _without_defaults(spec_to_dict(spec), _DIGEST_DEFAULTS)
+    data.pop("tags", None)
+    if isinstance(data.get("attack"), dict):
+        data["attack"] = _without_defaults(data["attack"], _ATTACK_DIGEST_DEFAULTS)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def training_spec(
+    name: str,
+    algorithm: str,
+    timesteps: int,
+    seed: int,
+    validation: ScenarioSet,
+    eval_every: int,
+    env_kwargs: dict[str, Any] | None = None,
+    hyperparameters: dict[str, Any] | None = None,
+    settings_algorithm: str | None = None,
+    tags: dict[str, Any] | None = None,
+) -> TrainSpec:
+    """A :class:`TrainSpec` from the YAML settings (``hyperparams/<algorithm>.yml``) with overrides.
+
+    :param env_kwargs: env settings over the YAML's ``env_kwargs`` (route count, observation, reward).
+    :param hyperparameters: hyperparameters over the YAML's (``policy_kwargs`` merge key by key).
+    :param settings_algorithm: the YAML file to read, when it is not ``algorithm.lower()`` (for a
+        ``"package.module:Class"`` algorithm).
+    """
+    settings = load_settings(settings_algorithm or algorithm).with_overrides(env_kwargs, hyperparameters)
+    return TrainSpec(
+        name=name,
+        algorithm=algorithm,
+        timesteps=timesteps,
+        seed=seed,
+        env_kwargs=settings.env_kwargs,
+        hyperparameters=settings.model_kwargs(),
+        validation=validation,
+        eval_every=eval_every,
+        n_envs=settings.n_envs,
+        policy=settings.policy,
+        tags=tags or {},
+    )
+
+
+def evaluation_of(record: dict[str, Any], n_routes: int | None, scenarios: ScenarioSet, **options: Any) -> EvalSpec:
+    """An :class:`EvalSpec` for a finished run, with the settings it was trained with (its record's
+    ``env``: what the model saw) and the env's default reward.
+
+    :param record: the run record (``runs/<run>.json``).
+    :param n_routes: the evaluation env's route count (None: the training env's).
+    :param scenarios: the paired scenarios.
+    :param options: the other :class:`EvalSpec` fields.
+    """
+    env = evaluation_env_kwargs(record["env"])
+    if n_routes is not None:
+        env = {**env, "n_routes": n_routes}
+    if "spec" in record and "vec_env" not in options:
+        options["vec_env"] = record["spec"]["vec_env"]
+    return EvalSpec(run=record["name"], algorithm=record_algorithm(record), env_kwargs=env, scenarios=scenarios, **options)

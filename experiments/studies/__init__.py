@@ -1,0 +1,35 @@
+"""The studies layer: one :class:`~experiments.studies.study.Study` per file, the constants they share
+(:mod:`experiments.studies.common`), and :data:`STUDIES`, which the command line serves."""
+
+from experiments.studies import (
+    ablation,
+    analysis,
+    attack_labels,
+    comparison,
+    multi_agent,
+    networks,
+    paper,
+    paper_settings,
+    path_length,
+    robustness,
+    threshold_rules,
+)
+from experiments.studies.study import Study
+
+#: Every study, by the name ``python -m experiments`` takes.
+STUDIES: dict[str, Study] = {
+    module.STUDY.name: module.STUDY
+    for module in (
+        paper,
+        threshold_rules,
+        robustness,
+        attack_labels,
+        networks,
+        paper_settings,
+        comparison,
+        multi_agent,
+        path_length,
+        analysis,
+        ablation,
+    )
+}
