@@ -428,21 +428,6 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def test_figures_only_redraws_the_committed_figures_byte_for_byte(tmp_path, monkeypatch):
-    """Every figure is drawn from saved numbers alone (no checkpoint in the folder), so it redraws exactly."""
-    import matplotlib
-
-    for name in ("routes.json", "attacks.json", "table1.json", "robustness.json", "attack_labels.json", "heatmaps.json"):
-        shutil.copy(COMMITTED / name, tmp_path / name)
-    shutil.copytree(COMMITTED / "runs", tmp_path / "runs")
-    monkeypatch.setitem(matplotlib.rcParams, "lines.linewidth", 7.0)  # a user's matplotlibrc must not matter
-    command.main(["paper", "--figures-only", "--results", str(tmp_path)])
-    committed = sorted((COMMITTED / "figures").glob("*.png"))
-    assert [p.name for p in committed] == sorted(p.name for p in (tmp_path / "figures").glob("*.png"))
-    for path in committed:
-        assert _sha256(tmp_path / "figures" / path.name) == _sha256(path), path.name
-
-
 def test_the_heat_maps_data_is_what_the_checkpoint_gives_to_the_precision_stored(tmp_path):
     """The heat maps' numbers come from the SafeDQN-X checkpoint: rerun, they match the committed file up to
     the last stored digit (the network's float results differ in their last bits between CPUs)."""

@@ -3,6 +3,7 @@ parse), each ``make`` target as a dry run, and the Python tour on a small budget
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shlex
@@ -30,14 +31,39 @@ def test_the_readme_has_commands_of_known_kinds():
     assert [c for c in COMMANDS if not c.startswith(("make ", "python -m "))] == []
 
 
-@pytest.mark.parametrize("line", [c for c in COMMANDS if c.startswith("python -m ")])
-def test_each_python_command_parses_its_options(line):
-    arguments = shlex.split(line)[1:]
+#: Runs each command's module as ``python -m`` does (runpy), with ``--help`` after its arguments, in one process
+#: (one import of torch for all), and prints the exit code of each.
+RUN_WITH_HELP = """
+import contextlib, io, json, runpy, sys
+codes = []
+for arguments in json.loads(sys.argv[1]):
+    sys.argv = [arguments[1], *arguments[2:], "--help"]
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            runpy.run_module(arguments[1], run_name="__main__", alter_sys=True)
+        code = 0
+    except SystemExit as done:
+        code = done.code or 0
+    codes.append([code, "usage:" in out.getvalue()])
+print(json.dumps(codes))
+"""
+
+
+def test_each_python_command_parses_its_options():
+    commands = [shlex.split(line)[1:] for line in COMMANDS if line.startswith("python -m ")]
+    assert all(arguments[0] == "-m" for arguments in commands)
     done = subprocess.run(
-        [sys.executable, *arguments, "--help"], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300
+        [sys.executable, "-c", RUN_WITH_HELP, json.dumps(commands)],
+        cwd=ROOT,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert done.returncode == 0, done.stderr[-2000:]
-    assert "usage:" in done.stdout
+    codes = json.loads(done.stdout.strip().splitlines()[-1])
+    assert {" ".join(c): code for c, code in zip(commands, codes, strict=True)} == {" ".join(c): [0, True] for c in commands}
 
 
 @pytest.mark.parametrize("line", [c for c in COMMANDS if c.startswith("make ")])
@@ -46,6 +72,7 @@ def test_each_make_target_exists(line):
     assert done.returncode == 0, done.stderr
 
 
+@pytest.mark.slow
 def test_the_tour_runs_on_a_small_budget(tmp_path):
     """The README's Python block, with 500 training transitions and 5 scenarios for its 50,000 and 500."""
     [tour] = [block for language, block in BLOCKS if language == "python"]

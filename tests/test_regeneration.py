@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -25,251 +26,75 @@ COMMITTED = ROOT / "results"
 
 #: (committed files, the command that regenerates them from the committed data), run from a folder
 #: that holds a copy of results/ (the Markdown names the folders as the command gives them).
-TABLES = [
-    (["analysis.md"], ["analysis", "--results", "results"]),
-    (["attack_labels.md"], ["attack_labels", "--results", "results", "--tables-only"]),
-    (["multi_agent.md"], ["multi_agent", "--report", "results", "--tables-only"]),
-    (["path_length.md"], ["path_length", "--results", "results", "--tables-only"]),
-    (["path_length_repeat2.md"], ["path_length", "--results", "results", "--action-repeat", "2", "--tables-only"]),
-    (["residual.md"], ["networks", "--variant", "residual", "--seeds", "0", "1", "--results", "results", "--tables-only"]),
-    (["robustness.md"], ["robustness", "--results", "results", "--tables-only"]),
-    (["table1.md"], ["paper", "--results", "results", "--tables-only"]),
-    (
-        ["threshold_rules.md"],
-        ["threshold_rules", "--rules", "mean", "mean-margin:5%", "--results", "results", "--tables-only"],
-    ),
-    (
-        ["paper/dueling.md"],
-        [
-            "networks",
-            "--variant",
-            "dueling",
-            "--seeds",
-            "0",
-            "1",
-            "2",
-            "--budget",
-            "paper",
-            "--results",
-            "results/paper",
-            "--tables-only",
-        ],
-    ),
-    (
-        ["paper/leave_one_out.md"],
-        [
-            "paper_settings",
-            "--seeds",
-            "0",
-            "1",
-            "--changes",
-            "--without",
-            "shaping",
-            "conflict",
-            "plain",
-            "--name",
-            "leave_one_out",
-            "--results",
-            "results/paper",
-            "--tables-only",
-        ],
-    ),
-    (
-        ["paper/leave_one_out_seed0.md"],
-        [
-            "paper_settings",
-            "--seeds",
-            "0",
-            "--changes",
-            "--without",
-            "relative",
-            "shaping",
-            "conflict",
-            "plain",
-            "lr",
-            "--name",
-            "leave_one_out_seed0",
-            "--results",
-            "results/paper",
-            "--tables-only",
-        ],
-    ),
-    (
-        ["paper/paper_settings_seed0.md"],
-        [
-            "paper_settings",
-            "--seeds",
-            "0",
-            "--changes",
-            "relative",
-            "shaping",
-            "conflict",
-            "plain",
-            "lr",
-            "--without",
-            "shaping",
-            "--name",
-            "paper_settings_seed0",
-            "--results",
-            "results/paper",
-            "--tables-only",
-        ],
-    ),
-    (
-        ["paper/path_length.md"],
-        [
-            "path_length",
-            "--results",
-            "results/paper",
-            "--models",
-            "DQN-X",
-            "SafeDQN-X",
-            "DQN-X-without-shaping",
-            "SafeDQN-X-without-shaping",
-            "--tables-only",
-        ],
-    ),
-    (["paper/table1.md"], ["paper", "--results", "results/paper", "--budget", "paper", "--tables-only"]),
-    (
-        ["paper/table1.last.md"],
-        ["paper", "--results", "results/paper", "--budget", "paper", "--checkpoint", "last", "--tables-only"],
-    ),
-]
-COMPARISONS = {
-    "paper_budget_10": ["--models", "DQN-10", "SafeDQN-10", "--baseline", "DQN-10"],
-    "paper_budget_5": ["--models", "DQN-5", "SafeDQN-5", "DQN-X", "SafeDQN-X", "--baseline", "DQN-5", "--routes", "5"],
-    "paper_budget_x": ["--models", "DQN-X", "SafeDQN-X", "--baseline", "DQN-X"],
-    "paper_budget_x_fgsm0.03": [
-        "--models",
-        "DQN-X",
-        "SafeDQN-X",
-        "--baseline",
-        "DQN-X",
-        "--attack-epsilon",
-        "0.03",
-        "--perturbation",
-        "fgsm",
-    ],
-    "paper_budget_x_pgd0.03": [
-        "--models",
-        "DQN-X",
-        "SafeDQN-X",
-        "--baseline",
-        "DQN-X",
-        "--attack-epsilon",
-        "0.03",
-        "--perturbation",
-        "pgd",
-    ],
-    "paper_budget_x_routes20": ["--models", "DQN-X", "SafeDQN-X", "--baseline", "DQN-X", "--routes", "20"],
-    "paper_budget_x_routes25": ["--models", "DQN-X", "SafeDQN-X", "--baseline", "DQN-X", "--routes", "25"],
-    "without_conflict": [
-        "--models",
-        "DQN-X-without-conflict",
-        "SafeDQN-X-without-conflict",
-        "--baseline",
-        "DQN-X-without-conflict",
-    ],
-    "without_shaping": [
-        "--models",
-        "DQN-X-without-shaping",
-        "SafeDQN-X-without-shaping",
-        "--baseline",
-        "DQN-X-without-shaping",
-    ],
+PAPER_SETTINGS = {
+    "paper_settings_seed0": "--seeds 0 --changes relative shaping conflict plain lr --without shaping",
+    "leave_one_out": "--seeds 0 1 --changes --without shaping conflict plain",
+    "leave_one_out_seed0": "--seeds 0 --changes --without relative shaping conflict plain lr",
 }
-TABLES += [
-    ([f"paper/{name}.md"], ["comparison", "--results", "results/paper", *options, "--name", name, "--tables-only"])
-    for name, options in COMPARISONS.items()
+COMPARISONS = {
+    "paper_budget_10": "--models DQN-10 SafeDQN-10 --baseline DQN-10",
+    "paper_budget_5": "--models DQN-5 SafeDQN-5 DQN-X SafeDQN-X --baseline DQN-5 --routes 5",
+    "paper_budget_x": "--models DQN-X SafeDQN-X --baseline DQN-X",
+    "paper_budget_x_fgsm0.03": "--models DQN-X SafeDQN-X --baseline DQN-X --attack-epsilon 0.03 --perturbation fgsm",
+    "paper_budget_x_pgd0.03": "--models DQN-X SafeDQN-X --baseline DQN-X --attack-epsilon 0.03 --perturbation pgd",
+    "paper_budget_x_routes20": "--models DQN-X SafeDQN-X --baseline DQN-X --routes 20",
+    "paper_budget_x_routes25": "--models DQN-X SafeDQN-X --baseline DQN-X --routes 25",
+    "without_conflict": "--models DQN-X-without-conflict SafeDQN-X-without-conflict --baseline DQN-X-without-conflict",
+    "without_shaping": "--models DQN-X-without-shaping SafeDQN-X-without-shaping --baseline DQN-X-without-shaping",
+}
+X_AND_WITHOUT_SHAPING = "DQN-X SafeDQN-X DQN-X-without-shaping SafeDQN-X-without-shaping"
+TABLES = [
+    # rliable's probability of improvement, 2000 resamples for every piece of evidence: slow.
+    pytest.param(["analysis.md"], "analysis --results results", marks=pytest.mark.slow),
+    (["attack_labels.md"], "attack_labels --results results --tables-only"),
+    (["multi_agent.md"], "multi_agent --report results --tables-only"),
+    (["path_length.md"], "path_length --results results --tables-only"),
+    (["path_length_repeat2.md"], "path_length --results results --action-repeat 2 --tables-only"),
+    (["residual.md"], "networks --variant residual --seeds 0 1 --results results --tables-only"),
+    (["robustness.md"], "robustness --results results --tables-only"),
+    (["table1.md"], "paper --results results --tables-only"),
+    (["threshold_rules.md"], "threshold_rules --rules mean mean-margin:5% --results results --tables-only"),
+    (["paper/dueling.md"], "networks --variant dueling --seeds 0 1 2 --budget paper --results results/paper --tables-only"),
+    (["paper/path_length.md"], f"path_length --results results/paper --models {X_AND_WITHOUT_SHAPING} --tables-only"),
+    (["paper/table1.md"], "paper --results results/paper --budget paper --tables-only"),
+    (["paper/table1.last.md"], "paper --results results/paper --budget paper --checkpoint last --tables-only"),
+    *(
+        ([f"paper/{name}.md"], f"paper_settings {options} --name {name} --results results/paper --tables-only")
+        for name, options in PAPER_SETTINGS.items()
+    ),
+    *(
+        ([f"paper/{name}.md"], f"comparison --results results/paper {options} --name {name} --tables-only")
+        for name, options in COMPARISONS.items()
+    ),
 ]
-PAPER_FIGURES = [
-    f"figures/{name}.png"
-    for name in (
-        "fig4_routes",
-        "training_curves_k",
-        "attack_epsilon",
-        "attack_frequency",
-        "st_vs_uniform",
-        "st_all_models",
-        "heatmaps",
-        "robustness_epsilon",
-        "attack_labels",
-    )
-]
+PAPER_FIGURES = ["fig4_routes", "training_curves_k", "attack_epsilon", "attack_frequency", "st_vs_uniform"]
+PAPER_FIGURES += ["st_all_models", "heatmaps", "robustness_epsilon", "attack_labels"]
 FIGURES = [
-    (PAPER_FIGURES, ["paper", "--results", "results", "--figures-only"]),
+    ([f"figures/{name}.png" for name in PAPER_FIGURES], "paper --results results --figures-only"),
     (
         ["paper/figures/heatmaps.png", "paper/figures/training_curves_k.png"],
-        ["paper", "--results", "results/paper", "--budget", "paper", "--figures-only"],
+        "paper --results results/paper --budget paper --figures-only",
     ),
-    (["paper/figures/paper_settings_curves.png"], ["paper_settings", "--results", "results/paper", "--figures-only"]),
-    (
-        ["paper/figures/leave_one_out_curves.png"],
-        [
-            "paper_settings",
-            "--seeds",
-            "0",
-            "1",
-            "--changes",
-            "--without",
-            "shaping",
-            "conflict",
-            "plain",
-            "--name",
-            "leave_one_out",
-            "--results",
-            "results/paper",
-            "--figures-only",
-        ],
-    ),
-    (
-        ["paper/figures/leave_one_out_seed0_curves.png"],
-        [
-            "paper_settings",
-            "--seeds",
-            "0",
-            "--changes",
-            "--without",
-            "relative",
-            "shaping",
-            "conflict",
-            "plain",
-            "lr",
-            "--name",
-            "leave_one_out_seed0",
-            "--results",
-            "results/paper",
-            "--figures-only",
-        ],
-    ),
-    (
-        ["paper/figures/paper_settings_seed0_curves.png"],
-        [
-            "paper_settings",
-            "--seeds",
-            "0",
-            "--changes",
-            "relative",
-            "shaping",
-            "conflict",
-            "plain",
-            "lr",
-            "--without",
-            "shaping",
-            "--name",
-            "paper_settings_seed0",
-            "--results",
-            "results/paper",
-            "--figures-only",
-        ],
-    ),
-] + [
-    (
-        [f"paper/figures/{name}_curves.png"],
-        ["comparison", "--results", "results/paper", *COMPARISONS[name], "--name", name, "--figures-only"],
-    )
-    for name in ("paper_budget_10", "paper_budget_x", "without_conflict", "without_shaping")
 ]
+#: The learning curves draw rliable's bootstrap interval at every point: slow.
+CURVES = [
+    (["paper/figures/paper_settings_curves.png"], "paper_settings --results results/paper --figures-only"),
+    *(
+        (
+            [f"paper/figures/{name}_curves.png"],
+            f"paper_settings {options} --name {name} --results results/paper --figures-only",
+        )
+        for name, options in PAPER_SETTINGS.items()
+    ),
+    *(
+        (
+            [f"paper/figures/{name}_curves.png"],
+            f"comparison --results results/paper {COMPARISONS[name]} --name {name} --figures-only",
+        )
+        for name in ("paper_budget_10", "paper_budget_x", "without_conflict", "without_shaping")
+    ),
+]
+FIGURES += [pytest.param(*case, marks=pytest.mark.slow) for case in CURVES]
 #: Committed outputs that no command regenerates, and why.
 NOT_REGENERATED = {
     "paper/paper_settings.md": "written by an earlier version of the study, whose line naming the regenerating command "
@@ -291,23 +116,30 @@ def copy(tmp_path_factory) -> Path:
     return folder
 
 
-def regenerate(copy: Path, files: list[str], argv: list[str], monkeypatch) -> None:
+def regenerate(copy: Path, files: list[str], line: str, monkeypatch) -> None:
     for name in files:
         (copy / "results" / name).unlink()
     monkeypatch.chdir(copy)
-    command.main(argv)
+    command.main(shlex.split(line))
 
 
-@pytest.mark.parametrize(("files", "argv"), TABLES, ids=[files[0] for files, _ in TABLES])
-def test_the_markdown_regenerates_from_the_committed_json(copy, files, argv, monkeypatch):
-    regenerate(copy, files, argv, monkeypatch)
+def _ids(cases: list) -> list[str]:
+    return [(case.values if hasattr(case, "values") else case)[0][0] for case in cases]
+
+
+@pytest.mark.parametrize(("files", "line"), TABLES, ids=_ids(TABLES))
+def test_the_markdown_regenerates_from_the_committed_json(copy, files, line, monkeypatch):
+    regenerate(copy, files, line, monkeypatch)
     for name in files:
         assert (copy / "results" / name).read_bytes() == (COMMITTED / name).read_bytes(), name
 
 
-@pytest.mark.parametrize(("files", "argv"), FIGURES, ids=[files[0] for files, _ in FIGURES])
-def test_the_figures_redraw_from_the_committed_results(copy, files, argv, monkeypatch):
-    regenerate(copy, files, argv, monkeypatch)
+@pytest.mark.parametrize(("files", "line"), FIGURES, ids=_ids(FIGURES))
+def test_the_figures_redraw_from_the_committed_results(copy, files, line, monkeypatch):
+    import matplotlib
+
+    monkeypatch.setitem(matplotlib.rcParams, "lines.linewidth", 7.0)  # a user's matplotlibrc must not matter
+    regenerate(copy, files, line, monkeypatch)
     for name in files:
         assert sha256(copy / "results" / name) == sha256(COMMITTED / name), name
 
@@ -315,7 +147,7 @@ def test_the_figures_redraw_from_the_committed_results(copy, files, argv, monkey
 def test_every_committed_markdown_and_figure_is_regenerated_or_says_why_not():
     committed = subprocess.run(["git", "ls-files", "results"], cwd=ROOT, capture_output=True, text=True, check=True)
     outputs = {line.removeprefix("results/") for line in committed.stdout.split() if line.endswith((".md", ".png"))}
-    covered = {name for files, _ in TABLES + FIGURES for name in files}
+    covered = {name for case in TABLES + FIGURES for name in (case.values if hasattr(case, "values") else case)[0]}
     assert outputs - covered == set(NOT_REGENERATED)
     assert not covered - outputs
 
