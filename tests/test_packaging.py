@@ -3,6 +3,7 @@ with the hyperparameters it ships."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -50,9 +51,11 @@ def test_a_wheel_installed_in_a_fresh_venv_trains_through_the_zoo_from_another_f
 
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}  # nothing of the checkout
     where = subprocess.run(
         [str(python), "-c", "import sb3_safedqn, freeflight; print(sb3_safedqn.__file__, freeflight.__file__)"],
         cwd=elsewhere,
+        env=env,
         check=True,
         capture_output=True,
         text=True,
@@ -80,7 +83,7 @@ def test_a_wheel_installed_in_a_fresh_venv_trains_through_the_zoo_from_another_f
         "--num-threads",
         "1",
     ]
-    done = subprocess.run(command, cwd=elsewhere, capture_output=True, text=True, timeout=900)
+    done = subprocess.run(command, cwd=elsewhere, env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert f"Loading hyperparameters from: {Path(site) / 'sb3_safedqn' / 'hyperparams' / 'safedqn.yml'}" in done.stdout
     [model] = (elsewhere / "logs" / "safedqn").glob("freeflight-FreeFlight-v0_*/freeflight-FreeFlight-v0.zip")
