@@ -795,7 +795,7 @@ def test_the_robustness_study_trains_evaluates_and_reports_the_strongest_attacks
     assert all(0.0 <= r["certified_rate"] <= 1.0 for r in clean.values())
     text = Path(layout.output("robustness.md")).read_text()
     assert "| last | pgd-2 | 0.05 | DQN-X-adv | total |" in text
-    # The issue's targets, for the robust model beside the vanilla model it defends (at the restarts' epsilon).
+    # The targets, for the robust model beside the vanilla model it defends (at the restarts' epsilon).
     assert "## Issue 10's targets (last checkpoints" in text and "| DQN-X-adv | met? | DQN-X (vanilla) |" in text
     assert "| collisions under the strongest every-decision attack at epsilon 0.03 | <= 3.0% |" in text
     assert os.path.exists(os.path.join(layout.figures, "robustness_epsilon.png"))

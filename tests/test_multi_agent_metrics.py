@@ -133,3 +133,22 @@ def test_training_specs_share_one_model_over_every_aircraft():
     assert venv.num_envs == 40 and venv.n_scenarios == 4
     with pytest.raises(ValueError, match="multiple of n_aircraft"):
         aircraft_rows(45, n_aircraft=10)
+
+
+def test_the_scenario_figure_is_drawn_from_the_saved_flight_alone(tmp_path):
+    from experiments.figures.multi_agent import figure_scenario
+    from experiments.jobs.flights import scenario_flight
+    from experiments.jobs.records import read_json, write_json
+    from experiments.studies.multi_agent import evaluation_env
+    from sb3_safedqn import SafeDQN
+
+    committed = os.path.join(os.path.dirname(__file__), "..", "results", "multi_agent")
+    record = read_json(os.path.join(committed, "runs", "MA-SafeDQN-X-seed0.json"))
+    model = SafeDQN.load(os.path.join(committed, "checkpoints", "MA-SafeDQN-X-seed0.selected.zip"), device="cpu")
+    flight = scenario_flight(model, {**evaluation_env(record), "max_steps": 100}, 3, 100_000)
+    assert len(flight["trail_values"]) == 3 and all(len(values) > 1 for values in flight["trail_values"])
+    write_json(str(tmp_path / "flight.json"), flight)
+    first = figure_scenario(read_json(str(tmp_path / "flight.json")), str(tmp_path / "a"), "title")
+    second = figure_scenario(flight, str(tmp_path / "b"), "title")
+    with open(first, "rb") as a, open(second, "rb") as b:
+        assert a.read() == b.read()  # the saved flight replays to the same picture

@@ -35,7 +35,7 @@ from experiments.studies.common import (
 )
 from experiments.studies.study import Evidence, MissingResults, Phase, Plan, Study
 
-MODELS = ("SafeDQN-X", "SafeDQN-10")
+ATTACKED_MODELS = ("SafeDQN-X", "SafeDQN-10")
 #: Our label (the model's clean action) and the paper's (argmax of the clean safety scores).
 LABELS = {"ours (clean action)": "model", "paper (argmax Q_safety)": "safety"}
 OUTPUT = "attack_labels.json"
@@ -45,7 +45,7 @@ def study_specs(
     runs: Mapping[str, dict[str, Any]],
     seeds: Sequence[int],
     scenarios: ScenarioSet,
-    models: Sequence[str] = MODELS,
+    models: Sequence[str] = ATTACKED_MODELS,
     epsilons: Sequence[float] = FIGURE_EPSILONS,
 ) -> list[EvalSpec]:
     """Every (model, seed, label, epsilon): FGSM on every decision, aimed at the goal head."""
@@ -116,7 +116,7 @@ class AttackLabelsStudy(Study):
 
     def add_arguments(self, parser: argparse.ArgumentParser) -> None:
         add_reps_argument(parser)
-        parser.add_argument("--models", nargs="+", choices=list(MODELS), default=list(MODELS))
+        parser.add_argument("--models", nargs="+", choices=list(ATTACKED_MODELS), default=list(ATTACKED_MODELS))
         parser.add_argument("--epsilons", type=float, nargs="+", default=list(FIGURE_EPSILONS))
         parser.add_argument(
             "--scenarios",

@@ -43,6 +43,8 @@ RULES = (MEAN_RULE, "mean-margin:5%", "margin:5%")
 #: Each family's DQN and SafeDQN model.
 FAMILIES = {"X": ("DQN-X", "SafeDQN-X"), "10": ("DQN-10", "SafeDQN-10")}
 OUTPUT = "threshold_rules.json"
+#: The seeds of the study's runs unless ``--seeds`` says others (the default budget's three).
+SEEDS = (0, 1, 2)
 
 
 def rule_tag(rule: str) -> str:
@@ -99,7 +101,7 @@ def markdown(output: Mapping[str, Any], specs: Sequence[TrainSpec]) -> str:
     command = " ".join(
         [
             "python -m experiments.threshold_rules",
-            *(["--seeds", *map(str, seeds)] if seeds != [0, 1, 2] else []),
+            *(["--seeds", *map(str, seeds)] if seeds != list(SEEDS) else []),
             *(["--rules", *rules] if rules != list(RULES) else []),
         ]
     )
@@ -124,7 +126,7 @@ def markdown(output: Mapping[str, Any], specs: Sequence[TrainSpec]) -> str:
 class ThresholdRulesStudy(Study):
     __doc__ = __doc__
     name = "threshold_rules"
-    seeds = (0, 1, 2)
+    seeds = SEEDS
 
     def add_arguments(self, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--rules", nargs="+", default=list(RULES), help="SafeDQN's safety_threshold rules")
