@@ -10,9 +10,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_safedqn import SafeDQN
 from sb3_safedqn.attacks import PGD, Uniform, VecAttack
+from sb3_safedqn.common.safety import GOAL, SAFETY
 from sb3_safedqn.evaluation import evaluate_safety
 from sb3_safedqn.robust import SARegularizer, WorstCaseSafety
-from sb3_safedqn.safedqn.policies import GOAL, SAFETY
 from tests.envs import SplitRewardEnv
 from tests.profiles import examples
 from tests.test_robust import N_ACTIONS, OBS_DIM, RULES, safe_model

@@ -30,6 +30,8 @@ ThresholdSpec = str | float | Callable[[th.Tensor], th.Tensor]
 
 #: The default rule of :class:`~sb3_safedqn.SafeDQN` (chosen from the measurements in docs/safedqn.md).
 DEFAULT_THRESHOLD = "mean-margin:5%"
+#: The heads' order where SafeDQN stacks its Q-values (``stacked_q_values``): goal, then safety.
+GOAL, SAFETY = 0, 1
 
 #: The largest magnitude float32 (the replay buffers' dtype) holds; rewards beyond it would be stored as inf.
 FLOAT32_MAX = float(np.finfo(np.float32).max)

@@ -33,7 +33,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_safedqn.attacks.scores import ScoreAdapter, find_adapter
-from sb3_safedqn.common.safety import ThresholdRule
+from sb3_safedqn.common.safety import GOAL, SAFETY, ThresholdRule, safe_actions
 from sb3_safedqn.robust.bounds import Interval, NetworkBounds, PairBounds
 
 
@@ -88,8 +88,6 @@ class DecisionBounds:
         q_net = self.model.q_net
         if not self.network.multi_head:
             return q_net.q_net(q_net.extract_features(obs, q_net.features_extractor)), None
-        from sb3_safedqn.safedqn.policies import GOAL, SAFETY
-
         q, _ = q_net.stacked_q_values(obs)
         return q[GOAL] + q[SAFETY], q[SAFETY]
 
@@ -99,8 +97,6 @@ class DecisionBounds:
             q_total, q_safety = self._heads(obs)
             if q_safety is None:
                 return CleanDecision(q_total.argmax(dim=-1), None, q_total.abs().amax(dim=-1))
-            from sb3_safedqn.common.safety import safe_actions
-
             rule = self.rule
             q_goal = q_total - q_safety
             actions = safe_actions(q_goal, q_safety, rule, q_total)  # type: ignore[arg-type]

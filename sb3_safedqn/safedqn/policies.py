@@ -17,13 +17,20 @@ from torch import nn
 
 from sb3_safedqn._checks import check_bool, is_integer
 from sb3_safedqn.common.dueling import check_dueling_aggregation, dueling_combine
-from sb3_safedqn.common.safety import DEFAULT_THRESHOLD, SafeDecision, ThresholdRule, ThresholdSpec, safe_actions, safe_greedy
+from sb3_safedqn.common.safety import (
+    DEFAULT_THRESHOLD,
+    GOAL,
+    SAFETY,
+    SafeDecision,
+    ThresholdRule,
+    ThresholdSpec,
+    safe_actions,
+    safe_greedy,
+)  # fmt: skip
 from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP, stacked_affine
 from sb3_safedqn.robust.selection import WorstCaseDecision, WorstCaseSafety, check_robust_selection
 
 SAFETY_HEAD_INITS = ("auto", "zeros", "uniform")
-#: Member index of each head in the stacked weights.
-GOAL, SAFETY = 0, 1
 
 
 class SafeQValues(NamedTuple):
