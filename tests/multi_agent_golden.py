@@ -30,22 +30,46 @@ CASES: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
     ("a10_k3", {}, {"airspaces": 4, "aircraft": 10, "steps": 150, "seed": 0}),
     ("a10_k3_repeat1", {"action_repeat": 1}, {"airspaces": 3, "aircraft": 10, "steps": 300, "seed": 1}),
     ("a50_k3_repeat1", {"action_repeat": 1, "max_steps": 400}, {"airspaces": 3, "aircraft": 50, "steps": 300, "seed": 2}),
-    ("a50_k16_relative", {"k_neighbors": 16, "relative_positions": True, "action_repeat": 2},
-     {"airspaces": 2, "aircraft": 50, "steps": 200, "seed": 3}),  # fmt: skip
-    ("a50_k16_routes", {"k_neighbors": 16, "n_routes": 10, "action_repeat": 1, "progress_reward": 1.0},
-     {"airspaces": 2, "aircraft": 50, "steps": 200, "seed": 4}),  # fmt: skip
-    ("a30_k5_routes_range", {"k_neighbors": 5, "n_routes": (0, 25), "action_repeat": 3, "max_steps": 120},
-     {"airspaces": 3, "aircraft": 30, "steps": 150, "seed": 5}),  # fmt: skip
-    ("a20_k20_few", {"k_neighbors": 20, "n_routes": 2, "action_repeat": 1, "max_steps": 80},
-     {"airspaces": 3, "aircraft": 20, "steps": 150, "seed": 6}),  # fmt: skip
-    ("a1_k2", {"k_neighbors": 2, "n_routes": (0, 2), "action_repeat": 2, "max_steps": 60},
-     {"airspaces": 4, "aircraft": 1, "steps": 120, "seed": 7}),  # fmt: skip
-    ("a8_played_out", {"action_repeat": 5, "noise": 0.0, "max_steps": 200},
-     {"airspaces": 3, "aircraft": 8, "steps": 200, "seed": 8, "respawn": False}),  # fmt: skip
-    ("a50_played_out_queue", {"k_neighbors": 16, "action_repeat": 2, "max_steps": 300, "n_routes": 3},
-     {"airspaces": 2, "aircraft": 50, "steps": 250, "seed": 9, "respawn": False, "queue": 3}),  # fmt: skip
-    ("a40_continuous_queue", {"k_neighbors": 4, "action_repeat": 5, "max_steps": 300},
-     {"airspaces": 2, "aircraft": 40, "steps": 120, "seed": 10, "queue": 2}),  # fmt: skip
+    (
+        "a50_k16_relative",
+        {"k_neighbors": 16, "relative_positions": True, "action_repeat": 2},
+        {"airspaces": 2, "aircraft": 50, "steps": 200, "seed": 3},
+    ),
+    (
+        "a50_k16_routes",
+        {"k_neighbors": 16, "n_routes": 10, "action_repeat": 1, "progress_reward": 1.0},
+        {"airspaces": 2, "aircraft": 50, "steps": 200, "seed": 4},
+    ),
+    (
+        "a30_k5_routes_range",
+        {"k_neighbors": 5, "n_routes": (0, 25), "action_repeat": 3, "max_steps": 120},
+        {"airspaces": 3, "aircraft": 30, "steps": 150, "seed": 5},
+    ),
+    (
+        "a20_k20_few",
+        {"k_neighbors": 20, "n_routes": 2, "action_repeat": 1, "max_steps": 80},
+        {"airspaces": 3, "aircraft": 20, "steps": 150, "seed": 6},
+    ),
+    (
+        "a1_k2",
+        {"k_neighbors": 2, "n_routes": (0, 2), "action_repeat": 2, "max_steps": 60},
+        {"airspaces": 4, "aircraft": 1, "steps": 120, "seed": 7},
+    ),
+    (
+        "a8_played_out",
+        {"action_repeat": 5, "noise": 0.0, "max_steps": 200},
+        {"airspaces": 3, "aircraft": 8, "steps": 200, "seed": 8, "respawn": False},
+    ),
+    (
+        "a50_played_out_queue",
+        {"k_neighbors": 16, "action_repeat": 2, "max_steps": 300, "n_routes": 3},
+        {"airspaces": 2, "aircraft": 50, "steps": 250, "seed": 9, "respawn": False, "queue": 3},
+    ),
+    (
+        "a40_continuous_queue",
+        {"k_neighbors": 4, "action_repeat": 5, "max_steps": 300},
+        {"airspaces": 2, "aircraft": 40, "steps": 120, "seed": 10, "queue": 2},
+    ),
 ]
 
 
