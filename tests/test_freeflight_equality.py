@@ -1,4 +1,5 @@
-"""FreeFlightVecEnv plays FreeFlightEnv's episodes, seed for seed: a property over settings and action sequences.
+"""FreeFlightVecEnv plays FreeFlightEnv's episodes, seed for seed: a property over settings (the neighbour mask
+included) and action sequences.
 
 Both envs run one core (freeflight.core); this checks what each adds around it: seeding, auto-reset,
 SB3's terminal observation and ``TimeLimit.truncated``, rewards as float32, info dicts. Everything is
@@ -31,6 +32,7 @@ def env_settings(draw):
         "n_routes": n_routes,
         "observation": observation,
         "k_neighbors": draw(st.integers(1, 5)),
+        "neighbour_mask": draw(st.booleans()),
         "noise": draw(st.sampled_from([0.0, 1.0])),
         "relative_positions": draw(st.booleans()),
         "action_repeat": draw(st.sampled_from([1, 2, 5])),

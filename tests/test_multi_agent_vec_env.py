@@ -24,9 +24,9 @@ def _same_info(vec_info, pz_info):
     assert {k: v for k, v in vec_info.items() if k not in TERMINAL_KEYS} == pz_info
 
 
-def seek(obs, k, relative):
+def seek(obs, relative):
     """Turn towards the goal at full speed (so that flights succeed, and meet head on), from observations."""
-    own = obs[:, 4 * k :].astype(np.float64)
+    own = obs[:, -8:].astype(np.float64)
     goal = own[:, 6:8] * 800 + (own[:, :2] * 800 if relative else 0)
     bearing = np.arctan2(goal[:, 1] - own[:, 1] * 800, goal[:, 0] - own[:, 0] * 800) - own[:, 5] * 2 * np.pi
     bearing = (bearing + np.pi) % (2 * np.pi) - np.pi
@@ -51,9 +51,9 @@ def play_both(n_airspaces, n_aircraft, env_kwargs, seed, decisions, action_seed)
             assert np.array_equal(obs[s * n_aircraft + i], current[s][agent])
     rng = np.random.default_rng(action_seed)
     counts = {"collisions": 0, "successes": 0, "truncations": 0, "resets": 0}
-    k, relative = venv.settings.k_neighbors, venv.settings.relative_positions
+    relative = venv.settings.relative_positions
     for _ in range(decisions):
-        actions = np.where(rng.random(venv.num_envs) < 0.3, rng.integers(9, size=venv.num_envs), seek(obs, k, relative))
+        actions = np.where(rng.random(venv.num_envs) < 0.3, rng.integers(9, size=venv.num_envs), seek(obs, relative))
         obs, rewards, dones, infos = venv.step(actions)
         for s, env in enumerate(envs):
             flying = list(env.agents)
@@ -89,6 +89,7 @@ env_settings = st.fixed_dictionaries(
     {
         "n_routes": st.one_of(st.integers(0, 4), st.tuples(st.integers(0, 2), st.integers(2, 5))),
         "k_neighbors": st.integers(1, 4),
+        "neighbour_mask": st.booleans(),
         "action_repeat": st.sampled_from([1, 2, 5]),
         "noise": st.sampled_from([0.0, 1.0]),
         "relative_positions": st.booleans(),
@@ -151,7 +152,7 @@ def test_continuous_traffic_keeps_every_row_a_valid_stream():
     ends = {"collision": 0, "success": 0, "truncated": 0}
     steps = np.zeros(venv.num_envs, dtype=int)
     for _ in range(400):
-        actions = np.where(rng.random(venv.num_envs) < 0.2, rng.integers(9, size=venv.num_envs), seek(obs, 3, False))
+        actions = np.where(rng.random(venv.num_envs) < 0.2, rng.integers(9, size=venv.num_envs), seek(obs, False))
         obs, rewards, dones, infos = venv.step(actions)
         assert venv.alive.all()  # nobody waits: a finished aircraft respawns at once
         assert all(info["env_steps"] > 0 for info in infos)  # every row's transition is a flown decision
@@ -305,7 +306,7 @@ def test_respawn_false_warns_that_it_is_no_training_stream_and_alive_masks_the_w
     waited = restarted = 0
     for _ in range(120):
         flying = venv.alive
-        actions = np.where(rng.random(venv.num_envs) < 0.3, rng.integers(9, size=venv.num_envs), seek(obs, 3, False))
+        actions = np.where(rng.random(venv.num_envs) < 0.3, rng.integers(9, size=venv.num_envs), seek(obs, False))
         obs, rewards, dones, infos = venv.step(actions)
         steps = np.array([info["env_steps"] for info in infos])
         assert (steps[flying] > 0).all()  # every row in the air flew the decision

@@ -24,7 +24,15 @@ from freeflight.aircraft import HEADING_CHANGES, SPEED_CHANGES, Fleet, Ownship
 from freeflight.backend import ArrayMath, ScalarMath
 from freeflight.dynamics import FAR, HEADING_CHANGE, SPEED_CHANGE, RouteTraffic, distances
 from freeflight.info import InfoBuilder
-from freeflight.observation import nearest_of_one, nearest_slots, observation_size, others_of_one, write_others
+from freeflight.observation import (
+    mask_of_one,
+    nearest_of_one,
+    nearest_slots,
+    observation_blocks,
+    others_of_one,
+    write_mask,
+    write_others,
+)
 from freeflight.rules import DecisionResult, DecisionTotals, classify, goal_distance, typical_goal_part
 from freeflight.settings import FreeFlightSettings
 
@@ -138,12 +146,13 @@ class FreeFlightCore:
         return nearest
 
     def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
-        """Observations (len(rows), 4m + 8) float32 of every row, or of ``rows``."""
+        """Observations (len(rows), 4m + 8) float32 (5m + 8 with the neighbour mask) of every row, or of ``rows``."""
         index = self.rows if rows is None else rows
         m, traffic, aircraft = self._m, self.traffic, self.aircraft
-        obs = np.empty((len(index), observation_size(m)), dtype=np.float32)
+        obs = np.empty((len(index), self.settings.observation_size), dtype=np.float32)
+        others, mask, own = observation_blocks(obs, m, self.settings.neighbour_mask)
+        counts = traffic.counts if rows is None else traffic.counts[index]
         if self._knn:
-            counts = traffic.counts if rows is None else traffic.counts[index]
             near = self.distances if rows is None else self.distances[index]
             slots = nearest_slots(near, counts, m, may_pad=traffic.min_count < m)
             # Flat indices: cheaper than take_along_axis.
@@ -154,8 +163,10 @@ class FreeFlightCore:
             positions = traffic.position[index, :m]
             velocity = traffic.velocity_features[index, :m]
         origin = aircraft.x[index] + 1j * aircraft.y[index] if self._relative else None
-        write_others(obs[:, : 4 * m].reshape(len(index), m, 4), positions, velocity, origin)
-        aircraft.write_features(obs[:, 4 * m :], index, self._relative)
+        write_others(others, positions, velocity, origin)
+        if mask is not None:
+            write_mask(mask, counts)
+        aircraft.write_features(own, index, self._relative)
         return obs
 
     def infos(self, result: DecisionResult) -> list[dict[str, Any]]:
@@ -207,6 +218,7 @@ class SingleFlightCore:
         self._m = settings.n_observed
         self._relative = settings.relative_positions
         self._knn = settings.observation == "knn"
+        self._mask = settings.neighbour_mask
         self._clock = 0
         self._info = InfoBuilder(1, typical_goal_part(settings), settings.action_repeat, settings.progress_reward != 0.0)
         self._velocity: list[complex] = []
@@ -259,11 +271,13 @@ class SingleFlightCore:
         return nearest
 
     def observe(self) -> np.ndarray:
-        """The observation (4m + 8,) float32."""
+        """The observation (4m + 8,) float32, or (5m + 8,) with the neighbour mask."""
         own, m = self.aircraft, self._m
         slots = nearest_of_one(self.distances, self._count, m) if self._knn else range(m)
         origin = complex(own.x, own.y) if self._relative else None
         values = others_of_one(self._positions.tolist(), self._velocity, slots, origin)
+        if self._mask:
+            values += mask_of_one(self._count, m)
         values += own.features(self._relative)
         return np.array(values, dtype=np.float32)
 

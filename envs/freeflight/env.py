@@ -11,7 +11,6 @@ from gymnasium import spaces
 from freeflight import scenario as sc
 from freeflight.checks import check_action, check_render_mode
 from freeflight.core import SingleFlightCore, draw_scenario
-from freeflight.observation import observation_bounds
 from freeflight.rendering import FlightMark, Frame, RendersFrames, RouteMarks
 from freeflight.scenario import NRoutes
 from freeflight.settings import OBSERVATION_MODES, FreeFlightSettings, Setting
@@ -51,13 +50,16 @@ class FreeFlightEnv(RendersFrames, gym.Env):
     ## Observation Space
 
     ``Box(low, high, (4 * m + 8,), float32)`` with per-feature bounds (see
-    :func:`freeflight.observation.observation_bounds`):
+    :func:`freeflight.observation.observation_bounds`), or ``(5 * m + 8,)`` with ``neighbour_mask=True``:
 
     * ``m`` intruders, 4 values each: x / 800, y / 800, (vx + v_max) / (2 v_max), (vy + v_max) / (2 v_max).
       ``"knn"`` (SafeDQN-X, default): the ``k_neighbors`` nearest, sorted by distance (ties by route order); with fewer
       routes than ``k`` the farthest intruder is repeated. ``"global"``: every intruder in route
       order, which needs a fixed ``n_routes``. With ``relative_positions=True`` the intruders' and
       the goal's x, y are relative to the ownship (in [-1, 1]).
+    * with ``neighbour_mask=True`` only: ``m`` values in {0, 1}, one per intruder slot: 1 where the slot shows an
+      intruder, 0 where it repeats the farthest (fewer routes than ``k``). This is the layout of
+      ``sb3_safedqn.common.neighbour_attention.NeighbourAttentionExtractor(n_neighbours=m, neighbour_dim=4)``.
     * ownship: x, y, vx, vy as above, (speed - v_min) / (v_max - v_min) and heading / (2 pi), wrapped.
     * goal: x / 800, y / 800.
 
@@ -111,6 +113,7 @@ class FreeFlightEnv(RendersFrames, gym.Env):
     :param relative_positions: intruder and goal positions relative to the ownship.
     :param route_seed: seed of the 25-route catalogue.
     :param random_routes: draw new routes every episode instead of using the catalogue.
+    :param neighbour_mask: follow the intruder block with its mask (1 an intruder, 0 padding), for an attention encoder.
     :param render_mode: ``"rgb_array"`` or ``"human"``.
     """
 
@@ -131,6 +134,7 @@ class FreeFlightEnv(RendersFrames, gym.Env):
     relative_positions = Setting()
     route_seed = Setting()
     random_routes = Setting()
+    neighbour_mask = Setting()
     n_observed = Setting()
     catalogue = Setting()
 
@@ -150,6 +154,7 @@ class FreeFlightEnv(RendersFrames, gym.Env):
         relative_positions: bool = _DEFAULTS.relative_positions,
         route_seed: int = _DEFAULTS.route_seed,
         random_routes: bool = _DEFAULTS.random_routes,
+        neighbour_mask: bool = _DEFAULTS.neighbour_mask,
         render_mode: str | None = None,
     ) -> None:
         self.settings = FreeFlightSettings(
@@ -157,10 +162,11 @@ class FreeFlightEnv(RendersFrames, gym.Env):
             max_steps=max_steps, noise=noise, goal_reward=goal_reward, collision_penalty=collision_penalty,
             conflict_penalty=conflict_penalty, step_penalty=step_penalty, progress_reward=progress_reward,
             relative_positions=relative_positions, route_seed=route_seed, random_routes=random_routes,
+            neighbour_mask=neighbour_mask,
         )  # fmt: skip
         check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
-        low, high = observation_bounds(self.n_observed, self.relative_positions)
+        low, high = self.settings.observation_bounds()
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.action_space = spaces.Discrete(sc.N_ACTIONS)
         self._core = SingleFlightCore(self.settings)

@@ -18,7 +18,6 @@ from freeflight.multi_agent_scenario import (
     check_multi_agent_options,
     draw_airspace_scenario,
 )
-from freeflight.observation import observation_bounds
 from freeflight.rendering import FlightMark, Frame, RendersFrames, RouteMarks
 
 AGENT_PREFIX = "aircraft_"
@@ -46,6 +45,11 @@ class FreeFlightParallelEnv(RendersFrames, ParallelEnv):
     agent order, then routes), then the agent's own x, y, vx, vy, speed and heading, then its goal.
     With fewer than ``k`` others the farthest is repeated; an agent alone in the airspace sees a
     stationary phantom at the corner farthest from it in every slot.
+
+    With ``neighbour_mask=True`` (the attention observation), ``Box(low, high, (5k + 8,), float32)``: after the
+    ``k`` slots, one value per slot in {0, 1}, 1 where the slot shows another aircraft and 0 where it pads
+    (fewer others than ``k`` in the air; all 0 for an agent alone), then the own features. It is the layout of
+    ``sb3_safedqn.common.neighbour_attention.NeighbourAttentionExtractor(n_neighbours=k, neighbour_dim=4)``.
 
     ## Rewards
 
@@ -82,8 +86,8 @@ class FreeFlightParallelEnv(RendersFrames, ParallelEnv):
     :param n_aircraft: controlled aircraft (agents).
     :param n_routes: route intruders (0: none), or an inclusive ``(low, high)`` range drawn at each reset.
     :param render_mode: ``"rgb_array"`` or ``"human"``.
-    :param kwargs: the single env's other settings (:class:`~freeflight.FreeFlightEnv`); ``observation``
-        must be ``"knn"``.
+    :param kwargs: the single env's other settings (:class:`~freeflight.FreeFlightEnv`: ``k_neighbors``,
+        ``neighbour_mask``, ...); ``observation`` must be ``"knn"``.
     """
 
     metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "name": "freeflight_multi_agent_v0", "render_fps": 10}
@@ -96,7 +100,7 @@ class FreeFlightParallelEnv(RendersFrames, ParallelEnv):
         n = self.settings.n_aircraft
         self.possible_agents = [f"{AGENT_PREFIX}{i}" for i in range(n)]
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
-        low, high = observation_bounds(self.settings.n_observed, self.settings.relative_positions)
+        low, high = self.settings.observation_bounds()
         self._observation_spaces = {agent: spaces.Box(low, high, dtype=np.float32) for agent in self.possible_agents}
         self._action_spaces = {agent: spaces.Discrete(sc.N_ACTIONS) for agent in self.possible_agents}
         self.agents: list[str] = []

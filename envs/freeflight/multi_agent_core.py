@@ -27,7 +27,7 @@ from freeflight.core import play_decision
 from freeflight.dynamics import FAR, HEADING_CHANGE, SPEED_CHANGE, RouteTraffic, distances, velocity_features
 from freeflight.info import InfoBuilder
 from freeflight.multi_agent_scenario import AirspaceScenario, Flight, MultiAgentSettings
-from freeflight.observation import nearest_slots, observation_size, write_others
+from freeflight.observation import nearest_slots, observation_blocks, write_mask, write_others
 from freeflight.rules import DecisionResult, typical_goal_part
 
 #: An aircraft alone in its airspace (no other aircraft in the air, no routes) sees in every slot of
@@ -76,7 +76,7 @@ class MultiAgentCore:
         self._candidates = n + self.traffic.n_slots
         self.distances = np.full((self.n_rows, self._candidates), FAR)
         self.intruder_distance = np.zeros(self.n_rows)
-        self._final_observation = np.zeros((self.n_rows, observation_size(settings.n_observed)), dtype=np.float32)
+        self._final_observation = np.zeros((self.n_rows, settings.observation_size), dtype=np.float32)
         self._m = settings.n_observed
         self._relative = settings.relative_positions
         self._clock = 0
@@ -207,8 +207,9 @@ class MultiAgentCore:
 
     # ------------------------------------------------------------------ observations and infos
     def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
-        """Observations (len(rows), 4k + 8) float32 of every aircraft, or of ``rows``: the k nearest of
-        the aircraft in the air at the last env step (and the route intruders), controlled or not."""
+        """Observations (len(rows), 4k + 8) float32 (5k + 8 with the neighbour mask) of every aircraft, or of
+        ``rows``: the k nearest of the aircraft in the air at the last env step (and the route intruders),
+        controlled or not; the mask is 1 for each slot that shows one of them, 0 for padding."""
         index = self.rows if rows is None else np.asarray(rows)
         s, n, k = self.n_airspaces, self.n_aircraft, self._m
         aircraft = self.aircraft
@@ -227,10 +228,13 @@ class MultiAgentCore:
             farthest = CORNERS[np.abs(CORNERS[None, :] - lonely[:, None]).argmax(axis=1)]
             positions[alone] = farthest[:, None]
             velocities[alone] = STILL
-        obs = np.empty((len(index), observation_size(k)), dtype=np.float32)
+        obs = np.empty((len(index), self.settings.observation_size), dtype=np.float32)
+        others_block, mask, own_block = observation_blocks(obs, k, self.settings.neighbour_mask)
         origin = own[index] if self._relative else None
-        write_others(obs[:, : 4 * k].reshape(len(index), k, 4), positions, velocities, origin)
-        aircraft.write_features(obs[:, 4 * k :], index, self._relative)
+        write_others(others_block, positions, velocities, origin)
+        if mask is not None:
+            write_mask(mask, others)
+        aircraft.write_features(own_block, index, self._relative)
         return obs
 
     def infos(self, result: DecisionResult) -> list[dict[str, Any]]:

@@ -66,7 +66,9 @@ class FreeFlightMultiAgentVecEnv(FreeFlightRows[MultiAgentSettings]):
     row per aircraft: row ``s * n_aircraft + i`` is aircraft ``i`` of airspace ``s``. Every aircraft
     has the single env's dynamics, actions (``Discrete(9)``), action repeat, rewards (the
     reward-split protocol), info keys and observation layout: its own state, its goal and the k
-    nearest other aircraft, controlled or route traffic (:mod:`freeflight.multi_agent_core`). It plays
+    nearest other aircraft, controlled or route traffic (:mod:`freeflight.multi_agent_core`), with
+    ``neighbour_mask=True`` followed by their mask (``Box`` of ``5k + 8`` values: 1 for each slot that shows
+    an aircraft, 0 for padding; the attention observation of :func:`freeflight.parallel_env`). It plays
     exactly what :func:`freeflight.parallel_env` plays, seed for seed (``reset(seed=a)`` there is
     airspace scenario ``a`` here).
 

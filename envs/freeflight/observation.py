@@ -5,6 +5,12 @@ y, vx, vy, speed and heading, then its goal's x, y; ``4 * m + 8`` float32 values
 divided by the airspace size, velocities map [-v_max, v_max] to [0, 1], speed maps [v_min, v_max]
 to [0, 1] and heading [0, 2 pi) to [0, 1). With relative positions the other aircraft's and the
 goal's x, y are relative to the aircraft and lie in [-1, 1].
+
+With the neighbour mask, ``m`` values follow the other-aircraft block, one per slot: 1 where the slot
+shows an aircraft, 0 where it pads (fewer others than ``m``; the slot's four features are then what
+they are without the mask: the farthest other repeated, or the phantom of an aircraft alone). That is
+``5 * m + 8`` values, ``[others (4 m) | mask (m) | own (8)]``: the layout that
+``sb3_safedqn.common.neighbour_attention.NeighbourAttentionExtractor(n_neighbours=m, neighbour_dim=4)`` reads.
 """
 
 from __future__ import annotations
@@ -23,18 +29,42 @@ HEADING_SCALE = 1.0 / (2 * math.pi)
 OWN_FEATURES = 8
 
 
-def observation_size(n_observed: int) -> int:
-    return 4 * n_observed + OWN_FEATURES
+def observation_size(n_observed: int, neighbour_mask: bool = False) -> int:
+    """Values in an observation that shows ``n_observed`` other aircraft (and their mask)."""
+    return (5 if neighbour_mask else 4) * n_observed + OWN_FEATURES
 
 
-def observation_bounds(n_observed: int, relative_positions: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Per-feature ``(low, high)`` bounds of an observation that shows ``n_observed`` other aircraft."""
-    low = np.zeros(observation_size(n_observed), dtype=np.float32)
-    high = np.ones(observation_size(n_observed), dtype=np.float32)
+def observation_bounds(
+    n_observed: int, relative_positions: bool, neighbour_mask: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature ``(low, high)`` bounds of an observation that shows ``n_observed`` other aircraft (the mask in [0, 1])."""
+    low = np.zeros(observation_size(n_observed, neighbour_mask), dtype=np.float32)
+    high = np.ones(observation_size(n_observed, neighbour_mask), dtype=np.float32)
     if relative_positions:
         low[: 4 * n_observed].reshape(n_observed, 4)[:, :2] = -1.0
         low[-2:] = -1.0
     return low, high
+
+
+def observation_blocks(
+    obs: np.ndarray, n_observed: int, neighbour_mask: bool
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Views of a batch of observations (rows, size): the others (rows, m, 4), the mask (rows, m) or None, own (rows, 8)."""
+    m = n_observed
+    others = obs[:, : 4 * m].reshape(len(obs), m, 4)
+    return others, (obs[:, 4 * m : 5 * m] if neighbour_mask else None), obs[:, obs.shape[1] - OWN_FEATURES :]
+
+
+def write_mask(out: np.ndarray, counts: np.ndarray) -> None:
+    """The neighbour mask ``out`` (rows, m): slot ``j`` of a row is 1 when ``j < counts[row]`` (an aircraft) and 0
+    past it (padding). :func:`mask_of_one` is the same rule for one aircraft."""
+    np.less(np.arange(out.shape[1]), counts[:, None], out=out, casting="unsafe")
+
+
+def mask_of_one(count: int, m: int) -> list[float]:
+    """:func:`write_mask` for one aircraft with ``count`` others: ``m`` floats, 1.0 for each slot that shows one."""
+    shown = min(count, m)
+    return [1.0] * shown + [0.0] * (m - shown)
 
 
 def nearest_slots(distances: np.ndarray, counts: np.ndarray, k: int, may_pad: bool = True) -> np.ndarray:

@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 
 from freeflight import scenario as sc
-from freeflight.checks import checked_finite, checked_int
-from freeflight.observation import observation_size
+from freeflight.checks import checked_bool, checked_finite, checked_int
+from freeflight.observation import OWN_FEATURES, observation_size
 
 
 class HeuristicPilot:
@@ -20,17 +20,18 @@ class HeuristicPilot:
 
     :param k_neighbors: intruders in the observation.
     :param avoid_distance: px within which an intruder ahead triggers avoidance.
+    :param neighbour_mask: whether the observation carries the neighbour mask (``neighbour_mask=True`` envs).
     """
 
-    def __init__(self, k_neighbors: int = 3, avoid_distance: float = 60.0) -> None:
+    def __init__(self, k_neighbors: int = 3, avoid_distance: float = 60.0, neighbour_mask: bool = False) -> None:
         self.k_neighbors = checked_int("k_neighbors", k_neighbors, minimum=1)
+        self.neighbour_mask = checked_bool("neighbour_mask", neighbour_mask)
         self.avoid_distance = checked_finite("avoid_distance", avoid_distance, "a finite distance >= 0 (px)")
         if self.avoid_distance < 0:
             raise ValueError(f"avoid_distance must be a finite distance >= 0 (px), got {avoid_distance!r}")
 
     def act(self, obs: np.ndarray) -> int:
-        k = self.k_neighbors
-        own = obs[4 * k :]
+        own = obs[-OWN_FEATURES:]
         x, y = own[0] * sc.AIRSPACE_SIZE, own[1] * sc.AIRSPACE_SIZE
         heading = own[5] * 2 * math.pi
         goal_x, goal_y = own[6] * sc.AIRSPACE_SIZE, own[7] * sc.AIRSPACE_SIZE
@@ -49,9 +50,10 @@ class HeuristicPilot:
     ) -> tuple[np.ndarray, Any | None]:
         """SB3-style prediction for one observation or a batch.
 
-        :param observation: one ``"knn"`` observation (4k + 8,) or a batch (n, 4k + 8), finite.
+        :param observation: one ``"knn"`` observation (4k + 8,) or a batch (n, 4k + 8), finite; 5k + 8 values
+            with the neighbour mask.
         """
-        size = observation_size(self.k_neighbors)
+        size = observation_size(self.k_neighbors, self.neighbour_mask)
         try:
             obs = np.asarray(observation, dtype=np.float64)
         except (TypeError, ValueError):
@@ -59,7 +61,7 @@ class HeuristicPilot:
         if obs.ndim not in (1, 2) or obs.shape[-1] != size:
             raise ValueError(
                 f"observation must have shape ({size},) or (n, {size}) (a 'knn' observation with k_neighbors="
-                f"{self.k_neighbors}), got {obs.shape}"
+                f"{self.k_neighbors}, neighbour_mask={self.neighbour_mask}), got {obs.shape}"
             )
         if not np.all(np.isfinite(obs)):
             raise ValueError("observation must be finite, got non-finite values")

@@ -10,6 +10,7 @@ import numpy as np
 
 from freeflight import scenario as sc
 from freeflight.checks import checked_bool, checked_finite, checked_int
+from freeflight.observation import observation_bounds, observation_size
 from freeflight.scenario import NRoutes
 
 if TYPE_CHECKING:
@@ -44,6 +45,7 @@ class FreeFlightSettings:
     relative_positions: bool = False
     route_seed: int = 0
     random_routes: bool = False
+    neighbour_mask: bool = False
 
     #: The fewest routes an env may fly (the multi-agent settings allow none).
     MIN_ROUTES: ClassVar[int] = 1
@@ -76,7 +78,7 @@ class FreeFlightSettings:
                 raise ValueError(
                     f"{name} is a safety reward and must be <= 0 (the reward-split protocol), got {getattr(self, name)}"
                 )
-        for name in ("relative_positions", "random_routes"):
+        for name in ("relative_positions", "random_routes", "neighbour_mask"):
             set_field(self, name, checked_bool(name, getattr(self, name)))
 
     @classmethod
@@ -100,6 +102,15 @@ class FreeFlightSettings:
     def n_observed(self) -> int:
         """Intruders in an observation: ``k_neighbors`` for "knn", the fixed route count for "global"."""
         return self.n_routes_range[0] if self.observation == "global" else self.k_neighbors
+
+    @property
+    def observation_size(self) -> int:
+        """Values in an observation: ``4 * n_observed + 8``, and ``n_observed`` more with the neighbour mask."""
+        return observation_size(self.n_observed, self.neighbour_mask)
+
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The observation space's per-feature ``(low, high)`` (:func:`freeflight.observation.observation_bounds`)."""
+        return observation_bounds(self.n_observed, self.relative_positions, self.neighbour_mask)
 
     @property
     def fixed_route_count(self) -> int | None:

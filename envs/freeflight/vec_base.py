@@ -22,7 +22,6 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 from freeflight import scenario as sc
 from freeflight.checks import QueueEntry, checked_actions, checked_queue, checked_rows, checked_seed
-from freeflight.observation import observation_bounds
 from freeflight.settings import FreeFlightSettings
 
 #: The settings class of a VecEnv's rows.
@@ -59,7 +58,7 @@ class FreeFlightRows(VecEnv, Generic[SettingsType]):
         self.env_kwargs = dict(env_kwargs)
         self.n_units, self.rows_per_unit = n_units, rows_per_unit
         n_rows = n_units * rows_per_unit
-        low, high = observation_bounds(settings.n_observed, settings.relative_positions)
+        low, high = settings.observation_bounds()
         super().__init__(n_rows, spaces.Box(low, high, dtype=np.float32), spaces.Discrete(sc.N_ACTIONS))
         self._rngs: list[np.random.Generator | None] = [None] * n_units
         #: The seed of each row's episode (None: not from a seed).
