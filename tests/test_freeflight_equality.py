@@ -86,21 +86,28 @@ def test_vec_env_plays_the_single_envs_episodes(kwargs, seed, actions):
         assert venv.get_attr("ownship_state") == [env.ownship_state for env in envs]
 
 
-@settings(max_examples=examples(60), deadline=None)
+@settings(max_examples=examples(80), deadline=None)
 @given(
     rows=st.integers(1, 80),
-    slots=st.integers(1, 30),
-    k=st.integers(1, 6),
+    slots=st.integers(1, 80),
+    k=st.integers(1, 20),
     seed=st.integers(0, 2**32 - 1),
-    ties=st.booleans(),
+    ties=st.sampled_from(["none", "exact", "last bits"]),
 )
 def test_nearest_slots_is_the_stable_sort_whatever_the_shape(rows, slots, k, seed, ties):
-    """Many rows take a cheaper path than a stable argsort; it must pick the same slots, ties and padding included."""
+    """Many rows take a cheaper path than a stable argsort (k argmins, or one sort of packed keys); each must
+    pick the same slots, exact ties, distances equal but for their last bits, and padding included."""
     from freeflight.dynamics import FAR
     from freeflight.observation import nearest_slots
 
     rng = np.random.default_rng(seed)
-    distances = rng.integers(0, 4, (rows, slots)).astype(float) if ties else rng.random((rows, slots)) * 800
+    if ties == "exact":
+        distances = rng.integers(0, 4, (rows, slots)).astype(float)
+    elif ties == "last bits":  # a few values, each nudged by 0 to 40 ulps: equal keys above the packed slot bits
+        distances = rng.choice([5.0, 18.5, 321.0], (rows, slots))
+        distances += rng.integers(0, 41, (rows, slots)) * np.spacing(distances)
+    else:
+        distances = rng.random((rows, slots)) * 800
     counts = rng.integers(1, slots + 1, rows)
     distances[np.arange(slots)[None, :] >= counts[:, None]] = FAR  # unused slots
     order = np.argsort(distances, axis=1, kind="stable")

@@ -57,9 +57,13 @@ class Fleet:
         self._speed_noise[start : start + self._max_steps] = noise[:, 0]
         self._heading_noise[start : start + self._max_steps] = noise[:, 1]
 
-    def measure_goal(self) -> None:
-        """Every aircraft's distance to its goal, as it is now."""
-        self.goal_distance = goal_distance(self.x, self.y, self.goal_x, self.goal_y, ArrayMath)
+    def measure_goal(self, rows: np.ndarray | None = None) -> None:
+        """Every aircraft's distance to its goal, as it is now; or that of the aircraft of ``rows`` only."""
+        if rows is None:
+            self.goal_distance = goal_distance(self.x, self.y, self.goal_x, self.goal_y, ArrayMath)
+            return
+        self.goal_distance = self.goal_distance.copy()
+        self.goal_distance[rows] = goal_distance(self.x[rows], self.y[rows], self.goal_x[rows], self.goal_y[rows], ArrayMath)
 
     def fly(self, speed_change: np.ndarray, heading_change: np.ndarray, active: np.ndarray | None) -> None:
         """One env step of every ``active`` aircraft (all when None); the others keep their state."""
@@ -80,8 +84,9 @@ class Fleet:
             self.t += active
         self.goal_distance = goal_distance(self.x, self.y, self.goal_x, self.goal_y, ArrayMath)
 
-    def write_features(self, out: np.ndarray, index: np.ndarray, relative: bool) -> None:
-        """The own 8 features of the aircraft of ``index`` into ``out`` (len(index), 8)."""
+    def write_features(self, out: np.ndarray, index: np.ndarray | slice, relative: bool) -> None:
+        """The own 8 features of the aircraft of ``index`` (``slice(None)``: all, without gathering them) into ``out``
+        (len(index), 8)."""
         features = own_features(
             self.x[index], self.y[index], self.speed[index], self.heading[index], self.cos[index], self.sin[index],
             self.goal_x[index], self.goal_y[index], relative,

@@ -32,8 +32,8 @@ LATTICE_SIDES: np.ndarray
 
 
 def point(side: int, t: float) -> np.ndarray:
-    """The point ``t`` (px, in [50, 750]) of ``side``."""
-    return np.array([(t, LOW), (HIGH, t), (t, HIGH), (LOW, t)][side])
+    """The point ``t`` (px, in [50, 750]) of ``side`` (:func:`freeflight.scenario.side_point`)."""
+    return np.array(sc.side_point(side, t))
 
 
 def _lattice() -> tuple[np.ndarray, np.ndarray]:

@@ -166,7 +166,7 @@ class FreeFlightCore:
         write_others(others, positions, velocity, origin)
         if mask is not None:
             write_mask(mask, counts)
-        aircraft.write_features(own, index, self._relative)
+        aircraft.write_features(own, slice(None) if rows is None else index, self._relative)
         return obs
 
     def infos(self, result: DecisionResult) -> list[dict[str, Any]]:

@@ -66,8 +66,9 @@ class MultiAgentCore:
         self.present = np.zeros(self.n_rows, dtype=bool)
         self.airspace_t = np.zeros(n_airspaces, dtype=np.int64)  # env steps since the airspace was loaded
         #: The most controlled aircraft in one connected group of pairwise losses of separation, per
-        #: airspace, since it was loaded.
+        #: airspace, since it was loaded (kept for the airspaces loaded with ``track_clusters``, else 0).
         self.largest_cluster = np.zeros(n_airspaces, dtype=np.int64)
+        self.track_clusters = np.ones(n_airspaces, dtype=bool)
         self.airspace_scenarios: list[AirspaceScenario | None] = [None] * n_airspaces
         self.keep_trails = keep_trails
         self.trails: list[list[tuple[float, float]]] = [[] for _ in range(self.n_rows)]
@@ -83,12 +84,18 @@ class MultiAgentCore:
         self._info = InfoBuilder(
             self.n_rows, typical_goal_part(settings), settings.action_repeat, settings.progress_reward != 0.0
         )
+        #: Whether every airspace's distances must be measured anew (they were reallocated for more route slots).
+        self._remeasure_all = True
         self._update_flying()
 
     # ------------------------------------------------------------------ loading and landing
-    def load_airspace(self, airspace: int, scenario: AirspaceScenario) -> None:
+    def load_airspace(self, airspace: int, scenario: AirspaceScenario, track_clusters: bool = True) -> None:
         """Start ``airspace`` on ``scenario``: its route traffic and every one of its aircraft. Call
-        :meth:`measure` before observing."""
+        :meth:`measure` before observing.
+
+        :param track_clusters: keep its :attr:`largest_cluster` (a scenario played out reports it; continuous
+            traffic, which reports none, skips the search).
+        """
         if scenario.n_aircraft != self.n_aircraft:
             raise ValueError(f"the scenario has {scenario.n_aircraft} aircraft, the airspace {self.n_aircraft}")
         self.airspace_scenarios[airspace] = scenario
@@ -96,8 +103,10 @@ class MultiAgentCore:
         if self.traffic.n_slots + self.n_aircraft != self._candidates:  # more routes than any scenario before
             self._candidates = self.n_aircraft + self.traffic.n_slots
             self.distances = np.full((self.n_rows, self._candidates), FAR)
+            self._remeasure_all = True
         self.airspace_t[airspace] = 0
         self.largest_cluster[airspace] = 0
+        self.track_clusters[airspace] = track_clusters
         for i in range(self.n_aircraft):
             row = airspace * self.n_aircraft + i
             flight = Flight(scenario.start[i], scenario.goal[i], float(scenario.speed[i]), float(scenario.heading[i]),
@@ -124,10 +133,27 @@ class MultiAgentCore:
     def _update_flying(self) -> None:
         self.flying = None if self.alive.all() else self.alive.copy()
 
-    def measure(self) -> None:
-        """Distances between the aircraft in the air as they are now (after loads, landings and respawns)."""
-        self._measure(self.alive)
-        self.aircraft.measure_goal()
+    def measure(self, airspaces: np.ndarray | None = None) -> None:
+        """Distances between the aircraft in the air as they are now (after loads, landings and respawns).
+
+        :param airspaces: the airspaces whose aircraft changed since the last env step (landed, respawned,
+            loaded); None: every airspace. The others' distances are still those of the last env step.
+        """
+        if airspaces is None or self._remeasure_all:
+            self._measure(self.alive)
+            self.aircraft.measure_goal()
+            return
+        self._measure(self.alive, airspaces)
+        self.aircraft.measure_goal(self._rows_of(airspaces))
+        waiting = np.flatnonzero(np.logical_not(self.alive))
+        if len(waiting):
+            # An aircraft out of the air kept the distance of its last env step while the others flew; measured
+            # now, it is to the others in the air as they are (its distances are this env step's: it is still).
+            self.intruder_distance[waiting] = ArrayMath.row_min(self.distances[waiting])
+
+    def _rows_of(self, airspaces: np.ndarray) -> np.ndarray:
+        """The rows of ``airspaces``, airspace by airspace."""
+        return (airspaces[:, None] * self.n_aircraft + np.arange(self.n_aircraft)).reshape(-1)
 
     def airspace_alive(self) -> np.ndarray:
         """(n_airspaces,) how many aircraft of each airspace are in the air."""
@@ -165,35 +191,79 @@ class MultiAgentCore:
                 self.trails[row].append((float(x[row]), float(y[row])))
         return nearest
 
-    def _measure(self, present: np.ndarray) -> np.ndarray:
-        """Each aircraft's distances to its candidates, with the aircraft not ``present`` out of the air."""
-        s, n = self.n_airspaces, self.n_aircraft
-        self.present = present.copy()
+    def _measure(self, present: np.ndarray, airspaces: np.ndarray | None = None) -> np.ndarray:
+        """Each aircraft's distances to its candidates, with the aircraft not ``present`` out of the air; of the
+        aircraft of ``airspaces`` only (None: of every airspace). Returns the distances to the nearest."""
+        n, c = self.n_aircraft, self._candidates
         own = self.aircraft.x + 1j * self.aircraft.y
-        in_air = np.where(present, own, FAR).reshape(s, n)
-        grid = self.distances.reshape(s, n, self._candidates)
+        if airspaces is None:
+            self._remeasure_all = False
+            self.present = present.copy()
+            grid = self.distances.reshape(self.n_airspaces, n, c)
+            self._fill(grid, own.reshape(-1, n), present.reshape(-1, n), self.traffic.position)
+            self.intruder_distance = nearest = ArrayMath.row_min(self.distances)
+            if self.track_clusters.all():
+                self._track_clusters(grid[:, :, :n], self.present.reshape(-1, n), np.arange(self.n_airspaces))
+            elif self.track_clusters.any():
+                tracked = np.flatnonzero(self.track_clusters)
+                self._track_clusters(grid[tracked, :, :n], self.present.reshape(-1, n)[tracked], tracked)
+            return nearest
+        rows = self._rows_of(airspaces)
+        self.present = self.present.copy()
+        self.present[rows] = present[rows]
+        grid = np.empty((len(airspaces), n, c))
+        self._fill(grid, own[rows].reshape(-1, n), present[rows].reshape(-1, n), self.traffic.position[airspaces])
+        self.distances.reshape(self.n_airspaces, n, c)[airspaces] = grid
+        nearest = ArrayMath.row_min(grid.reshape(-1, c))
+        self.intruder_distance = self.intruder_distance.copy()
+        self.intruder_distance[rows] = nearest
+        tracked = self.track_clusters[airspaces]
+        if tracked.any():
+            self._track_clusters(grid[tracked, :, :n], present[rows].reshape(-1, n)[tracked], airspaces[tracked])
+        return self.intruder_distance
+
+    def _fill(self, grid: np.ndarray, own: np.ndarray, present: np.ndarray, intruders: np.ndarray) -> None:
+        """Distances ``grid`` (a, n, candidates) of airspaces whose aircraft are at ``own`` (a, n) complex, those
+        ``present`` in the air, with the route intruders at ``intruders`` (a, slots) complex."""
+        a, n, c = grid.shape
+        in_air = np.where(present, own, FAR)
         # From each aircraft's true position (an aircraft that has just landed sees the others from
         # where it stopped: its final observation) to every aircraft in the air.
-        np.abs(own.reshape(s, n, 1) - in_air[:, None, :], out=grid[:, :, :n])
-        grid.reshape(s, n * self._candidates)[:, np.arange(n) * (self._candidates + 1)] = FAR  # oneself
-        if self.traffic.n_slots:
-            grid[:, :, n:] = distances(own.reshape(s, n), self.traffic.position[:, None, :])
-        self.intruder_distance = nearest = ArrayMath.row_min(self.distances)
-        self._track_clusters(grid[:, :, :n], present.reshape(s, n))
-        return nearest
+        np.abs(own[:, :, None] - in_air[:, None, :], out=grid[:, :, :n])
+        grid.reshape(a, n * c)[:, np.arange(n) * (c + 1)] = FAR  # oneself
+        if c > n:
+            grid[:, :, n:] = distances(own, intruders[:, None, :])
 
-    def _track_clusters(self, between: np.ndarray, present: np.ndarray) -> None:
-        """Keep the largest conflict cluster of each airspace: controlled aircraft joined by pairwise
-        losses of separation, directly or through each other (connected components by repeated squaring)."""
-        linked = (between < sc.CONFLICT_DISTANCE) & present[:, :, None] & present[:, None, :]
-        busy = np.flatnonzero(linked.any(axis=(1, 2)))
-        if not len(busy):
+    def _track_clusters(self, between: np.ndarray, present: np.ndarray, airspaces: np.ndarray) -> None:
+        """Keep the largest conflict cluster of each of ``airspaces``: controlled aircraft joined by pairwise
+        losses of separation, directly or through each other. ``between`` (a, n, n) holds the distances between
+        their aircraft, FAR to an aircraft out of the air; ``present`` (a, n) the aircraft in the air.
+
+        A cluster is at most as large as the number of aircraft in conflict with another, so only airspaces in
+        which that number exceeds the largest cluster so far are searched: there, the connected components of
+        the graph of the aircraft in conflict (repeated squaring of its reachability, until it stops growing).
+        """
+        near = between < sc.CONFLICT_DISTANCE
+        involved = near.any(axis=2) & present
+        counts = np.count_nonzero(involved, axis=1)
+        grow = np.flatnonzero(counts > self.largest_cluster[airspaces])
+        if not len(grow):
             return
-        reach = linked[busy] | np.eye(self.n_aircraft, dtype=bool)
-        for _ in range(max(1, int(np.ceil(np.log2(self.n_aircraft))))):
-            reach = (reach.astype(np.float32) @ reach.astype(np.float32)) > 0
-        sizes = reach.sum(axis=2).max(axis=1)
-        self.largest_cluster[busy] = np.maximum(self.largest_cluster[busy], sizes)
+        size = int(counts[grow].max())
+        # Each airspace's aircraft in conflict first (in aircraft order), padded to ``size`` with others, masked.
+        members = np.argsort(~involved[grow], axis=1, kind="stable")[:, :size]
+        valid = np.arange(size) < counts[grow][:, None]
+        linked = near[grow[:, None, None], members[:, :, None], members[:, None, :]]
+        linked &= valid[:, :, None] & valid[:, None, :]
+        reach = linked | np.eye(size, dtype=bool)
+        for _ in range(max(1, int(np.ceil(np.log2(size))))):
+            wider = (reach.astype(np.float32) @ reach.astype(np.float32)) > 0
+            if np.array_equal(wider, reach):
+                break
+            reach = wider
+        sizes = np.count_nonzero(reach, axis=2).max(axis=1)
+        index = airspaces[grow]
+        self.largest_cluster[index] = np.maximum(self.largest_cluster[index], sizes)
 
     def _rows_stopped(self, before: np.ndarray | None, after: np.ndarray) -> None:
         # The others fly on after an aircraft stops (the rest of the decision's env steps), and it is then
@@ -234,7 +304,7 @@ class MultiAgentCore:
         write_others(others_block, positions, velocities, origin)
         if mask is not None:
             write_mask(mask, others)
-        aircraft.write_features(own_block, index, self._relative)
+        aircraft.write_features(own_block, slice(None) if rows is None else index, self._relative)
         return obs
 
     def infos(self, result: DecisionResult) -> list[dict[str, Any]]:

@@ -117,9 +117,10 @@ def draw_flight(
     traffic), ``"raise"`` raises :class:`BoundaryFull`.
     """
     clear = len(avoid) == 0
+    avoid_x, avoid_y = avoid[:, 0].copy(), avoid[:, 1].copy()
     for _ in range(100):
         start, goal = sc.generate_routes(rng, 1)[0]
-        if clear or np.hypot(*(avoid - start).T).min() >= sc.MIN_START_SEPARATION:
+        if clear or np.hypot(avoid_x - start[0], avoid_y - start[1]).min() >= sc.MIN_START_SEPARATION:
             clear = True
             break
     if not clear:

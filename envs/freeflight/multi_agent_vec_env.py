@@ -167,14 +167,16 @@ class FreeFlightMultiAgentVecEnv(FreeFlightRows[MultiAgentSettings]):
     def _start_airspace(
         self, airspace: int, seed: int | None, options: dict[str, Any] | None, group: list[tuple[int, Any]] | None = None
     ) -> None:
-        self._core.load_airspace(airspace, draw_airspace_scenario(self.settings, self._generator(airspace, seed), options))
+        playing_out = group is not None or not self.respawn
+        scenario = draw_airspace_scenario(self.settings, self._generator(airspace, seed), options)
+        self._core.load_airspace(airspace, scenario, track_clusters=playing_out)  # summarised: ScenarioSummary
         n = self.settings.n_aircraft
         self.airspace_seeds[airspace] = seed
         tags: list[Any] = [None] * n
         for aircraft, tag in group or []:
             tags[aircraft] = tag
         self._airspace_tags[airspace] = tags
-        self._playing_out[airspace] = group is not None or not self.respawn
+        self._playing_out[airspace] = playing_out
         self._draining[airspace] = False
         for i in range(n):
             self.episode_seeds[airspace * n + i] = None if seed is None else flight_seed(seed, i, n)
@@ -206,7 +208,7 @@ class FreeFlightMultiAgentVecEnv(FreeFlightRows[MultiAgentSettings]):
             self._end_episodes(infos, rows, core.final_observations(rows), result.truncated)
             core.land(rows)
             self._after_landing(rows)
-            core.measure()
+            core.measure(np.unique(rows // self.settings.n_aircraft))
         return core.observe(), rewards, ended, infos
 
     def _after_landing(self, rows: np.ndarray) -> None:

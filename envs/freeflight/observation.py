@@ -70,22 +70,25 @@ def mask_of_one(count: int, m: int) -> list[float]:
 def nearest_slots(distances: np.ndarray, counts: np.ndarray, k: int, may_pad: bool = True) -> np.ndarray:
     """The slots of the ``k`` nearest of each row's ``counts`` candidates, nearest first (ties by slot).
 
-    ``distances`` is (rows, slots) with each row's unused slots farther than every used one. A row
-    with fewer than ``k`` candidates repeats its farthest one. :func:`nearest_of_one` is the same rule
-    for one row in Python floats.
+    ``distances`` is (rows, slots) of non-negative finite distances, with each row's unused slots farther
+    than every used one. A row with fewer than ``k`` candidates repeats its farthest one. This is the order
+    of a stable argsort; :func:`nearest_of_one` is the same rule for one row in Python floats.
 
     :param may_pad: False when the caller knows that every row has at least ``k`` candidates.
     """
     rows, slots = distances.shape
-    if 4 * k <= slots and rows >= 32:
-        # A few of many, in many rows: pick the nearest k times over. argmin takes the first of equals,
-        # so the order is exactly the stable sort's, at a fraction of its cost.
+    # Which way is fastest depends on the shape (benchmarks/nearest_slots.py); they all give the same slots.
+    if rows >= 32 and 4 * k <= slots:
+        # A few of many: pick the nearest k times over. argmin takes the first of equals, so the order is
+        # exactly the stable sort's, at a fraction of its cost.
         order = np.empty((rows, k), dtype=np.int64)
         remaining = distances.copy()
         flat, offsets = remaining.reshape(-1), np.arange(rows) * slots
         for j in range(k):
             order[:, j] = nearest = remaining.argmin(axis=1)
             flat[offsets + nearest] = np.inf
+    elif rows >= 32 and slots > 16:
+        order = _sorted_by_packed_keys(distances, counts, min(k + 1, slots))
     else:
         order = distances.argsort(axis=1, kind="stable")
     if may_pad and (k > slots or (counts < k).any()):
@@ -93,6 +96,37 @@ def nearest_slots(distances: np.ndarray, counts: np.ndarray, k: int, may_pad: bo
         ranks = np.minimum(np.arange(k)[None, :], counts[:, None] - 1)
         return order.reshape(-1)[ranks + (np.arange(rows) * order.shape[1])[:, None]]
     return order[:, :k]
+
+
+def _sorted_by_packed_keys(distances: np.ndarray, counts: np.ndarray, first: int) -> np.ndarray:
+    """The ``first`` columns of each row's stable argsort, by one sort of packed keys: a non-negative float's bits
+    order as an int64's, so each distance with its lowest mantissa bits replaced by its slot number sorts by
+    distance, then slot. NumPy sorts values with SIMD, several times faster than an argsort of short rows.
+
+    Distances that differ only in those lowest bits (relative gap below 2^-45) would sort by slot instead: the
+    rows where two of the candidates among the first ``first`` have equal keys above the slot bits, and differ
+    in distance, take the stable argsort instead. So the order is exactly the stable argsort's."""
+    rows, slots = distances.shape
+    bits = max(1, (slots - 1).bit_length())
+    slot_bits = np.int64((1 << bits) - 1)
+    keys = np.ascontiguousarray(distances, dtype=np.float64).view(np.int64) & ~slot_bits
+    keys |= np.arange(slots, dtype=np.int64)
+    # Sorted as the floats they still are (the same order): NumPy's float64 sort is the faster one.
+    keys.view(np.float64).sort(axis=1)
+    head = keys[:, :first]
+    order = head & slot_bits
+    if first > 1:
+        level = head >> bits
+        # Only candidates (the first ``counts`` in order) can be misplaced: past them the slots are padding.
+        suspect = (level[:, 1:] == level[:, :-1]) & (np.arange(1, first) < counts[:, None])
+        if suspect.any():
+            near = np.flatnonzero(suspect.any(axis=1))
+            ordered = np.take_along_axis(distances[near], order[near], axis=1)
+            ties = (ordered[:, 1:] == ordered[:, :-1]) | ~suspect[near]  # exact ties: already in slot order
+            redo = near[~ties.all(axis=1)]
+            if len(redo):
+                order[redo] = distances[redo].argsort(axis=1, kind="stable")[:, :first]
+    return order
 
 
 def nearest_of_one(distances: list[float], count: int, k: int) -> list[int]:
@@ -115,8 +149,12 @@ def write_others(
     positions relative to it. :func:`others_of_one` is the same layout for one aircraft in Python floats."""
     if origin is not None:
         positions = positions - origin[:, None]
-    out[..., :2] = complex_pairs(positions) * POSITION_SCALE
-    out[..., 2:] = complex_pairs(velocity_features)
+    # x + iy and vx + ivy side by side are the floats x, y, vx, vy: one block, cast into ``out`` at once. Every
+    # operation runs on whole rows: NumPy's loops over a trailing axis of two values cost more than the arithmetic.
+    pairs = np.empty(positions.shape + (2,), dtype=np.complex128)
+    pairs[..., 0] = (positions.view(np.float64) * POSITION_SCALE).view(np.complex128)
+    pairs[..., 1] = velocity_features
+    out[...] = pairs.view(np.float64).reshape(out.shape)
 
 
 def others_of_one(
@@ -132,11 +170,6 @@ def others_of_one(
             position = position - origin
         values += (position.real * POSITION_SCALE, position.imag * POSITION_SCALE, velocity.real, velocity.imag)
     return values
-
-
-def complex_pairs(z: np.ndarray) -> np.ndarray:
-    """A C-contiguous complex array's (real, imag) as a trailing axis of two floats: a view, no copy."""
-    return z.view(np.float64).reshape(z.shape + (2,))
 
 
 def own_features(

@@ -91,11 +91,11 @@ def validate_n_routes(n_routes: object, name: str = "n_routes", minimum: int = 1
     return low, high
 
 
-def _point_on_side(rng: np.random.Generator, side: int) -> np.ndarray:
-    t = rng.uniform(SPAWN_MARGIN, AIRSPACE_SIZE - SPAWN_MARGIN)
-    return np.array(
-        [(t, SPAWN_MARGIN), (AIRSPACE_SIZE - SPAWN_MARGIN, t), (t, AIRSPACE_SIZE - SPAWN_MARGIN), (SPAWN_MARGIN, t)][side]
-    )
+def side_point(side: int, t: float) -> tuple[float, float]:
+    """The point ``t`` (px, in [50, 750]) of a side of the [50, 750]^2 square: 0 the bottom (t, 50), 1 the right
+    (750, t), 2 the top (t, 750), 3 the left (50, t)."""
+    low, high = SPAWN_MARGIN, AIRSPACE_SIZE - SPAWN_MARGIN
+    return (t, low) if side == 0 else (high, t) if side == 1 else (t, high) if side == 2 else (low, t)
 
 
 def generate_routes(rng: np.random.Generator, n_routes: int) -> np.ndarray:
@@ -104,13 +104,15 @@ def generate_routes(rng: np.random.Generator, n_routes: int) -> np.ndarray:
     :return: array of shape (n_routes, 2, 2): ``routes[i, 0]`` is the start, ``routes[i, 1]`` the end point.
     """
     routes = np.empty((n_routes, 2, 2))
+    low, high = SPAWN_MARGIN, AIRSPACE_SIZE - SPAWN_MARGIN
     for i in range(n_routes):
         while True:
-            start_side, end_side = rng.choice(4, size=2, replace=False)
-            start, end = _point_on_side(rng, start_side), _point_on_side(rng, end_side)
-            if np.hypot(*(end - start)) >= MIN_ROUTE_LENGTH:
+            # Python floats, not small arrays: a crowded multi-agent respawn draws this up to 100 times.
+            start_side, end_side = rng.choice(4, size=2, replace=False).tolist()
+            start, end = side_point(start_side, rng.uniform(low, high)), side_point(end_side, rng.uniform(low, high))
+            if np.hypot(end[0] - start[0], end[1] - start[1]) >= MIN_ROUTE_LENGTH:
                 break
-        routes[i, 0], routes[i, 1] = start, end
+        routes[i] = start, end
     return routes
 
 
