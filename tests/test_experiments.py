@@ -488,17 +488,17 @@ def test_a_comparison_pools_the_episodes_of_all_seeds_and_ranks_the_models_acros
     assert collisions["p_two_sided"] == pytest.approx(0.1) and not collisions["testable"]
     table = comparison.markdown_table(result, "synthetic")
     assert "| safe | 3 | 5.0% [" in table
-    assert "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | not testable at 5% (3 vs 3 seeds) |" in table
+    assert "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | 0.1 | not testable at 5% (3 vs 3 seeds) |" in table
     five = {
         "safe": [_synthetic_evaluation(f"safe-seed{s}", s, collisions=1) for s in range(5)],
         "base": [_synthetic_evaluation(f"base-seed{s}", s, collisions=4 + s) for s in range(5)],
     }
     five_table = comparison.markdown_table(comparison.compare(five, [("safe", "base")], reps=50))
-    assert "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | yes |" in five_table
+    assert "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | 0.00794 | yes |" in five_table
     one_seed = comparison.compare({name: runs[:1] for name, runs in groups.items()}, [("safe", "base")], reps=50)
     assert not any(item["significant"] for item in one_seed["improvements"])
     one_seed_table = comparison.markdown_table(one_seed)
-    assert "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | not testable at 5% (1 vs 1 seeds) |" in one_seed_table
+    assert "| safe | base | collision_rate | 1.00 | [1.00, 1.00] | 1 | not testable at 5% (1 vs 1 seeds) |" in one_seed_table
     with pytest.raises(ValueError, match="kept no episodes"):
         comparison.pooled_metrics([{"name": "x", "metrics": {}}])
 

@@ -41,6 +41,7 @@ COMPARISONS = {
     "paper_budget_x_routes25": "--models DQN-X SafeDQN-X --baseline DQN-X --routes 25",
     "without_conflict": "--models DQN-X-without-conflict SafeDQN-X-without-conflict --baseline DQN-X-without-conflict",
     "without_shaping": "--models DQN-X-without-shaping SafeDQN-X-without-shaping --baseline DQN-X-without-shaping",
+    "default_rule_vs_dueling": "--models DQN-X-dueling SafeDQN-X SafeDQN-X-meanmargin5pct --baseline DQN-X-dueling",
 }
 X_AND_WITHOUT_SHAPING = "DQN-X SafeDQN-X DQN-X-without-shaping SafeDQN-X-without-shaping"
 TABLES = [
@@ -91,7 +92,7 @@ CURVES = [
             [f"paper/figures/{name}_curves.png"],
             f"comparison --results results/paper {COMPARISONS[name]} --name {name} --figures-only",
         )
-        for name in ("paper_budget_10", "paper_budget_x", "without_conflict", "without_shaping")
+        for name in ("paper_budget_10", "paper_budget_x", "without_conflict", "without_shaping", "default_rule_vs_dueling")
     ),
 ]
 FIGURES += [pytest.param(*case, marks=pytest.mark.slow) for case in CURVES]
