@@ -1196,3 +1196,37 @@ def test_every_stage_of_the_paper_study_on_a_tiny_budget(tmp_path):
             "heatmaps.png",
         ]
     )
+
+
+# ----------------------------------------------------------------------------- what the safety head buys
+def test_the_safety_head_study_trains_the_committed_runs_and_measures_sample_efficiency():
+    from experiments.jobs.specs import spec_to_dict
+    from experiments.jobs.training import _same_training
+    from experiments.studies import safety_head
+
+    specs = {spec.name: spec for spec in safety_head.study_specs([0, 1, 2, 3, 4])}
+    assert len(specs) == 20 and {s.tags["model"] for s in specs.values()} == set(safety_head.MODELS)
+    default = specs["SafeDQN-X-meanmargin5pct-seed4"]
+    assert default.hyperparameters["safety_threshold"] == "mean-margin:5%" and default.timesteps == 1_600_000
+    assert specs["DQN-X-dueling-seed4"].policy == "DuelingMlpPolicy"
+    # Every committed paper-budget run of these models is one of the study's: its train stage skips it.
+    layout = ResultsLayout(str(Path(__file__).resolve().parents[1] / "results" / "paper"))
+    committed = [r for r in layout.run_records() if r["name"] in specs]
+    assert len(committed) >= 9 and all(_same_training(r, specs[r["name"]]) for r in committed)
+    assert spec_to_dict(specs["SafeDQN-X-seed0"])["hyperparameters"]["safety_threshold"] == "mean"
+
+    def curve(*points):
+        return [{"timesteps": 200_000 * (i + 1), "success_rate": s, "collision_rate": c} for i, (s, c) in enumerate(points)]
+
+    late = curve((0.2, 0.1), (0.96, 0.03), (0.96, 0.02), (1.0, 0.0))
+    assert safety_head.first_quality(late) == 600_000 and safety_head.first_quality(curve((0.9, 0.0))) is None
+    assert safety_head.success_area(late) == pytest.approx((0.58 + 0.96 + 0.98) / 3)
+    runs = [{"model": m, "seed": s, "curve": late if m == "DQN-X" else curve((1.0, 0.0), (1.0, 0.0))}
+            for m in ("SafeDQN-X", "DQN-X") for s in range(5)]  # fmt: skip
+    efficiency = safety_head.sample_efficiency(runs, ["SafeDQN-X", "DQN-X"])
+    assert efficiency["models"]["SafeDQN-X"]["first_quality"] == [200_000] * 5
+    (test,) = efficiency["tests"]
+    assert (test["model"], test["baseline"]) == ("SafeDQN-X", "DQN-X") and test["testable"]
+    assert test["p_better"] == pytest.approx(1 / 252)  # complete separation, 5 seeds against 5
+    text = "\n".join(safety_head.efficiency_markdown(efficiency))
+    assert "| SafeDQN-X | DQN-X | 0.00397 | 0.00794 | yes |" in text and "0.6M, 0.6M" in text

@@ -41,7 +41,6 @@ COMPARISONS = {
     "paper_budget_x_routes25": "--models DQN-X SafeDQN-X --baseline DQN-X --routes 25",
     "without_conflict": "--models DQN-X-without-conflict SafeDQN-X-without-conflict --baseline DQN-X-without-conflict",
     "without_shaping": "--models DQN-X-without-shaping SafeDQN-X-without-shaping --baseline DQN-X-without-shaping",
-    "default_rule_vs_dueling": "--models DQN-X-dueling SafeDQN-X SafeDQN-X-meanmargin5pct --baseline DQN-X-dueling",
 }
 X_AND_WITHOUT_SHAPING = "DQN-X SafeDQN-X DQN-X-without-shaping SafeDQN-X-without-shaping"
 TABLES = [
@@ -59,6 +58,7 @@ TABLES = [
     (["paper/path_length.md"], f"path_length --results results/paper --models {X_AND_WITHOUT_SHAPING} --tables-only"),
     (["paper/table1.md"], "paper --results results/paper --budget paper --tables-only"),
     (["paper/table1.last.md"], "paper --results results/paper --budget paper --checkpoint last --tables-only"),
+    (["paper/safety_head.md"], "safety_head --results results/paper --stages table"),
     *(
         ([f"paper/{name}.md"], f"paper_settings {options} --name {name} --results results/paper --tables-only")
         for name, options in PAPER_SETTINGS.items()
@@ -79,6 +79,7 @@ FIGURES = [
 ]
 #: The learning curves draw rliable's bootstrap interval at every point: slow.
 CURVES = [
+    (["paper/figures/safety_head_curves.png"], "safety_head --results results/paper --stages figures"),
     (["paper/figures/paper_settings_curves.png"], "paper_settings --results results/paper --figures-only"),
     *(
         (
@@ -92,7 +93,7 @@ CURVES = [
             [f"paper/figures/{name}_curves.png"],
             f"comparison --results results/paper {COMPARISONS[name]} --name {name} --figures-only",
         )
-        for name in ("paper_budget_10", "paper_budget_x", "without_conflict", "without_shaping", "default_rule_vs_dueling")
+        for name in ("paper_budget_10", "paper_budget_x", "without_conflict", "without_shaping")
     ),
 ]
 FIGURES += [pytest.param(*case, marks=pytest.mark.slow) for case in CURVES]

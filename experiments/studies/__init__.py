@@ -12,6 +12,7 @@ from experiments.studies import (
     paper_settings,
     path_length,
     robustness,
+    safety_head,
     threshold_rules,
 )
 from experiments.studies.study import Study
@@ -31,5 +32,6 @@ STUDIES: dict[str, Study] = {
         path_length,
         analysis,
         ablation,
+        safety_head,
     )
 }
