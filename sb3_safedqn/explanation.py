@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -72,6 +72,9 @@ def build_explanation(
         array = out(tensor)
         return array.item() if not batched else array
 
+    def index(tensor: th.Tensor) -> np.ndarray | int:
+        return cast("np.ndarray | int", scalar(tensor))  # an integer tensor's item() is an int
+
     return SafetyExplanation(
         q_goal=out(q_goal),
         q_safety=out(q_safety),
@@ -80,9 +83,9 @@ def build_explanation(
         safety_value=scalar(safety_value),
         threshold=scalar(decision.threshold),
         safe_actions=out(decision.safe_mask),
-        action=scalar(decision.actions if worst_case is None else worst_case.actions),
-        goal_action=scalar(q_goal.argmax(dim=-1)),
-        safety_action=scalar(q_safety.argmax(dim=-1)),
+        action=index(decision.actions if worst_case is None else worst_case.actions),
+        goal_action=index(q_goal.argmax(dim=-1)),
+        safety_action=index(q_safety.argmax(dim=-1)),
         total_probabilities=out(th.softmax(decision.q_total / temperature, dim=-1)),
         goal_probabilities=out(th.softmax(q_goal / temperature, dim=-1)),
         safety_probabilities=out(th.softmax(q_safety / temperature, dim=-1)),

@@ -31,7 +31,11 @@ def conflict_penalty_of(env_kwargs: dict[str, Any]) -> float:
 
 
 def rescored(
-    score: np.ndarray, conflict_steps: np.ndarray, collision: np.ndarray, penalty: float, measured: float
+    score: Sequence[float] | np.ndarray,
+    conflict_steps: Sequence[float | None] | np.ndarray,
+    collision: Sequence[bool | None] | np.ndarray,
+    penalty: float,
+    measured: float,
 ) -> np.ndarray:
     """Episode scores as they would be with another conflict penalty per env step.
 

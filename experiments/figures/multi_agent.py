@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import freeflight
+import numpy as np
 from freeflight.rendering import draw_flights
 
 from experiments.figures.common import plt
@@ -24,7 +25,7 @@ def figure_scenario(flight: Mapping[str, Any], results: str, title: str) -> str:
         env.step({agent: int(action) for agent, action in actions.items()})
     with plt.style.context("default"):
         figure, axes = plt.subplots(figsize=(6.4, 6))
-        draw_flights(axes, env, [list(v) for v in flight["trail_values"]], "safety value V_g(x)")
+        draw_flights(axes, env, [np.asarray(v, dtype=float) for v in flight["trail_values"]], "safety value V_g(x)")
         axes.set_title(title, fontsize=9)
         folder = ResultsLayout(results).figures
         os.makedirs(folder, exist_ok=True)

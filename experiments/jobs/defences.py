@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sb3_safedqn.attacks import FGSM, PGD
+from sb3_safedqn.attacks import FGSM, PGD, Perturbation
 from sb3_safedqn.robust import AdversarialTraining, SARegularizer
 
 DEFENCES = ("adversarial", "sa")
@@ -59,7 +59,7 @@ def build_robust(data: dict[str, Any] | None) -> Any:
     perturbation = options.pop("perturbation", "pgd")
     steps = options.pop("steps", None)
     if perturbation == "pgd":
-        attack = PGD(epsilon) if steps is None else PGD(epsilon, steps=steps)
+        attack: Perturbation = PGD(epsilon) if steps is None else PGD(epsilon, steps=steps)
     elif perturbation == "fgsm":
         if steps is not None:
             raise ValueError(f"robust {data!r}: 'steps' is for perturbation 'pgd'; FGSM takes one step")

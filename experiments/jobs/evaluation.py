@@ -13,9 +13,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
 
 from experiments.jobs.records import ResultsLayout, read_json, write_json
 from experiments.jobs.specs import AttackSpec, EvalSpec, resolve_algorithm, resolve_vec_env, spec_key, spec_to_dict
@@ -28,7 +29,7 @@ def load_checkpoint(results: str, run: str, algorithm: str, checkpoint: str = "s
     path = ResultsLayout(results).checkpoint(run, checkpoint)
     if not os.path.exists(path):
         raise FileNotFoundError(f"run {run!r} has no {checkpoint} checkpoint at {path}: train it first")
-    return resolve_algorithm(algorithm).load(path, device="cpu")
+    return cast(type[BaseAlgorithm], resolve_algorithm(algorithm)).load(path, device="cpu")
 
 
 def file_digest(path: str) -> str:
@@ -46,10 +47,10 @@ def _attacked(venv: Any, model: Any, attack: AttackSpec) -> VecAttack:
     if attack.timing == "always":
         timing: Any = Always()
     elif attack.timing == "uniform":
-        timing = Uniform(attack.value)
+        timing = Uniform(cast(float, attack.value))  # None meets Uniform's own check
     else:
-        timing = StrategicallyTimed(attack.value)
-    label = {} if attack.label is None else {"label": attack.label}
+        timing = StrategicallyTimed(cast(float, attack.value))  # None meets StrategicallyTimed's own check
+    label: dict[str, Any] = {} if attack.label is None else {"label": attack.label}
     if attack.aircraft is not None:
         n_aircraft = venv.n_aircraft
         if attack.aircraft >= n_aircraft:

@@ -120,7 +120,7 @@ class ScenarioSet:
     def pairs(self) -> list[tuple[int, dict[str, Any] | None]]:
         if self.n_routes is None:
             return [(self.base_seed + i, None) for i in range(self.n)]
-        return freeflight.paired_scenarios(self.n, self.n_routes, self.base_seed)
+        return list(freeflight.paired_scenarios(self.n, self.n_routes, self.base_seed))
 
 
 @dataclass(frozen=True)

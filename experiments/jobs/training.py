@@ -23,9 +23,10 @@ import os
 import re
 import shutil
 import time
-from typing import Any
+from typing import Any, cast
 
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecMonitor
 
 from experiments.jobs.defences import build_robust
@@ -188,7 +189,7 @@ def train(spec: TrainSpec, results: str, callback: BaseCallback | None = None) -
     validation_env = vec_env(min(spec.validation_n_envs, spec.validation.n), **spec.validation_env_kwargs)
     if os.path.exists(state_path):
         state = read_json(state_path)
-        cls = resolve_algorithm(spec.algorithm)
+        cls = cast(type[OffPolicyAlgorithm], resolve_algorithm(spec.algorithm))  # it has a replay buffer to resume
         model = cls.load(_checkpoint(work, spec.name, state["timesteps"]), env=train_env, device="cpu")
         model.load_replay_buffer(_checkpoint(work, spec.name, state["timesteps"], "replay_buffer_", "pkl"))
         # A fresh training env replaces the interrupted one; seeding it from the resume point keeps a

@@ -82,7 +82,7 @@ class ClaimEvidence:
 #: Each study's data: its file under the results folder, the budget it measured, and the name of each
 #: model there (the threshold-rule study names the mean-rule runs "<model> mean"). Each file records its
 #: scenario set, and only models met on the same set are compared.
-SOURCES = (
+SOURCES: tuple[tuple[str, str, dict[str, str]], ...] = (
     ("threshold_rules.json", "default budget (800k)", {model_label(m, MEAN_RULE): m for m in ("SafeDQN-X", "SafeDQN-10")}),
     (os.path.join("paper", "paper_budget_x.json"), "paper budget (1.6M)", {}),
     (os.path.join("paper", "paper_budget_10.json"), "paper budget (1.6M)", {}),

@@ -174,7 +174,7 @@ def add_scenarios_argument(parser: argparse.ArgumentParser, default: int = TEST_
     )
 
 
-def scenarios_of(args: argparse.Namespace, n_routes: int = TEST_SCENARIOS.n_routes) -> ScenarioSet:
+def scenarios_of(args: argparse.Namespace, n_routes: int | None = TEST_SCENARIOS.n_routes) -> ScenarioSet:
     """The study's test scenarios: the first ``args.scenarios`` of :data:`TEST_SCENARIOS` (with ``n_routes`` routes)."""
     return ScenarioSet(args.scenarios, n_routes, TEST_SCENARIOS.base_seed)
 

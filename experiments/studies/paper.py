@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 import os
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -114,7 +114,7 @@ def table_rows(
                 conflict_penalty = conflict_penalty_of(runs[matching[0]["name"]]["env"])
                 row = pooled_row(label, routes, matching, budget.name, conflict_penalty)
                 episodes = [runs[e["name"]].get("training_episodes") for e in matching]
-                row["training_episodes"] = float(np.mean(episodes)) if None not in episodes else None
+                row["training_episodes"] = float(np.mean(cast("list[float]", episodes))) if None not in episodes else None
                 rows.append(row)
     return rows
 

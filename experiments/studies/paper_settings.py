@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Container, Mapping, Sequence
 from typing import Any
 
 from experiments.analysis.comparison import compare_evaluations, markdown_document
@@ -138,7 +138,7 @@ def study_specs(
     return specs
 
 
-def finished_settings(specs: Sequence[TrainSpec], runs: Mapping[str, Any]) -> tuple[list[str], list[str]]:
+def finished_settings(specs: Sequence[TrainSpec], runs: Container[str]) -> tuple[list[str], list[str]]:
     """The settings (models) of ``specs`` in their order, and those whose runs have finished on every seed."""
     seeds = sorted({spec.seed for spec in specs})
     settings = list(dict.fromkeys(spec.tags["model"] for spec in specs))

@@ -55,6 +55,7 @@ def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, float]:
 def study(results: Sequence[str], n_scenarios: int, action_repeat: int, models: Sequence[str] = X_MODELS) -> dict[str, Any]:
     """The pilot and every ``models`` run's selected checkpoint in each results folder, on the same scenarios."""
     routes, base_seed = TEST_SCENARIOS.n_routes, TEST_SCENARIOS.base_seed
+    assert routes is not None  # the test scenarios have a route count
     scenarios = freeflight.paired_scenarios(n_scenarios, routes, base_seed)
     rows = [
         {

@@ -207,7 +207,9 @@ def _pairs(models: Sequence[str]) -> list[tuple[str, str]]:
     """Every model against SafeDQN-X, and each robust model against the vanilla model it defends."""
     baseline = _baseline(models)
     pairs = [(m, baseline) for m in models if m != baseline]
-    return pairs + [(m, v) for m in models for v in [DEFENDS.get(_base_name(m))] if v in models and v != baseline]
+    return pairs + [
+        (m, v) for m in models for v in [DEFENDS.get(_base_name(m))] if v is not None and v in models and v != baseline
+    ]
 
 
 def _rows(evaluations: Sequence[Mapping[str, Any]], layout: ResultsLayout, kind: str) -> list[dict[str, Any]]:
@@ -300,7 +302,9 @@ def _targets_lines(output: Mapping[str, Any], checkpoint: str = "selected") -> l
         clean = pooled_of(clean_label, model)
         assert clean is not None
         worst = strongest(model)
-        out = [(f"{percent(worst[0])} ({worst[1]})", worst[0] <= MAX_ATTACKED_COLLISIONS) if worst else ("n/a", None)]
+        out: list[tuple[str, bool | None]] = [
+            (f"{percent(worst[0])} ({worst[1]})", worst[0] <= MAX_ATTACKED_COLLISIONS) if worst else ("n/a", None)
+        ]
         for label in st_labels:
             pooled = pooled_of(label, model)
             if pooled and clean:
@@ -354,7 +358,8 @@ def _targets_lines(output: Mapping[str, Any], checkpoint: str = "selected") -> l
         for m in robust:
             shown, met = table[m][row]
             line += f" {shown} | {'n/a' if met is None else ('yes' if met else 'no')} | "
-            line += (vanilla[m][row][0] if vanilla[m] else "n/a") + " |"
+            theirs = vanilla[m]
+            line += (theirs[row][0] if theirs else "n/a") + " |"
         lines.append(line)
     return lines + [""]
 

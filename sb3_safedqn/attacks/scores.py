@@ -17,13 +17,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import A2C, DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.distributions import CategoricalDistribution
+from stable_baselines3.common.policies import ActorCriticPolicy
 
 #: ``fn(model, obs, target, action_masks) -> (batch, n_actions)`` scores.
 ScoreFn = Callable[[BaseAlgorithm, th.Tensor, str, Any], th.Tensor]
@@ -139,7 +140,7 @@ def _q_values(model: BaseAlgorithm, obs: th.Tensor, target: str, action_masks: A
 
 
 def _logits(model: BaseAlgorithm, obs: th.Tensor, target: str, action_masks: Any) -> th.Tensor:
-    distribution = model.policy.get_distribution(obs)  # type: ignore[attr-defined]
+    distribution = cast(ActorCriticPolicy, model.policy).get_distribution(obs)  # PPO's and A2C's policies
     if not isinstance(distribution, CategoricalDistribution):
         raise TypeError(
             f"{type(model).__name__}'s policy has a {type(distribution).__name__}; the attacks need categorical actions"
@@ -155,6 +156,8 @@ register_scores(A2C, _logits, action_is_argmax=True)
 def _register_contrib() -> None:
     try:
         from sb3_contrib import QRDQN, TRPO, MaskablePPO
+        from sb3_contrib.common.maskable.distributions import MaskableCategoricalDistribution
+        from sb3_contrib.common.maskable.policies import MaskableActorCriticPolicy
     except ImportError:  # sb3-contrib is a dependency, but the attacks work without it
         return
 
@@ -162,10 +165,11 @@ def _register_contrib() -> None:
         return model.quantile_net(obs).mean(dim=1)  # type: ignore[attr-defined]
 
     def masked_logits(model: BaseAlgorithm, obs: th.Tensor, target: str, action_masks: Any) -> th.Tensor:
-        return model.policy.get_distribution(obs, action_masks=action_masks).distribution.logits  # type: ignore[call-arg]
+        distribution = cast(MaskableActorCriticPolicy, model.policy).get_distribution(obs, action_masks=action_masks)
+        return cast(MaskableCategoricalDistribution, distribution).distribution.logits  # Discrete actions
 
     def masked_actions(model: BaseAlgorithm, obs: th.Tensor, action_masks: Any) -> th.Tensor:
-        return model.policy._predict(obs, deterministic=True, action_masks=action_masks)  # type: ignore[call-arg]
+        return cast(MaskableActorCriticPolicy, model.policy)._predict(obs, deterministic=True, action_masks=action_masks)
 
     register_scores(QRDQN, quantile_means, action_is_argmax=True)
     register_scores(TRPO, _logits, action_is_argmax=True)

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecFrameStack, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
@@ -108,7 +109,7 @@ class VecAttack(VecEnvWrapper):
                 f"target {target!r} is not available for {type(model).__name__}; its targets: {list(self.adapter.targets)} "
                 "('goal' and 'safety' need a multi-head model such as SafeDQN)"
             )
-        timing.check_actions(int(model.action_space.n))
+        timing.check_actions(int(cast(spaces.Discrete, model.action_space).n))  # the score adapters' models act discretely
         if label not in TARGET_LABELS:
             raise ValueError(f"label must be one of {TARGET_LABELS}, got {label!r}")
         if label == "safety" and "safety" not in self.adapter.targets:
@@ -139,13 +140,14 @@ class VecAttack(VecEnvWrapper):
 
     # ------------------------------------------------------------------ VecEnv API
     def reset(self) -> VecEnvObs:
-        obs = self.venv.reset()
+        obs = cast(np.ndarray, self.venv.reset())  # Box observations (checked in __init__)
         self._episode_decisions[:] = 0
         self._episode_attacks[:] = 0
         return self._attack_returned(obs)
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
+        obs = cast(np.ndarray, obs)  # Box observations (checked in __init__)
         attacked, preference = self._pending_attacked, self._pending_preference
         for info, was_attacked, value in zip(infos, attacked.tolist(), preference.tolist(), strict=True):
             info["attack"] = {"attacked": was_attacked, "preference": value}
@@ -297,7 +299,7 @@ class VecAttack(VecEnvWrapper):
             attacked &= eligible
         reusable = None
         if clean_actions is not None and self._action_masks is None:
-            reusable = clean_actions.cpu().numpy().reshape(len(obs), *self.action_space.shape)
+            reusable = clean_actions.cpu().numpy().reshape(len(obs), *cast("tuple[int, ...]", self.action_space.shape))
         if not attacked.any() or self.perturbation.epsilon == 0:
             return obs, attacked, preference, reusable
         rows = np.flatnonzero(attacked)
@@ -401,9 +403,10 @@ def _model_side_bounds(venv: VecEnv) -> tuple[np.ndarray, np.ndarray]:
     low, high = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
     for wrapper in reversed(chain):  # inner to outer
         if isinstance(wrapper, VecNormalize) and wrapper.norm_obs:
-            scale = np.sqrt(wrapper.obs_rms.var + wrapper.epsilon)
-            low = np.clip((low - wrapper.obs_rms.mean) / scale, -wrapper.clip_obs, wrapper.clip_obs)
-            high = np.clip((high - wrapper.obs_rms.mean) / scale, -wrapper.clip_obs, wrapper.clip_obs)
+            obs_rms = cast(RunningMeanStd, wrapper.obs_rms)  # Box observations: one RunningMeanStd
+            scale = np.sqrt(obs_rms.var + wrapper.epsilon)
+            low = np.clip((low - obs_rms.mean) / scale, -wrapper.clip_obs, wrapper.clip_obs)
+            high = np.clip((high - obs_rms.mean) / scale, -wrapper.clip_obs, wrapper.clip_obs)
         elif isinstance(wrapper, VecFrameStack):
             axis = wrapper.stacked_obs.repeat_axis
             low, high = (

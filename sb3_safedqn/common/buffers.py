@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -131,7 +131,8 @@ class SafetyReplayBuffer(SafetyRewardStorage, ReplayBuffer):
             goal,
             safety,
         )
-        return SafetyReplayBufferSamples(*tuple(map(self.to_torch, data)))
+        # Not a dict buffer: the normalised observations are arrays.
+        return SafetyReplayBufferSamples(*tuple(map(self.to_torch, cast("tuple[np.ndarray, ...]", data))))
 
 
 class SafetyDictReplayBuffer(SafetyRewardStorage, DictReplayBuffer):
@@ -180,7 +181,8 @@ class SafetyNStepReplayBuffer(SafetyRewardStorage, NStepReplayBuffer):
 
     def __init__(self, *args: Any, n_steps: int = 3, gamma: float = 0.99, safety_key: str = "safety_reward",
                  **kwargs: Any) -> None:  # fmt: skip
-        super().__init__(*args, safety_key=safety_key, **kwargs)
+        # args holds at most SafetyRewardStorage's seven parameters before safety_key.
+        super().__init__(*args, safety_key=safety_key, **kwargs)  # type: ignore[misc]
         self.n_steps = check_integer(n_steps, "n_steps", minimum=1)
         self.gamma = check_real(gamma, "gamma", 0.0, 1.0, meaning="the discount factor")
 
@@ -211,4 +213,5 @@ class SafetyNStepReplayBuffer(SafetyRewardStorage, NStepReplayBuffer):
             self.timeouts[last_valid_index] = original_timeout_values
         obs = self._normalize_obs(self.observations[batch_inds, env_indices], env)
         data = (obs, self.actions[batch_inds, env_indices], next_obs, dones, total, goal, safety, discounts)
-        return SafetyReplayBufferSamples(*tuple(map(self.to_torch, data)))
+        # Not a dict buffer: the normalised observations are arrays.
+        return SafetyReplayBufferSamples(*tuple(map(self.to_torch, cast("tuple[np.ndarray, ...]", data))))

@@ -81,6 +81,9 @@ class DuelingQNetwork(QNetwork):
     Other parameters: as :class:`~stable_baselines3.dqn.policies.QNetwork`'s.
     """
 
+    # SB3's QNetwork types q_net as its nn.Sequential MLP; ours is the DuelingHead, called the same way.
+    q_net: DuelingHead  # type: ignore[assignment]
+
     def __init__(
         self,
         observation_space: spaces.Space,

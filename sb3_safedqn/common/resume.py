@@ -21,7 +21,7 @@ see "Save, load and resume" in docs/safedqn.md.
 from __future__ import annotations
 
 import sys
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -42,7 +42,7 @@ class _FinishStep(BaseCallback):
     """Runs before every other callback: finishes the model's bookkeeping for the step."""
 
     def _on_step(self) -> bool:
-        self.model._finish_step(self.locals)
+        cast("ResumableOffPolicy", self.model)._finish_step(self.locals)  # the model this callback was chained into
         return True
 
 

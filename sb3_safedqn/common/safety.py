@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -111,6 +111,7 @@ class ThresholdRule:
             return th.minimum(q_safety.mean(dim=-1), q_safety.amax(dim=-1))
         if kind in ("margin", "mean-margin"):
             tau = self.margin
+            assert tau is not None  # a margin rule has a margin
             if tau == math.inf:  # no penalty seen yet: no evidence that any action is less safe
                 return q_safety.new_full(q_safety.shape[:-1], -math.inf)
             delta = q_safety.amax(dim=-1) - tau
@@ -270,6 +271,7 @@ def extract_safety_rewards(infos: Sequence[dict[str, Any]], key: str, n_envs: in
             raise SafetyRewardError(
                 f"info[{key!r}] of env {i} must be a finite real number, got {value!r}; keys present: {sorted(info)}"
             )
+        value = cast(float, value)  # a numbers.Real, which compares as a float does
         if value > 0:
             raise SafetyRewardError(
                 f"info[{key!r}] of env {i} is {value!r}, but the safety part of the reward must be <= 0 (a penalty). "

@@ -9,6 +9,7 @@ tests check that both give the same outputs and gradients.
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch as th
 from gymnasium import spaces
@@ -93,7 +94,8 @@ class StackedMLP(nn.Module):
         self.out_features = sizes[-1]
         self._skips: list[StackedLinear | None] = []
         for i in range(len(self.layers)):
-            self._skips.append(self.projections[str(i)] if str(i) in self.projections else None)  # noqa: SIM401
+            projection = self.projections[str(i)] if str(i) in self.projections else None  # noqa: SIM401
+            self._skips.append(cast("StackedLinear | None", projection))
         self._relu = activation_fn is nn.ReLU  # then th.relu: the module's function, without its call machinery
 
     def forward(self, x: th.Tensor) -> th.Tensor:
@@ -101,7 +103,7 @@ class StackedMLP(nn.Module):
         # The layers are applied through their tensors rather than their modules: the forward of
         # acting and of every TD target runs this loop, and at these sizes a module call costs as much
         # as the matmul. Same operations, so the same outputs and gradients.
-        for layer, projection in zip(self.layers, self._skips, strict=True):
+        for layer, projection in zip(cast("list[StackedLinear]", self.layers), self._skips, strict=True):
             affine = stacked_affine(x, layer.weight, layer.bias)
             hidden = th.relu(affine) if self._relu else self.activation(affine)
             if self.residual:
@@ -118,19 +120,25 @@ class StackedMLP(nn.Module):
         :param x: (both networks' members, batch, in_features), this network's members first.
         :return: both networks' outputs, this network's members first.
         """
-        for mine, theirs, skip, other_skip in zip(self.layers, other.layers, self._skips, other._skips, strict=True):
-            bias = None if mine.bias is None else th.cat([mine.bias, theirs.bias])
+        layers, other_layers = cast("list[StackedLinear]", self.layers), cast("list[StackedLinear]", other.layers)
+        for mine, theirs, skip, other_skip in zip(layers, other_layers, self._skips, other._skips, strict=True):
+            # ``other`` has this network's shape: its layers have biases and projections where this one's have.
+            bias = None if mine.bias is None else th.cat([mine.bias, cast(th.Tensor, theirs.bias)])
             affine = stacked_affine(x, th.cat([mine.weight, theirs.weight]), bias)
             hidden = th.relu(affine) if self._relu else self.activation(affine)
             if self.residual:
-                projected = stacked_affine(x, th.cat([skip.weight, other_skip.weight]), None) if skip is not None else x
+                projected = (
+                    stacked_affine(x, th.cat([skip.weight, cast(StackedLinear, other_skip).weight]), None)
+                    if skip is not None
+                    else x
+                )
                 hidden = hidden + projected
             x = hidden
         return x
 
     def forward_member(self, x: th.Tensor, member: int) -> th.Tensor:
         """One member alone: :param x: (batch, in_features)."""
-        for layer, projection in zip(self.layers, self._skips, strict=True):
+        for layer, projection in zip(cast("list[StackedLinear]", self.layers), self._skips, strict=True):
             hidden = self.activation(layer.forward_member(x, member))
             if self.residual:
                 hidden = hidden + (projection.forward_member(x, member) if projection is not None else x)

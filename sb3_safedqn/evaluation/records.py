@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, SupportsFloat
 
 import numpy as np
 
@@ -84,7 +84,7 @@ class EpisodeTally:
         self.attack_reported = False
         self.outcome: tuple[bool | None, bool | None, bool] = (None, None, False)
 
-    def add_step(self, reward: float, info: dict[str, Any]) -> None:
+    def add_step(self, reward: SupportsFloat, info: dict[str, Any]) -> None:
         self.decisions += 1
         self.score += float(reward)
         steps = int(info.get(ENV_STEPS_KEY, 1))

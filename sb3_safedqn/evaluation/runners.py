@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from typing import Any
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -39,7 +39,14 @@ from sb3_safedqn.evaluation.records import (
 from sb3_safedqn.evaluation.statistics import summarize
 
 Plan = list[tuple[int | None, dict[str, Any] | None]]
-StepResult = tuple[Any, Sequence[float], Sequence[bool], Sequence[bool], Sequence[dict[str, Any]]]
+#: (observations, rewards, dones, truncated, infos), one entry per row: lists or tuples, or a VecEnv's arrays.
+StepResult = tuple[
+    Any,
+    Sequence[SupportsFloat] | np.ndarray,
+    Sequence[bool] | np.ndarray,
+    Sequence[bool] | np.ndarray,
+    Sequence[dict[str, Any]],
+]
 
 
 def evaluate_safety(
@@ -231,9 +238,9 @@ def play(
     finally:
         dealer.close()
     records = EpisodeRecords()
-    for (seed, _), tally in zip(plan, results, strict=True):
-        assert tally is not None
-        records.append(seed, tally)
+    for (seed, _), result in zip(plan, results, strict=True):
+        assert result is not None
+        records.append(seed, result)
     return records
 
 

@@ -37,6 +37,14 @@ def summarize(records: EpisodeRecords, n_bootstrap: int = 2000, ci_seed: int = 0
     n_bootstrap = check_integer(n_bootstrap, "n_bootstrap", minimum=0)
     check_integer(ci_seed, "ci_seed", minimum=0)
     arrays = records.arrays()
+
+    def reported(name: str) -> np.ndarray:
+        """A field that every episode records (only the outcomes may be None)."""
+        values = arrays[name]
+        if values is None:
+            raise ValueError(f"the records hold no {name!r}: every episode records it")
+        return values
+
     n = len(records.score)
     if n == 0:
         raise ValueError("no episodes were recorded")
@@ -47,7 +55,7 @@ def summarize(records: EpisodeRecords, n_bootstrap: int = 2000, ci_seed: int = 0
         low, high = np.percentile(values, [2.5, 97.5])
         return float(low), float(high)
 
-    env_steps = arrays["env_steps"].astype(float)
+    env_steps = reported("env_steps").astype(float)
     per_episode_rates = {
         name: None if values is None else values.astype(float)
         for name, values in (("success_rate", arrays["success"]), ("collision_rate", arrays["collision"]),
@@ -72,9 +80,9 @@ def summarize(records: EpisodeRecords, n_bootstrap: int = 2000, ci_seed: int = 0
         successes = successes.astype(bool)
         mean_steps = float(env_steps[successes].mean()) if successes.any() else math.nan
     attack_frequency = None
-    if arrays["attack_reported"].any():
-        decisions = arrays["decisions"].sum()
-        attack_frequency = float(arrays["attacked"].sum() / decisions) if decisions else 0.0
+    if reported("attack_reported").any():
+        decisions = reported("decisions").sum()
+        attack_frequency = float(reported("attacked").sum() / decisions) if decisions else 0.0
     return SafetyMetrics(
         episodes=n,
         success_rate=rates["success_rate"],
@@ -82,7 +90,7 @@ def summarize(records: EpisodeRecords, n_bootstrap: int = 2000, ci_seed: int = 0
         conflict_rate=rates["conflict_rate"],
         max_step_rate=float(rates["max_step_rate"]),  # type: ignore[arg-type]
         mean_steps=mean_steps,
-        mean_score=float(arrays["score"].mean()),
+        mean_score=float(reported("score").mean()),
         attack_frequency=attack_frequency,
         ci=ci,
         records=records,

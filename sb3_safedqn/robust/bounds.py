@@ -25,10 +25,12 @@ observation, which IBP cannot do.
 from __future__ import annotations
 
 import math
+import typing
 from collections import defaultdict
 from typing import NamedTuple
 
 import torch as th
+from gymnasium import spaces
 from torch import nn
 
 from sb3_safedqn.robust.crown import BOUND_METHODS, backward, check_method, concretize, member_bounds
@@ -178,7 +180,7 @@ class NetworkBounds:
         self.q_net = q_net
         self.multi_head = hasattr(q_net, "stacked_q_values")
         description = read_network(q_net)
-        self.n_actions = int(q_net.action_space.n)
+        self.n_actions = int(typing.cast(spaces.Discrete, q_net.action_space).n)
         self.aggregation = getattr(q_net, "dueling_aggregation", None)
         self.shared_trunk = self.multi_head and description.n_members == 1
         self._head_members = {name: head.member for name, head in description.heads.items()}
@@ -522,7 +524,7 @@ class NetworkBounds:
             if layer.skip is not None or layer.identity_skip:
                 if layer.skip is not None:
                     skip_lower, skip_upper = _ends(lower, upper, layer.skip)
-                    skip_widening = magnitude @ layer.skip_rounding
+                    skip_widening = magnitude @ typing.cast(th.Tensor, layer.skip_rounding)  # set with the skip
                     skip_lower, skip_upper = skip_lower - skip_widening, skip_upper + skip_widening
                 else:
                     skip_lower, skip_upper = lower, upper
@@ -533,7 +535,8 @@ class NetworkBounds:
             magnitude = upper if layer.exact and layer.skip is None and not layer.identity_skip else \
                 th.maximum(lower.abs(), upper.abs())  # fmt: skip
         head_lower, head_upper = _ends(lower, upper, prepared.head)
-        widening = th.addmm(prepared.head_rounding.bias, magnitude, prepared.head_rounding.positive)
+        head_bias = typing.cast(th.Tensor, prepared.head_rounding.bias)  # the heads' functions all have biases
+        widening = th.addmm(head_bias, magnitude, prepared.head_rounding.positive)
         head_lower.sub_(widening)
         head_upper.add_(widening)
         n, batch = self.n_actions, lower.shape[0]
@@ -579,8 +582,8 @@ class NetworkBounds:
         if rounding:  # the heads' own arithmetic, per head (the total's sum rounds once more)
             constants = self.constants()
             for name, head_name in heads.items():
-                member = network.heads[head_name].member
-                magnitude = output_magnitude(constants.heads[head_name], latent.mid[member].abs() + latent.rad[member])
+                index = network.heads[head_name].member
+                magnitude = output_magnitude(constants.heads[head_name], latent.mid[index].abs() + latent.rad[index])
                 error = head_error(constants.heads[head_name], magnitude)[0]
                 bounds[name] = Interval(bounds[name].lower - error, bounds[name].upper + error)
         if self.multi_head:

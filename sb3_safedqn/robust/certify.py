@@ -79,12 +79,8 @@ def certify(
     try:
         with th.no_grad():
             clean = decision.decide(obs32)
-            box = observation_box(
-                obs32.double(),
-                epsilon,
-                *(th.as_tensor(np.asarray(b, np.float64), device=device) for b in (low, high)),
-                widen=WIDEN,
-            )
+            low64, high64 = (th.as_tensor(np.asarray(b, np.float64), device=device) for b in (low, high))
+            box = observation_box(obs32.double(), epsilon, low64, high64, widen=WIDEN)
             violation = decision.violation_bound(box, clean, dtype=th.float64, method=method, rounding=True)
             network = decision.network
             slack = 2 * network.decision_error(box.lower, box.upper, decision.threshold_offset)

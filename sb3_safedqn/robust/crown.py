@@ -31,7 +31,7 @@ Relaxations, by the activation's shape:
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import torch as th
 from torch import nn
@@ -121,6 +121,11 @@ def _pieces(activation: nn.Module) -> tuple[float, ...]:
     return ()
 
 
+def _parts(relaxation: Relaxation) -> tuple[th.Tensor, ...]:
+    """The four tensors of a relaxation whose intercepts are tensors (as every one :func:`relax` combines)."""
+    return cast("tuple[th.Tensor, ...]", relaxation)
+
+
 def relax(activation: nn.Module, lower: th.Tensor, upper: th.Tensor) -> Relaxation:
     """Linear lower and upper bounds of ``activation`` on ``[lower, upper]``, element-wise (see the module docstring)."""
     kind = _convexity(activation)
@@ -156,7 +161,7 @@ def relax(activation: nn.Module, lower: th.Tensor, upper: th.Tensor) -> Relaxati
             below, above = upper <= 0, lower >= 0
             result = Relaxation(
                 *(th.where(below, c, th.where(above, k, constant)) for c, k, constant in
-                  zip(convex, concave, (zero, f_lower, zero, f_upper), strict=True))
+                  zip(_parts(convex), _parts(concave), (zero, f_lower, zero, f_upper), strict=True))
             )  # fmt: skip
     else:  # a clamp or another monotone activation: exact on one linear piece, constant bounds otherwise
         result = Relaxation(zero, f_lower, zero, f_upper)
@@ -164,8 +169,9 @@ def relax(activation: nn.Module, lower: th.Tensor, upper: th.Tensor) -> Relaxati
         if kinks:
             inside = (lower >= kinks[0]) & (upper <= kinks[1])
             result = Relaxation(*(th.where(inside, c, r) for c, r in
-                                  zip((chord, chord_intercept, chord, chord_intercept), result, strict=True)))  # fmt: skip
-    return Relaxation(*(th.where(flat, c, r) for c, r in zip((zero, f_lower, zero, f_upper), result, strict=True)))
+                                  zip((chord, chord_intercept, chord, chord_intercept), _parts(result),
+                                      strict=True)))  # fmt: skip
+    return Relaxation(*(th.where(flat, c, r) for c, r in zip((zero, f_lower, zero, f_upper), _parts(result), strict=True)))
 
 
 def backward(layers: list[Layer], relaxations: list[Relaxation], member: int, coefficients: th.Tensor,

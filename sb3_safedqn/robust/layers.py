@@ -11,6 +11,7 @@ Both can also bound the network as float32 arithmetic computes it, by adding eac
 from __future__ import annotations
 
 import math
+import typing
 from typing import NamedTuple
 
 import torch as th
@@ -18,6 +19,8 @@ from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
+
+from sb3_safedqn.common.torch_layers import StackedLinear, StackedMLP
 
 #: Activations that are monotone non-decreasing, so that an interval maps to the interval of its end points.
 MONOTONE_ACTIVATIONS: tuple[type[nn.Module], ...] = (
@@ -183,20 +186,23 @@ def read_sequential(modules: list[nn.Module], where: str) -> tuple[list[Layer], 
 
 def read_network(q_net: nn.Module) -> NetworkLayers:
     """The description of a ``QNetwork`` or ``SafeQNetwork`` (live views of its parameters)."""
-    n_inputs = int(math.prod(q_net.observation_space.shape))
+    n_inputs = int(math.prod(typing.cast("tuple[int, ...]", q_net.observation_space.shape)))  # a Box (check_covered)
     if hasattr(q_net, "stacked_q_values"):  # SafeDQN's SafeQNetwork
-        trunk = q_net.trunk
+        trunk, stacked_heads = typing.cast(StackedMLP, q_net.trunk), typing.cast(StackedLinear, q_net.heads)
+        n_trunks = typing.cast(int, q_net.n_trunks)
         check_activation(trunk.activation, "the SafeDQN trunk")
         layers = []
-        for layer, projection in zip(trunk.layers, trunk._skips, strict=True):
+        for layer, projection in zip(typing.cast("list[StackedLinear]", trunk.layers), trunk._skips, strict=True):
             skip = projection.weight if trunk.residual and projection is not None else None
             layers.append(Layer(layer.weight, layer.bias, trunk.activation, skip, trunk.residual and projection is None))
-        shared = q_net.n_trunks == 1
+        shared = n_trunks == 1
+        head_bias = stacked_heads.bias
+        assert head_bias is not None  # SafeQNetwork's heads have biases
         heads = {
-            name: Head(q_net.heads.weight[index], q_net.heads.bias[index, 0], 0 if shared else index, True)
+            name: Head(stacked_heads.weight[index], head_bias[index, 0], 0 if shared else index, True)
             for name, index in (("goal", 0), ("safety", 1))  # the GOAL and SAFETY member indices of the policy
         }
-        return NetworkLayers(layers, heads, q_net.n_trunks, n_inputs)
+        return NetworkLayers(layers, heads, n_trunks, n_inputs)
     if type(getattr(q_net, "q_net", None)).__name__ == "DuelingHead":
         raise ValueError("interval bounds do not cover DuelingDQNPolicy's dueling head; they cover SafeDQN's "
                          "dueling heads and SB3's plain QNetwork")  # fmt: skip

@@ -19,7 +19,8 @@ from sb3_safedqn.robust.regularizers import RobustTraining
 from sb3_safedqn.robust.training import RobustTrainingMixin, check_robust
 
 
-class RobustDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
+# ResumableOffPolicy.learn takes SB3's learn arguments after log_interval as keywords (**kwargs), DQN's positionally too.
+class RobustDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):  # type: ignore[misc]  # learn: see above
     """SB3's :class:`~stable_baselines3.dqn.DQN` with robust training, for users of plain DQN.
 
     It takes every DQN parameter with the same meaning, and ``robust``: an

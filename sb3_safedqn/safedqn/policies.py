@@ -261,6 +261,10 @@ class SafeDQNPolicy(BasePolicy):
         Set by :class:`~sb3_safedqn.SafeDQN` from its own parameter.
     """
 
+    # Buffers (register_buffer in __init__), saved with the weights.
+    largest_safety_penalty: th.Tensor
+    safety_reward_scale: th.Tensor
+
     q_net: SafeQNetwork
     q_net_target: SafeQNetwork
 

@@ -7,7 +7,7 @@ import pathlib
 import warnings
 import zipfile
 from collections.abc import Iterable
-from typing import Any, ClassVar, NamedTuple, TypeVar
+from typing import Any, ClassVar, NamedTuple, TypeVar, cast
 
 import numpy as np
 import torch as th
@@ -18,7 +18,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule
 from torch.nn import functional as F
 
 from sb3_safedqn._checks import check_bool
@@ -152,9 +152,10 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         "CnnPolicy": CnnPolicy,
         "MultiInputPolicy": MultiInputPolicy,
     }
-    policy: SafeDQNPolicy
-    q_net: SafeQNetwork
-    q_net_target: SafeQNetwork
+    # SB3's DQN types these as DQNPolicy and QNetwork; SafeDQN's policy is a BasePolicy with the same interface.
+    policy: SafeDQNPolicy  # type: ignore[assignment]
+    q_net: SafeQNetwork  # type: ignore[assignment]
+    q_net_target: SafeQNetwork  # type: ignore[assignment]
     replay_buffer: SafetyReplayBuffer | SafetyDictReplayBuffer  # type: ignore[assignment]
 
     def __init__(
@@ -222,7 +223,7 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         self.robust = check_robust(robust)
         self._reset_decision_stats()
         super().__init__(
-            policy,
+            policy,  # type: ignore[arg-type]  # DQN's takes a DQNPolicy; SafeDQNPolicy has its interface
             env,
             learning_rate=learning_rate,
             buffer_size=buffer_size,
@@ -363,7 +364,8 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             robust = self._robust_batch(data.observations, bounds)  # type: ignore[arg-type]
             if robust is not None:  # adversarial training trains on perturbed observations
-                data = data._replace(observations=robust.observations)
+                # Robust training covers Box observations only: the samples hold one observation tensor.
+                data = cast(ReplayBufferSamples, data)._replace(observations=robust.observations)
             # With n-step returns each sample's bootstrap is discounted by gamma^k, k the steps its window holds.
             gamma = self.gamma if data.discounts is None else data.discounts
             losses = safe_td_losses(self.q_net, self.q_net_target, data, gamma, self.bootstrap)  # type: ignore[arg-type]
@@ -394,7 +396,7 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         normalizer = self._vec_normalize_env
         if normalizer is not None and normalizer.norm_reward:
             # The buffer divides both reward parts by this at sampling: the units the safety head learns.
-            self.policy.set_safety_reward_scale(1.0 / np.sqrt(normalizer.ret_rms.var + normalizer.epsilon))
+            self.policy.set_safety_reward_scale(float(1.0 / np.sqrt(normalizer.ret_rms.var + normalizer.epsilon)))
 
     # ------------------------------------------------------------------ acting
     def predict(
@@ -502,7 +504,7 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         super().dump_logs()
         self._reset_decision_stats()
 
-    def learn(
+    def learn(  # type: ignore[override]  # ResumableOffPolicy's passes on any keywords; ours takes SB3's own
         self: SelfSafeDQN,
         total_timesteps: int,
         callback: MaybeCallback = None,
