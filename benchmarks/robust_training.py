@@ -61,8 +61,9 @@ def build(setting: str) -> dict[str, DQN]:
         "SafeDQN + SA (IBP)": SARegularizer(EPSILON, epsilon_schedule=None),
         "SafeDQN + SA (PGD-10)": SARegularizer(EPSILON, solver="pgd", pgd_steps=10, epsilon_schedule=None),
         "SafeDQN + SA (CROWN-IBP)": SARegularizer(EPSILON, solver="crown-ibp", epsilon_schedule=None, beta=(1.0, 1.0)),
-        "SafeDQN + SA (CROWN-IBP, a quarter)": SARegularizer(EPSILON, solver="crown-ibp", epsilon_schedule=None,
-                                                             beta=(1.0, 1.0), fraction=0.25),  # fmt: skip
+        "SafeDQN + SA (CROWN-IBP, a quarter)": SARegularizer(
+            EPSILON, solver="crown-ibp", epsilon_schedule=None, beta=(1.0, 1.0), fraction=0.25
+        ),  # fmt: skip
         "SafeDQN + adversarial": AdversarialTraining(PGD(EPSILON, steps=10)),
         "SafeDQN + adversarial (PGD-5)": AdversarialTraining(PGD(EPSILON, steps=5)),
     }

@@ -148,8 +148,14 @@ if __name__ == "__main__":
                         default=["sa-ibp"])  # fmt: skip
     parser.add_argument("--kappa", type=float, default=0.1, help="SARegularizer's hinge margin")
     parser.add_argument("--weight", type=float, default=0.005, help="SARegularizer's weight (SA-DQN's kappa)")
-    parser.add_argument("--schedule", type=float, nargs=2, default=[0.25, 0.9], metavar=("START", "END"),
-                        help="the defences' epsilon is 0 until START of the budget, then ramps to --epsilon at END")
+    parser.add_argument(
+        "--schedule",
+        type=float,
+        nargs=2,
+        default=[0.25, 0.9],
+        metavar=("START", "END"),
+        help="the defences' epsilon is 0 until START of the budget, then ramps to --epsilon at END",
+    )
     parser.add_argument("--fine-tune", default=None, metavar="PATH", help="fine-tune this trained SafeDQN-X instead")
     parser.add_argument("--warm-up", type=int, default=5000, help="fine-tuning: transitions collected before training")
     parser.add_argument("--robust-selection", type=float, default=None, metavar="EPSILON",

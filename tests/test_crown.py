@@ -114,7 +114,8 @@ def test_crown_certified_decisions_cannot_be_flipped_by_strong_pgd(make):
 
 # ----------------------------------------------------------------------------- tightness
 @pytest.mark.parametrize(
-    "kwargs", [{}, {"residual": True}, {"shared_trunk": True}, {"activation_fn": nn.Tanh}, {"net_arch": [32, 16, 8]}],
+    "kwargs",
+    [{}, {"residual": True}, {"shared_trunk": True}, {"activation_fn": nn.Tanh}, {"net_arch": [32, 16, 8]}],
     ids=["relu", "residual", "shared", "tanh", "deep"],
 )
 def test_crown_is_never_looser_than_ibp_and_tighter_on_average(kwargs):

@@ -83,7 +83,7 @@ def test_the_warm_up_is_the_models_own_experience_and_a_loaded_buffer_skips_it(t
     assert with_buffer.learning_starts == 0 and with_buffer.replay_buffer.size() == stored + 40
     if cls is SafeDQN:  # the natural run's safety rewards stay where SafeDQN reads them
         assert with_buffer.replay_buffer.safety_key == "safety_reward"
-        assert (with_buffer.replay_buffer.safety_rewards[: stored] <= 0).all()
+        assert (with_buffer.replay_buffer.safety_rewards[:stored] <= 0).all()
 
 
 def test_an_interrupted_fine_tuning_resumes_as_if_never_interrupted(tmp_path):

@@ -91,8 +91,11 @@ class NeighbourEnv(gym.Env):
 
 @pytest.mark.parametrize("cls", [DQN, SafeDQN])
 def test_dqn_and_safedqn_train_with_it_and_the_attacks_reach_its_inputs(cls):
-    kwargs = dict(features_extractor_class=NeighbourAttentionExtractor,
-                  features_extractor_kwargs=dict(n_neighbours=N, neighbour_dim=D, embed_dim=16, n_heads=2), net_arch=[32])
+    kwargs = dict(
+        features_extractor_class=NeighbourAttentionExtractor,
+        features_extractor_kwargs=dict(n_neighbours=N, neighbour_dim=D, embed_dim=16, n_heads=2),
+        net_arch=[32],
+    )
     model = cls("MlpPolicy", NeighbourEnv(), policy_kwargs=kwargs, learning_starts=50, buffer_size=1000, batch_size=16, seed=0)
     before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(300)

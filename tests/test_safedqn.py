@@ -654,7 +654,6 @@ def test_progress_bar_prints_plain_lines_when_stdout_is_not_a_terminal(capsys):
         ProgressLines(0.0)
 
 
-
 # ----------------------------------------------------------------------------- n-step returns
 @pytest.mark.parametrize("bootstrap", ["joint", "independent"])
 def test_n_step_targets_discount_both_heads_bootstrap_by_the_windows_length(bootstrap):

@@ -238,4 +238,3 @@ class FreeFlightEnv(RendersFrames, gym.Env):
         ownship = FlightMark(own["x"], own["y"], own["heading"], self.goal, np.asarray(self.trail), alive=True)
         routes = RouteMarks(scenario.routes, scenario.intruder_velocity, self.intruder_positions)
         return Frame(routes, [ownship], caption=f"step {self.ownship_steps}", multi_agent=False)
-

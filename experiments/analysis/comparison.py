@@ -141,7 +141,7 @@ def markdown_table(comparison: Mapping[str, Any], title: str | None = None) -> s
             "P(model better): rliable's probability of improvement over seeds, with its stratified-bootstrap interval; "
             "with complete separation of few seeds that interval collapses to [1.00, 1.00], which is no significance. "
             "Significance comes from the exact permutation test of the per-seed values (every split of the seeds): "
-            f"p < {ALPHA:g}, or \"not testable\" where the seed counts cannot reach it.",
+            f'p < {ALPHA:g}, or "not testable" where the seed counts cannot reach it.',
         ]
     return "\n".join(lines) + "\n"
 
@@ -164,7 +164,7 @@ def _runs(item: Mapping[str, Any], models: Mapping[str, Any]) -> list[int]:
 
 
 def _significance(test: PermutationTest, runs: Sequence[int]) -> str:
-    """"yes" or "no" by the exact test (two-sided, 5%); "not testable at 5%" where the seed counts cannot reach p < 0.05."""
+    """ "yes" or "no" by the exact test (two-sided, 5%); "not testable at 5%" where the seed counts cannot reach p < 0.05."""
     if not test.testable(ALPHA):
         return f"not testable at {100 * ALPHA:g}% ({runs[0]} vs {runs[1]} seeds)"
     return "yes" if test.p_two_sided < ALPHA else "no"

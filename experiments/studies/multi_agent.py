@@ -282,8 +282,8 @@ def target_verdicts(data: Mapping[str, Any], budget: Mapping[str, Any]) -> list[
             )
     # The protocol the study was set (written as the results committed with it write it).
     verdicts.append(
-        f"protocol: {budget['scenarios']} scenarios (issue: 1000), {len(budget['seeds'])} seed(s) (issue: 2), aircraft "
-        f"{list(budget['aircraft'])} (issue: 5, 10, 20), training {budget['timesteps']:,} transitions per model"
+        f"protocol: {budget['scenarios']} scenarios (target: 1000), {len(budget['seeds'])} seed(s) (target: 2), aircraft "
+        f"{list(budget['aircraft'])} (target: 5, 10, 20), training {budget['timesteps']:,} transitions per model"
     )
     return verdicts
 
@@ -361,7 +361,7 @@ def markdown(data: Mapping[str, Any]) -> str:
                 f"[{100 * success['ci'][0]:+.1f}, {100 * success['ci'][1]:+.1f}] |"
             )
     # The targets' heading, as the results committed with the study write it.
-    lines += ["", "Targets (issue 14, shared SafeDQN-X, 10 aircraft):", ""]
+    lines += ["", "Targets (shared SafeDQN-X, 10 aircraft):", ""]
     for line in data["targets"]:
         lines.append(f"- {line}")
     return "\n".join(lines) + "\n"

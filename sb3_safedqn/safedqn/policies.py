@@ -261,6 +261,10 @@ class SafeDQNPolicy(BasePolicy):
         Set by :class:`~sb3_safedqn.SafeDQN` from its own parameter.
     """
 
+    # Buffers (register_buffer in __init__), saved with the weights.
+    largest_safety_penalty: th.Tensor
+    safety_reward_scale: th.Tensor
+
     q_net: SafeQNetwork
     q_net_target: SafeQNetwork
 
@@ -425,7 +429,8 @@ class SafeDQNPolicy(BasePolicy):
         # Files saved before the penalty scale (or the reward scale) existed have no entry for it: no penalty
         # recorded, rewards not normalised.
         defaults = {
-            "largest_safety_penalty": th.zeros((), dtype=th.float32), "safety_reward_scale": th.ones((), dtype=th.float32)
+            "largest_safety_penalty": th.zeros((), dtype=th.float32),
+            "safety_reward_scale": th.ones((), dtype=th.float32),
         }
         state_dict = {**{k: v for k, v in defaults.items() if k not in state_dict}, **state_dict}
         result = super().load_state_dict(state_dict, strict=strict, assign=assign)
