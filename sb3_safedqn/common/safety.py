@@ -99,10 +99,10 @@ class ThresholdRule:
         if self._kind not in ("margin", "mean-margin"):
             return None
         if not self.relative:
-            return self._parameter * self.reward_scale  # type: ignore[operator]
+            return self._parameter * self.reward_scale
         if self.penalty_scale <= 0:
             return math.inf
-        return self._parameter * self.penalty_scale * self.reward_scale  # type: ignore[operator]
+        return self._parameter * self.penalty_scale * self.reward_scale
 
     def __call__(self, q_safety: th.Tensor) -> th.Tensor:
         """The threshold delta(x), shape (batch,)."""
@@ -119,10 +119,10 @@ class ThresholdRule:
         if kind == "median":
             return th.minimum(_median(q_safety), q_safety.amax(dim=-1))
         if kind == "quantile":
-            return th.minimum(th.quantile(q_safety, self._parameter, dim=-1), q_safety.amax(dim=-1))  # type: ignore[arg-type]
+            return th.minimum(th.quantile(q_safety, self._parameter, dim=-1), q_safety.amax(dim=-1))
         if kind == "fixed":
-            return q_safety.new_full(q_safety.shape[:-1], self._parameter)  # type: ignore[arg-type]
-        return _call_checked(self._parameter, q_safety)  # type: ignore[arg-type]
+            return q_safety.new_full(q_safety.shape[:-1], self._parameter)
+        return _call_checked(self._parameter, q_safety)
 
     def unsafe(self, q_safety: th.Tensor) -> th.Tensor | None:
         """The (batch, n_actions) mask of the actions below the threshold, or None when every action is safe."""

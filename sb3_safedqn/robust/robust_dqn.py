@@ -62,7 +62,7 @@ class RobustDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):  # type: ignore[m
         for _ in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-            robust = self._robust_batch(replay_data.observations, bounds)  # type: ignore[arg-type]
+            robust = self._robust_batch(replay_data.observations, bounds)
             observations = replay_data.observations if robust is None else robust.observations
             with th.no_grad():
                 next_q_values = self.q_net_target(replay_data.next_observations)

@@ -156,7 +156,7 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
     policy: SafeDQNPolicy  # type: ignore[assignment]
     q_net: SafeQNetwork  # type: ignore[assignment]
     q_net_target: SafeQNetwork  # type: ignore[assignment]
-    replay_buffer: SafetyReplayBuffer | SafetyDictReplayBuffer  # type: ignore[assignment]
+    replay_buffer: SafetyReplayBuffer | SafetyDictReplayBuffer
 
     def __init__(
         self,
@@ -338,7 +338,7 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         super().save(path, exclude=exclude, include=include)
 
     @classmethod
-    def load(  # type: ignore[override]
+    def load(
         cls: type[SelfSafeDQN],
         path: str | pathlib.Path | io.BufferedIOBase,
         env: GymEnv | None = None,
@@ -379,7 +379,7 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
         logged = []
         bounds = self.observation_bounds() if self.robust is not None else None
         for _ in range(gradient_steps):
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             robust = self._robust_batch(data.observations, bounds)  # type: ignore[arg-type]
             if robust is not None:  # adversarial training trains on perturbed observations
                 # Robust training covers Box observations only: the samples hold one observation tensor.
