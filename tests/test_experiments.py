@@ -1230,3 +1230,26 @@ def test_the_safety_head_study_trains_the_committed_runs_and_measures_sample_eff
     assert test["p_better"] == pytest.approx(1 / 252)  # complete separation, 5 seeds against 5
     text = "\n".join(safety_head.efficiency_markdown(efficiency))
     assert "| SafeDQN-X | DQN-X | 0.00397 | 0.00794 | yes |" in text and "0.6M, 0.6M" in text
+
+
+# ----------------------------------------------------------------------------- the worst-case rule in evaluations
+def test_an_evaluation_can_act_by_the_worst_case_rule_and_keeps_the_older_digests(tmp_path):
+    from experiments.jobs.evaluation import evaluate
+
+    record = train(tiny_spec(), str(tmp_path))
+    plain = evaluation_of(record, 10, ScenarioSet(6, 10, 200_000), n_envs=6)
+    assert spec_key(plain) == spec_key(dataclasses.replace(plain, robust_selection=None))
+    assert "robust_selection" not in spec_to_dict(plain)
+    worst = dataclasses.replace(plain, robust_selection={"epsilon": 0.01, "method": "ibp"})
+    assert spec_key(worst) != spec_key(plain)
+    assert spec_from_dict(json.loads(json.dumps(spec_to_dict(worst)))) == worst
+    clean, robust = evaluate(plain, str(tmp_path)), evaluate(worst, str(tmp_path))
+    assert robust["robust_selection"] == {"epsilon": 0.01, "method": "ibp"} and "robust_selection" not in clean
+    assert clean["metrics"]["episodes"] == robust["metrics"]["episodes"] == 6
+    with pytest.raises(ValueError, match="epsilon"):
+        dataclasses.replace(plain, robust_selection={"epsilon": -1.0})
+    with pytest.raises(ValueError, match="'epsilon' and optionally 'method'"):
+        dataclasses.replace(plain, robust_selection={"radius": 0.01})
+    dqn = dataclasses.replace(worst, algorithm="DQN")
+    with pytest.raises(ValueError, match="worst-case safety rule; run 'SafeDQN-X-seed0' is a DQN"):
+        evaluate(dqn, str(tmp_path))

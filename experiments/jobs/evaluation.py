@@ -22,6 +22,7 @@ from experiments.jobs.records import ResultsLayout, read_json, write_json
 from experiments.jobs.specs import AttackSpec, EvalSpec, resolve_algorithm, resolve_vec_env, spec_key, spec_to_dict
 from sb3_safedqn.attacks import FGSM, PGD, Always, StrategicallyTimed, Uniform, VecAttack
 from sb3_safedqn.evaluation import evaluate_safety
+from sb3_safedqn.robust import WorstCaseSafety
 
 
 def load_checkpoint(results: str, run: str, algorithm: str, checkpoint: str = "selected") -> Any:
@@ -100,10 +101,18 @@ def evaluate(spec: EvalSpec, results: str) -> dict[str, Any]:
         if cached["checkpoint_sha256"] == digest:
             return {**spec.tags, **cached["record"], "spec": spec_to_dict(spec)}
     model = _player(spec, results)
+    if spec.robust_selection is not None:
+        if not hasattr(model, "robust_selection"):
+            raise ValueError(
+                f"EvalSpec.robust_selection is SafeDQN's worst-case safety rule; run {spec.run!r} is a {type(model).__name__}"
+            )
+        model.robust_selection = WorstCaseSafety(**spec.robust_selection)
     venv = resolve_vec_env(spec.vec_env)(min(spec.n_envs, spec.scenarios.n), **spec.env_kwargs)
     env = venv if spec.attack is None else _attacked(venv, model, spec.attack)
     metrics = evaluate_safety(model, env, scenarios=spec.scenarios.pairs(), certify_epsilon=spec.certify_epsilon)
     record: dict[str, Any] = {"name": spec.run, "checkpoint": spec.checkpoint, "scenarios": spec.scenarios.n}
+    if spec.robust_selection is not None:
+        record["robust_selection"] = dict(spec.robust_selection)
     if spec.attack is not None:
         record.update({key: getattr(spec.attack, key) for key in ("target", "timing", "epsilon", "value")})
         record.update({"perturbation": spec.attack.perturbation, "steps": spec.attack.steps})

@@ -22,6 +22,7 @@ from experiments.jobs.records import record_algorithm
 from experiments.jobs.schedules import validate_learning_rate
 from experiments.jobs.settings import as_json_data, evaluation_env_kwargs, load_settings
 from sb3_safedqn.attacks.wrapper import TARGET_LABELS
+from sb3_safedqn.robust import WorstCaseSafety
 
 #: Algorithms by name; any other class is named ``"package.module:Class"``.
 ALGORITHMS = {"DQN": "stable_baselines3:DQN", "SafeDQN": "sb3_safedqn:SafeDQN", "RobustDQN": "sb3_safedqn:RobustDQN"}
@@ -278,6 +279,9 @@ class EvalSpec:
     :param keep_scenarios: also keep the multi-agent VecEnv's summary of every airspace scenario it
         played (``completed_scenarios``).
     :param probe_seed: the seed of the probe's episodes (``VecEnv.seed``); None: the scenarios' base seed.
+    :param robust_selection: act by SafeDQN's worst-case safety rule,
+        :class:`sb3_safedqn.robust.WorstCaseSafety`'s arguments (``{"epsilon": 0.01, "method": "crown"}``);
+        None: the checkpoint's own rule. Only SafeDQN checkpoints have it.
     """
 
     kind: ClassVar[str] = "evaluate"
@@ -296,6 +300,7 @@ class EvalSpec:
     pilot: dict[str, Any] | None = None
     keep_scenarios: bool = False
     probe_seed: int | None = None
+    robust_selection: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         _check_name("EvalSpec.run", self.run)
@@ -320,6 +325,15 @@ class EvalSpec:
             raise TypeError(f"EvalSpec.keep_scenarios must be a bool, got {self.keep_scenarios!r}")
         if self.probe_seed is not None:
             _check_int("EvalSpec.probe_seed", self.probe_seed, 0)
+        if self.robust_selection is not None:
+            if not isinstance(self.robust_selection, dict) or set(self.robust_selection) - {"epsilon", "method"}:
+                raise ValueError(
+                    "EvalSpec.robust_selection must be None or WorstCaseSafety's arguments, a dict with 'epsilon' and "
+                    f"optionally 'method', got {self.robust_selection!r}"
+                )
+            WorstCaseSafety(**self.robust_selection)  # its own checks name the bad value
+        if self.robust_selection is not None and self.pilot is not None:
+            raise ValueError("EvalSpec: robust_selection is SafeDQN's rule; a pilot has none")
         _normalise(self, "env_kwargs", "tags", *(("pilot",) if self.pilot is not None else ()))
 
 
@@ -329,7 +343,7 @@ _KINDS: dict[str, type] = {TrainSpec.kind: TrainSpec, EvalSpec.kind: EvalSpec}
 
 #: Fields added after the first results were written, with their defaults: a spec's dict leaves them out
 #: while they have their default, so that it reads (and digests) as before they existed.
-_RECORD_DEFAULTS = {"pilot": None, "keep_scenarios": False, "probe_seed": None}
+_RECORD_DEFAULTS = {"pilot": None, "keep_scenarios": False, "probe_seed": None, "robust_selection": None}
 _ATTACK_RECORD_DEFAULTS = {"aircraft": None}
 
 
