@@ -1026,6 +1026,9 @@ def test_the_analysis_marks_each_claim_by_the_exact_test_across_seeds(tmp_path):
         "the local state beats the global one (DQN-X collides less than DQN-5)": "not measured",
         "the local state beats the global one (SafeDQN-X collides less than SafeDQN-5)": "not testable",
         "SafeDQN-X is safer than a DQN-X with the same dueling head (our control)": "not testable",
+        "SafeDQN-X with the library's default rule is safer than a DQN-X with the same dueling head (our control)": (
+            "not measured"
+        ),
     }
     five = claims["SafeDQN-5 is safer than DQN-5 (fewer collisions)"][0]
     assert five.probability == 1.0 and five.ci == (1.0, 1.0) and five.p_better == pytest.approx(0.05)

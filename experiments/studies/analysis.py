@@ -5,7 +5,9 @@ Each claim is tested on every piece of evidence that has it: the threshold-rule 
 runs (default budget, 3 seeds, 1000 ten-route scenarios; ``threshold_rules.json``) and the paper
 budget's comparisons (3 seeds, 1000 scenarios: the X models and the 10-route ones on ten routes,
 ``paper/paper_budget_x.json`` and ``paper_budget_10.json``; every model on five routes,
-``paper_budget_5.json``; the dueling DQN-X of ``paper/dueling.json``, for our control claim), each
+``paper_budget_5.json``; the dueling DQN-X of ``paper/dueling.json``, for our control claim, and the
+safety-head study's five seeds of SafeDQN-X with both rules, DQN-X-dueling and DQN-X,
+``paper/safety_head.json``, which take precedence over the same models' older entries), each
 at the selected and at the last checkpoint; models are paired on the
 same scenarios only. Each claim is stated in advance in one direction, so each piece of evidence is
 tested one-sided, by the exact permutation test of the per-seed values (every split of the seeds):
@@ -84,6 +86,9 @@ class ClaimEvidence:
 #: scenario set, and only models met on the same set are compared.
 SOURCES: tuple[tuple[str, str, dict[str, str]], ...] = (
     ("threshold_rules.json", "default budget (800k)", {model_label(m, MEAN_RULE): m for m in ("SafeDQN-X", "SafeDQN-10")}),
+    # The safety-head study first: its five seeds of SafeDQN-X, DQN-X and DQN-X-dueling, where the older
+    # comparisons hold three of the same runs.
+    (os.path.join("paper", "safety_head.json"), "paper budget (1.6M)", {}),
     (os.path.join("paper", "paper_budget_x.json"), "paper budget (1.6M)", {}),
     (os.path.join("paper", "paper_budget_10.json"), "paper budget (1.6M)", {}),
     (os.path.join("paper", "paper_budget_5.json"), "paper budget (1.6M)", {}),
@@ -115,6 +120,12 @@ CLAIMS = (
     (
         "SafeDQN-X is safer than a DQN-X with the same dueling head (our control)",
         "SafeDQN-X",
+        "DQN-X-dueling",
+        "collision_rate",
+    ),
+    (
+        "SafeDQN-X with the library's default rule is safer than a DQN-X with the same dueling head (our control)",
+        "SafeDQN-X-meanmargin5pct",
         "DQN-X-dueling",
         "collision_rate",
     ),
