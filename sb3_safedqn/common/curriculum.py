@@ -3,9 +3,9 @@
 SB3's replay buffers hold ``n_envs`` rows, so every stage's VecEnv must have as many rows and the same
 spaces; what changes is what the rows play. For a curriculum over traffic density in multi-agent
 FreeFlight, keep the rows and trade airspaces for aircraft: 64 airspaces of 5 aircraft, then 32 of
-10, then 16 of 20 (320 rows each)::
+10, then 16 of 20 (320 rows each), with ``Airspaces`` the env package's ``FreeFlightMultiAgentVecEnv``
+(docs/multi_agent.md; this library imports no env)::
 
-    from freeflight import FreeFlightMultiAgentVecEnv as Airspaces
     stages = [(0, lambda: Airspaces(64, 5)), (200_000, lambda: Airspaces(32, 10)), (400_000, lambda: Airspaces(16, 20))]
     curriculum = EnvCurriculum(stages)
     model = SafeDQN("MlpPolicy", curriculum.env_at(0)).learn(1_000_000, callback=curriculum)
