@@ -41,7 +41,7 @@ from experiments.studies.common import (
 )
 from experiments.studies.study import Study
 from experiments.studies.threshold_rules import MEAN_RULE, model_label
-from sb3_safedqn.evaluation import ALPHA, HIGHER_IS_BETTER, cross_seed_statistics, permutation_test
+from sb3_safedqn.evaluation import ALPHA, cross_seed_statistics
 
 #: The paper's SafeDQN-X10 collision rate (Table 1), the target this reproduction set itself.
 PAPER_SAFEDQN_X10_COLLISIONS = 0.020
@@ -180,7 +180,7 @@ def _evidence(
     statistics = cross_seed_statistics(per_seed, [metric], comparisons=[(better, worse)], reps=reps)
     (item,) = [i for i in statistics.improvements if i.metric == metric]
     probability = (float(item.probability.value), (float(item.probability.low), float(item.probability.high)))
-    test = permutation_test(per_seed[better][metric], per_seed[worse][metric], higher_is_better=metric in HIGHER_IS_BETTER)
+    test = item.test  # the exact permutation test cross_seed_statistics ran with the probability of improvement
     return ClaimEvidence(
         source, setting, better, worse, metric, *values, *probability, seeds, test.p_better, test.p_worse, test.smallest_p
     )
