@@ -131,7 +131,7 @@ def markdown_table(comparison: Mapping[str, Any], title: str | None = None) -> s
         for item in comparison["improvements"]:
             low, high = item["ci"]
             test = seed_test(item, comparison["models"])
-            verdict = _significance(test, _runs(item, comparison["models"]))
+            verdict = significance(test.p_two_sided, test.testable(ALPHA), _runs(item, comparison["models"]))
             lines.append(
                 f"| {item['model']} | {item['baseline']} | {item['metric']} | {item['probability']:.2f} | "
                 f"[{low:.2f}, {high:.2f}] | {test.p_two_sided:.3g} | {verdict} |"
@@ -163,11 +163,12 @@ def _runs(item: Mapping[str, Any], models: Mapping[str, Any]) -> list[int]:
     return list(item.get("runs") or [len(models[item[name]]["seeds"]) for name in ("model", "baseline")])
 
 
-def _significance(test: PermutationTest, runs: Sequence[int]) -> str:
-    """ "yes" or "no" by the exact test (two-sided, 5%); "not testable at 5%" where the seed counts cannot reach p < 0.05."""
-    if not test.testable(ALPHA):
+def significance(p_two_sided: float, testable: bool, runs: Sequence[int]) -> str:
+    """The tables' "significant" cell: "yes" or "no" by an exact test's two-sided p (5%); "not testable at 5%
+    (n vs m seeds)" where the seed counts cannot reach p < 0.05."""
+    if not testable:
         return f"not testable at {100 * ALPHA:g}% ({runs[0]} vs {runs[1]} seeds)"
-    return "yes" if test.p_two_sided < ALPHA else "no"
+    return "yes" if p_two_sided < ALPHA else "no"
 
 
 def _cell(model: Mapping[str, Any], name: str, percent: bool) -> str:

@@ -32,13 +32,13 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from experiments.analysis.comparison import compare_evaluations, markdown_document
+from experiments.analysis.comparison import compare_evaluations, markdown_document, significance
 from experiments.analysis.formatting import percent
 from experiments.figures.paper import figure_learning_curves
 from experiments.jobs.records import CHECKPOINTS
 from experiments.jobs.specs import TrainSpec
+from experiments.studies import networks
 from experiments.studies.common import (
-    X_MODELS,
     add_reps_argument,
     add_scenarios_argument,
     budget_of,
@@ -46,7 +46,6 @@ from experiments.studies.common import (
     comparison_specs,
     run_name,
     scenarios_of,
-    training_specs,
 )
 from experiments.studies.study import Evidence, MissingResults, Phase, Plan, Study
 from experiments.studies.threshold_rules import rule_model_name
@@ -73,26 +72,20 @@ OUTPUT = "safety_head"
 
 
 def study_specs(seeds: Sequence[int]) -> list[TrainSpec]:
-    """DQN-X and SafeDQN-X (the paper study's runs), SafeDQN-X with the default rule and DQN-X-dueling, on every seed."""
-    plain = training_specs(budget_of("paper", seeds), models=X_MODELS, k_curves=False)
-    specs = list(plain)
-    for spec in plain:
-        if spec.tags["model"] == "SafeDQN-X":
-            specs.append(
-                dataclasses.replace(
-                    spec,
-                    name=run_name(DEFAULT_RULE_MODEL, spec.seed),
-                    hyperparameters={**spec.hyperparameters, "safety_threshold": DEFAULT_THRESHOLD},
-                    tags={**spec.tags, "model": DEFAULT_RULE_MODEL, "rule": DEFAULT_THRESHOLD},
-                )
-            )
-        else:
-            specs.append(
-                dataclasses.replace(
-                    spec, name=run_name(DUELING, spec.seed), policy="DuelingMlpPolicy", tags={**spec.tags, "model": DUELING}
-                )
-            )
-    return specs
+    """DQN-X, SafeDQN-X and DQN-X-dueling (the networks study's dueling variant, the same runs), and SafeDQN-X
+    with the default rule, on every seed."""
+    specs = networks.study_specs(seeds, budget_of("paper", seeds), "dueling")
+    default_rule = [
+        dataclasses.replace(
+            spec,
+            name=run_name(DEFAULT_RULE_MODEL, spec.seed),
+            hyperparameters={**spec.hyperparameters, "safety_threshold": DEFAULT_THRESHOLD},
+            tags={**spec.tags, "model": DEFAULT_RULE_MODEL, "rule": DEFAULT_THRESHOLD},
+        )
+        for spec in specs
+        if spec.tags["model"] == "SafeDQN-X"
+    ]
+    return specs + default_rule
 
 
 def first_quality(curve: Sequence[Mapping[str, Any]]) -> int | None:
@@ -175,11 +168,7 @@ def efficiency_markdown(efficiency: Mapping[str, Any]) -> list[str]:
         "|---|---|---|---|---|",
     ]
     for test in efficiency["tests"]:
-        runs = test["runs"]
-        if not test["testable"]:
-            verdict = f"not testable at {100 * ALPHA:g}% ({runs[0]} vs {runs[1]} seeds)"
-        else:
-            verdict = "yes" if test["p_two_sided"] < ALPHA else "no"
+        verdict = significance(test["p_two_sided"], test["testable"], test["runs"])
         lines.append(
             f"| {test['model']} | {test['baseline']} | {test['p_better']:.3g} | {test['p_two_sided']:.3g} | {verdict} |"
         )
