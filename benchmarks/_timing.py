@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 import torch as th
 
@@ -35,3 +37,20 @@ def interleaved_rates(works: dict[str, Callable[[], int]], repeats: int) -> dict
 
 def median(values: list[float]) -> float:
     return statistics.median(values)
+
+
+def parse_changes(items: list[str]) -> dict[str, Any]:
+    """``--set`` values: ``key=value`` pairs, each value JSON (``n_steps=3``, ``learning_rate=0.001``,
+    ``policy_kwargs={...}``); SystemExit with the bad item otherwise."""
+    changes = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set takes key=value (a constructor argument and a JSON value), got {item!r}")
+        try:
+            changes[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise SystemExit(
+                f"--set {key}: the value must be JSON (a number, true/false, a list or an object), got {value!r}"
+            ) from None
+    return changes

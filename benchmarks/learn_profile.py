@@ -24,23 +24,13 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import json
 import pstats
-import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import torch as th
-from _timing import machine
-from freeflight import FreeFlightVecEnv
-from stable_baselines3 import DQN
-from stable_baselines3.common.vec_env import VecMonitor
-
-from sb3_safedqn import SafeDQN
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from experiments.jobs.settings import load_settings  # noqa: E402
+from _timing import machine, parse_changes
+from time_to_quality import build
 
 #: part -> the (file name ends with, function name) pairs whose cumulative time is the part's; none of a
 #: part's functions calls another of its own, so their times add up.
@@ -56,13 +46,6 @@ PARTS: dict[str, tuple[tuple[str, str], ...]] = {
 #: The gradient step: its forward pass and TD targets are what is left of it after sampling, backward and optimizer.
 TRAIN = (("safedqn.py", "train"), ("dqn.py", "train"))
 INSIDE_TRAIN = ("sampling", "backward", "optimizer")
-
-
-def build(algo: str, changes: dict[str, Any]) -> Any:
-    settings = load_settings(algo)
-    env = VecMonitor(FreeFlightVecEnv(settings.n_envs, n_routes=(3, 25), **settings.env_kwargs))
-    cls = SafeDQN if algo == "safedqn" else DQN
-    return cls(settings.policy, env, seed=0, device="cpu", **{**settings.model_kwargs(), **changes})
 
 
 def cumulative(stats: pstats.Stats, names: tuple[tuple[str, str], ...]) -> float:
@@ -81,7 +64,8 @@ def part_times(stats: pstats.Stats) -> dict[str, float]:
 
 
 def profile(algo: str, steps: int, changes: dict[str, Any]) -> None:
-    model = build(algo, changes)
+    # The time-to-quality benchmark's models: the experiments' settings, 16 envs, the recipe's changes.
+    model = build("SafeDQN-X" if algo == "safedqn" else "DQN-X", 0, changes)
     model.learn(model.learning_starts + 2 * model.n_envs)  # past the warm-up: every step trains
     start = time.perf_counter()
     model.learn(steps, reset_num_timesteps=False)
@@ -110,15 +94,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.steps <= 0 or args.steps % 16:
         parser.error(f"--steps must be a positive multiple of the 16 envs, got {args.steps}")
-    changes = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            parser.error(f"--set takes key=value (a JSON value), got {item!r}")
-        try:
-            changes[key] = json.loads(value)
-        except json.JSONDecodeError:
-            parser.error(f"--set {key}: the value must be JSON, got {value!r}")
+    changes = parse_changes(args.set)
     th.set_num_threads(1)
     print(f"learn profile ({machine()}); changes: {changes or 'none'}")
     for algo in args.algo:

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import torch as th
-from _timing import machine
+from _timing import machine, parse_changes
 from freeflight import FreeFlightVecEnv, paired_scenarios
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback
@@ -130,22 +130,6 @@ def time_to_quality(model_name: str, seed: int, changes: dict[str, Any], every: 
 
 def _rates(metrics: dict[str, Any]) -> str:
     return f"{100 * metrics['collision_rate']:.1f}% collisions, {100 * metrics['success_rate']:.1f}% success"
-
-
-def parse_changes(items: list[str]) -> dict[str, Any]:
-    """``key=value`` pairs, each value JSON (``n_steps=3``, ``learning_rate=0.001``, ``policy_kwargs={...}``)."""
-    changes = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"--set takes key=value (a constructor argument and a JSON value), got {item!r}")
-        try:
-            changes[key] = json.loads(value)
-        except json.JSONDecodeError:
-            raise SystemExit(
-                f"--set {key}: the value must be JSON (a number, true/false, a list or an object), got {value!r}"
-            ) from None
-    return changes
 
 
 def main() -> None:
