@@ -205,41 +205,8 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
             raise ValueError(f"bootstrap must be one of {BOOTSTRAPS}, got {bootstrap!r}")
         if policy_kwargs and "safety_threshold" in policy_kwargs:
             raise ValueError("pass safety_threshold to SafeDQN itself, not in policy_kwargs")
-        check_dqn_arguments(
-            dict(
-                learning_rate=learning_rate,
-                buffer_size=buffer_size,
-                learning_starts=learning_starts,
-                batch_size=batch_size,
-                tau=tau,
-                gamma=gamma,
-                train_freq=train_freq,
-                gradient_steps=gradient_steps,
-                replay_buffer_kwargs=replay_buffer_kwargs,
-                optimize_memory_usage=optimize_memory_usage,
-                n_steps=n_steps,
-                target_update_interval=target_update_interval,
-                exploration_fraction=exploration_fraction,
-                exploration_initial_eps=exploration_initial_eps,
-                exploration_final_eps=exploration_final_eps,
-                max_grad_norm=max_grad_norm,
-                stats_window_size=stats_window_size,
-                tensorboard_log=tensorboard_log,
-                policy_kwargs=policy_kwargs,
-                verbose=verbose,
-                seed=seed,
-                device=device,
-            ),
-            "SafeDQN",
-        )
-        self.safety_key = safety_key
-        self.bootstrap = bootstrap
-        self.safe_exploration = check_bool(safe_exploration, "safe_exploration")
-        self.robust = check_robust(robust)
-        self._reset_decision_stats()
-        super().__init__(
-            policy,  # type: ignore[arg-type]  # DQN's takes a DQNPolicy; SafeDQNPolicy has its interface
-            env,
+        # DQN's own arguments, checked as DQN would take them and then passed on to it unchanged.
+        dqn_arguments: dict[str, Any] = dict(
             learning_rate=learning_rate,
             buffer_size=buffer_size,
             learning_starts=learning_starts,
@@ -248,7 +215,6 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
             gamma=gamma,
             train_freq=train_freq,
             gradient_steps=gradient_steps,
-            replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
             optimize_memory_usage=optimize_memory_usage,
             n_steps=n_steps,
@@ -259,16 +225,28 @@ class SafeDQN(RobustTrainingMixin, ResumableOffPolicy, DQN):
             max_grad_norm=max_grad_norm,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+        )
+        check_dqn_arguments({**dqn_arguments, "policy_kwargs": policy_kwargs}, "SafeDQN")
+        self.safety_key = safety_key
+        self.bootstrap = bootstrap
+        self.safe_exploration = check_bool(safe_exploration, "safe_exploration")
+        self.robust = check_robust(robust)
+        self._reset_decision_stats()
+        super().__init__(
+            policy,  # type: ignore[arg-type]  # DQN's takes a DQNPolicy; SafeDQNPolicy has its interface
+            env,
+            replay_buffer_class=replay_buffer_class,
             # The policy owns the rule (validated there); policy_kwargs is the recipe a saved file rebuilds it from.
             policy_kwargs={
                 **(policy_kwargs or {}),
                 "safety_threshold": safety_threshold,
                 **({"robust_selection": robust_selection} if robust_selection is not None else {}),
             },
-            verbose=verbose,
-            seed=seed,
-            device=device,
             _init_setup_model=_init_setup_model,
+            **dqn_arguments,
         )
 
     # ------------------------------------------------------------------ setup
