@@ -33,6 +33,7 @@ from pathlib import Path
 import freeflight
 import numpy as np
 from freeflight import FreeFlightVecEnv
+from freeflight.scenario import AIRSPACE_SIZE
 from stable_baselines3.common.vec_env import VecMonitor
 
 from sb3_safedqn import SafeDQN
@@ -45,11 +46,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from experiments.jobs.settings import load_settings  # noqa: E402
 
 SETTINGS = load_settings("safedqn")
-AIRSPACE_PX = 800  # FreeFlight's positions are divided by it
-
-
 def px(epsilon: float) -> str:
-    return f"{epsilon} ({epsilon * AIRSPACE_PX:g} px)"
+    return f"{epsilon} ({epsilon * AIRSPACE_SIZE:g} px)"  # FreeFlight's positions are divided by the airspace's side
 
 
 def training_env() -> VecMonitor:
@@ -61,7 +59,7 @@ def defences(args: argparse.Namespace) -> dict[str, object]:
 
     def sa(solver: str, **extra: object) -> SARegularizer:
         return SARegularizer(args.epsilon, kappa=args.kappa, weight=args.weight, solver=solver, epsilon_schedule=schedule,
-                             **extra)  # fmt: skip
+                             violation=args.violation, fraction=args.fraction, **extra)  # fmt: skip
 
     every = {
         "sa-ibp": (f"SA (IBP, kappa {args.kappa}, weight {args.weight})", lambda: sa("ibp")),
@@ -148,6 +146,9 @@ if __name__ == "__main__":
                         default=["sa-ibp"])  # fmt: skip
     parser.add_argument("--kappa", type=float, default=0.1, help="SARegularizer's hinge margin")
     parser.add_argument("--weight", type=float, default=0.005, help="SARegularizer's weight (SA-DQN's kappa)")
+    parser.add_argument("--violation", choices=["decision", "safety"], default="decision",
+                        help="SARegularizer's violation: the whole decision, or only that the action stays safe")  # fmt: skip
+    parser.add_argument("--fraction", type=float, default=1.0, help="SARegularizer's share of each batch it bounds")
     parser.add_argument(
         "--schedule",
         type=float,

@@ -689,129 +689,131 @@ def test_the_committed_specs_keep_their_digests_and_the_studies_still_name_the_c
     assert matched >= 90
 
 
-def test_the_robustness_study_reuses_the_vanilla_runs_of_the_paper_and_threshold_rules_studies():
+def test_the_robustness_study_fine_tunes_the_vanilla_runs_it_shares_with_the_other_studies():
     from experiments.studies import robustness, threshold_rules
 
     specs = robustness.study_specs([0], TINY_BUDGET)
-    assert [(s.name, s.algorithm, s.tags["model"]) for s in specs] == [
-        ("DQN-X-seed0", "DQN", "DQN-X"),
-        ("SafeDQN-X-seed0", "SafeDQN", "SafeDQN-X"),
-        ("SafeDQN-X-meanmargin5pct-seed0", "SafeDQN", "SafeDQN-X-margin"),
-        ("SafeDQN-X-adv-seed0", "SafeDQN", "SafeDQN-X-adv"),
-        ("SafeDQN-X-margin-adv-seed0", "SafeDQN", "SafeDQN-X-margin-adv"),
-        ("DQN-X-adv-seed0", "RobustDQN", "DQN-X-adv"),
+    assert [(s.name, s.algorithm, s.timesteps, (s.warm_start or {}).get("run")) for s in specs] == [
+        ("DQN-X-seed0", "DQN", 256, None),
+        ("SafeDQN-X-meanmargin5pct-seed0", "SafeDQN", 256, None),
+        ("SafeDQN-X-margin-sa-seed0", "SafeDQN", 64, "SafeDQN-X-meanmargin5pct-seed0"),
+        ("SafeDQN-X-margin-advft-seed0", "SafeDQN", 64, "SafeDQN-X-meanmargin5pct-seed0"),
+        ("SafeDQN-X-margin-advft03-seed0", "SafeDQN", 64, "SafeDQN-X-meanmargin5pct-seed0"),
+        ("DQN-X-sa-seed0", "RobustDQN", 64, "DQN-X-seed0"),
+        ("DQN-X-advft-seed0", "RobustDQN", 64, "DQN-X-seed0"),
     ]
-    dqn, safedqn = common.training_specs(TINY_BUDGET, ["DQN-X", "SafeDQN-X"], k_curves=False)
-    # The same specs as the other studies' runs (tags aside), so finished ones are reused.
-    assert specs[0] == dqn and specs[1] == safedqn
-    # At the default budget, SafeDQN-X-margin is the threshold-rules study's run.
+    by_name = {s.name: s for s in specs}
+    # A fine-tuning sets only its defence; the rest is the natural checkpoint's.
+    assert by_name["SafeDQN-X-margin-sa-seed0"].hyperparameters == {"robust": robustness.SA_FINE_TUNING}
+    assert by_name["DQN-X-sa-seed0"].hyperparameters == {"robust": robustness.SA_FINE_TUNING_DQN}
+    assert "violation" not in robustness.SA_FINE_TUNING_DQN and robustness.SA_FINE_TUNING["violation"] == "safety"
+    assert by_name["SafeDQN-X-margin-advft03-seed0"].hyperparameters["robust"]["epsilon"] == 0.03
+    assert {s.eval_every for s in specs if s.warm_start} == {16} and by_name["DQN-X-seed0"].eval_every == 128
+    # At the default budget: a quarter of the natural 800,000 transitions, validated every 20,000.
+    assert robustness.fine_tuning_budget(common.budget_of("default"), 16) == (200_000, 20_000)
+    # The vanilla runs are the paper and threshold-rules studies' (the same specs), so finished ones are reused.
+    dqn, _ = common.training_specs(TINY_BUDGET, ["DQN-X", "SafeDQN-X"], k_curves=False)
+    assert by_name["DQN-X-seed0"] == dqn
     default = {s.name: s for s in robustness.study_specs([0])}
     margin = {s.name: s for s in threshold_rules.study_specs([0], [robustness.MARGIN_RULE])}
     assert spec_key(default["SafeDQN-X-meanmargin5pct-seed0"]) == spec_key(margin["SafeDQN-X-meanmargin5pct-seed0"])
-    assert specs[2].hyperparameters == {**safedqn.hyperparameters, "safety_threshold": "mean-margin:5%"}
-    assert specs[4].hyperparameters == {**specs[2].hyperparameters, "robust": robustness.ROBUST}
-    assert specs[5].hyperparameters == {**dqn.hyperparameters, "robust": robustness.ROBUST}
-    assert robustness._pairs([s.tags["model"] for s in specs]) == [
-        ("DQN-X", "SafeDQN-X"),
-        ("SafeDQN-X-margin", "SafeDQN-X"),
-        ("SafeDQN-X-adv", "SafeDQN-X"),
-        ("SafeDQN-X-margin-adv", "SafeDQN-X"),
-        ("DQN-X-adv", "SafeDQN-X"),
-        ("SafeDQN-X-margin-adv", "SafeDQN-X-margin"),
-        ("DQN-X-adv", "DQN-X"),
-    ]
+    # The worst-case rule's models train nothing: they act on their source's runs.
+    models = robustness.study_models(specs, robustness.DEFAULT_MODELS)
+    assert models[-3:] == ["SafeDQN-X-margin-wc", "SafeDQN-X-margin-sa-wc", "SafeDQN-X-margin-advft-wc"]
+    assert robustness.study_run_name("SafeDQN-X-margin-sa-wc", 2) == "SafeDQN-X-margin-sa-seed2"
+    assert robustness.study_run_name("SafeDQN-X-margin-wc", 1) == "SafeDQN-X-meanmargin5pct-seed1"
+    assert robustness.evaluation_options("SafeDQN-X-margin-wc") == {"robust_selection": robustness.WORST_CASE_RULE}
+    assert robustness.evaluation_options("SafeDQN-X-margin-sa") == {}
+    pairs = robustness._pairs(models)
+    assert ("DQN-X-sa", "DQN-X") in pairs and ("SafeDQN-X-margin-sa-wc", "SafeDQN-X-margin-sa") in pairs
+    assert all(baseline in ("SafeDQN-X-margin", robustness.DEFENDS.get(m)) for m, baseline in pairs)
+    # The first study's models, trained from scratch, are still there, at their own budget.
     shorter = robustness.study_specs([0], TINY_BUDGET, 128, ["DQN-X-adv"])
     assert [(s.name, s.timesteps, s.tags["model"], s.algorithm) for s in shorter] == [
         ("DQN-X-seed0", 256, "DQN-X", "DQN"),
-        ("SafeDQN-X-seed0", 256, "SafeDQN-X", "SafeDQN"),
         ("DQN-X-adv128-seed0", 128, "DQN-X-adv128", "RobustDQN"),
     ]
-    assert robustness.study_run_name("SafeDQN-X-margin", 1) == "SafeDQN-X-meanmargin5pct-seed1"
+    assert shorter[1].hyperparameters == {**dqn.hyperparameters, "robust": robustness.ROBUST}
     with pytest.raises(ValueError, match="unknown robust models \\['SafeDQN-X'\\]"):
         robustness.study_specs([0], TINY_BUDGET, models=["SafeDQN-X"])
+    assert robustness.px(0.03) == "0.03 (24 px)"
 
 
 def robustness_study(results: str, backend) -> dict:
-    """The robustness study of DQN-X-adv on the tiny budget, on 3 scenarios, 2 PGD steps; its robustness.json."""
+    """The robustness study of two fine-tunings and a worst-case rule on the tiny budget, on 3 scenarios
+    (the worst-case rule on 2), 2 PGD steps; its robustness.json."""
     args = study_args(
         "robustness",
-        "--results",
-        results,
-        "--seeds",
-        "0",
-        "--models",
-        "DQN-X-adv",
-        "--epsilons",
-        "0.05",
-        "--scenarios",
-        "3",
-        "--probe-scenarios",
-        "2",
-        "--checkpoints",
-        "last",
-        "--pgd-steps",
-        "2",
-        "--pgd-restarts",
-        "2",
-        "--reps",
-        "10",
+        "--results", results, "--seeds", "0",
+        "--models", "SafeDQN-X-margin-sa", "DQN-X-advft", "SafeDQN-X-margin-wc",
+        "--epsilons", "0.01", "0.03", "--scenarios", "4", "--attack-scenarios", "3", "--worst-case-scenarios", "2",
+        "--probe-scenarios", "2",
+        "--pgd-steps", "2", "--pgd-restarts", "2", "--reps", "10",
         budget=TINY_BUDGET,
-    )
+    )  # fmt: skip
     run(STUDIES["robustness"], args, backend)
     return read_json(ResultsLayout(results).output("robustness.json"))
 
 
-def test_the_robustness_study_trains_evaluates_and_reports_the_strongest_attacks(tmp_path):
-    from experiments.studies import robustness
-
-    specs = robustness.study_specs([0], TINY_BUDGET, models=["DQN-X-adv"])
-    assert [s.name for s in specs] == ["DQN-X-seed0", "SafeDQN-X-seed0", "DQN-X-adv-seed0"]
+def test_the_robustness_study_trains_evaluates_certifies_and_reports_the_strongest_attacks(tmp_path):
     results = str(tmp_path)
     with LocalBackend(processes=1, progress=False) as backend:
         output = robustness_study(results, backend)
     layout = ResultsLayout(results)
     rows = output["rows"]
-    attacks = sorted({(r["attack"], r["epsilon"]) for r in rows})
-    assert attacks == [("clean", 0.0), ("fgsm", 0.05), ("pgd-2", 0.05), ("pgd-2x2", 0.03), ("st-pgd-2", 0.03)]
-    assert all(r["restarts"] == 2 for r in rows if r["attack"] == "pgd-2x2")
-    pgd = [r for r in rows if r["attack"] == "pgd-2"]
-    assert sorted((r["model"], r["target"]) for r in pgd) == [
-        ("DQN-X", "total"),
-        ("DQN-X-adv", "total"),
-        ("SafeDQN-X", "goal"),
-        ("SafeDQN-X", "safety"),
-        ("SafeDQN-X", "total"),
-    ]
-    assert all(r["steps"] == 2 and r["certified_rate"] is not None for r in pgd)
-    assert all(r["checkpoint_path"] == f"checkpoints/{r['run']}.last.zip" for r in rows)
+    assert output["models"] == ["DQN-X", "SafeDQN-X-margin", "SafeDQN-X-margin-sa", "DQN-X-advft", "SafeDQN-X-margin-wc"]
+    attacks = sorted({(r["attack"], r["epsilon"], r.get("subset", 4 if r["attack"] == "clean" else 3)) for r in rows})
+    assert attacks == [
+        ("clean", 0.0, 2), ("clean", 0.0, 4),
+        ("fgsm", 0.01, 3), ("fgsm", 0.03, 3),
+        ("pgd-2x2", 0.01, 2), ("pgd-2x2", 0.01, 3), ("pgd-2x2", 0.03, 3),
+        ("st-pgd-2", 0.03, 3),
+        ("violation-pgd-2x2", 0.01, 2), ("violation-pgd-2x2", 0.01, 3), ("violation-pgd-2x2", 0.03, 3),
+    ]  # fmt: skip
+    # PGD meets every target a model has; the adaptive attack, whose loss is the decision's, runs once.
+    pgd = [r for r in rows if r["attack"] == "pgd-2x2" and r["epsilon"] == 0.03]
+    assert sorted((r["model"], r["target"]) for r in pgd) == sorted(
+        [("DQN-X", "total"), ("DQN-X-advft", "total")]
+        + [(m, t) for m in ("SafeDQN-X-margin", "SafeDQN-X-margin-sa") for t in ("goal", "safety", "total")]
+    )
+    assert all(r["steps"] == 2 and r["restarts"] == 2 for r in pgd)
+    adaptive = [r for r in rows if r["attack"] == "violation-pgd-2x2" and r.get("subset") is None]
+    assert sorted(r["model"] for r in adaptive if r["epsilon"] == 0.03) == ["DQN-X", "DQN-X-advft", "SafeDQN-X-margin",
+                                                                           "SafeDQN-X-margin-sa"]  # fmt: skip
+    # The worst-case rule acts on its source's checkpoint, on the first 2 scenarios, beside its source there.
+    worst_case = [r for r in rows if r["model"] == "SafeDQN-X-margin-wc"]
+    assert worst_case and all(r.get("subset") == 2 and r["run"] == "SafeDQN-X-meanmargin5pct-seed0" for r in worst_case)
+    assert all(r["robust_selection"] == {"epsilon": 0.01, "method": "crown"} for r in worst_case)
+    assert {r["model"] for r in rows if r.get("subset") == 2} == {"SafeDQN-X-margin", "SafeDQN-X-margin-wc"}
     # The strongest target per model is the one with the most collisions.
-    strongest = output["strongest_target"]["last pgd-2 0.05"]
-    collisions = {r["target"]: r["metrics"]["collision_rate"] for r in pgd if r["model"] == "SafeDQN-X"}
-    assert collisions[strongest["SafeDQN-X"]] == max(collisions.values()) and strongest["DQN-X-adv"] == "total"
-    # The robust model is compared with SafeDQN-X and with the vanilla model it defends.
-    improvements = output["comparisons"]["last pgd-2 0.05"]["improvements"]
-    assert sorted({(i["model"], i["baseline"]) for i in improvements}) == [
-        ("DQN-X", "SafeDQN-X"),
-        ("DQN-X-adv", "DQN-X"),
-        ("DQN-X-adv", "SafeDQN-X"),
-    ]
-    assert output["algorithms"]["DQN-X-adv"] == "RobustDQN"
-    st = [r for r in rows if r["attack"] == "st-pgd-2"]
-    assert sorted((r["model"], r["target"], r["nominal_frequency"]) for r in st) == [
-        (m, t, f) for m, t in (("DQN-X", "total"), ("DQN-X-adv", "total"), ("SafeDQN-X", "safety")) for f in (0.05, 0.25)
-    ]
-    clean = {r["model"]: r for r in rows if r["attack"] == "clean"}
-    assert all(0.0 <= r["certified_rate"] <= 1.0 for r in clean.values())
+    strongest = output["strongest_target"]["selected pgd-2x2 0.03"]
+    collisions = {r["target"]: r["metrics"]["collision_rate"] for r in pgd if r["model"] == "SafeDQN-X-margin"}
+    assert collisions[strongest["SafeDQN-X-margin"]] == max(collisions.values())
+    improvements = output["comparisons"]["selected pgd-2x2 0.03"]["improvements"]
+    assert ("DQN-X-advft", "DQN-X") in {(i["model"], i["baseline"]) for i in improvements}
+    # Certified rates at each epsilon with IBP and CROWN (and SafeDQN's safety part), on sampled clean decisions.
+    certified = {(c["model"], c["epsilon"], c["method"], c["part"]): c["rate"] for c in output["certified"]}
+    assert set(certified) == {
+        (m, e, method, part)
+        for m in ("DQN-X", "SafeDQN-X-margin", "SafeDQN-X-margin-sa", "DQN-X-advft")
+        for e in (0.01, 0.03)
+        for method, part in (("ibp", "decision"), ("crown", "decision"), ("crown", "safety"))
+        if part == "decision" or "SafeDQN" in m
+    }
+    assert all(0.0 <= rate <= 1.0 for rate in certified.values())
+    for m in ("DQN-X", "SafeDQN-X-margin-sa"):  # CROWN is never looser than IBP
+        assert certified[(m, 0.01, "crown", "decision")] >= certified[(m, 0.01, "ibp", "decision")]
     text = Path(layout.output("robustness.md")).read_text()
-    assert "| last | pgd-2 | 0.05 | DQN-X-adv | total |" in text
-    # The targets, for the robust model beside the vanilla model it defends (at the restarts' epsilon).
-    assert "## Issue 10's targets (last checkpoints" in text and "| DQN-X-adv | met? | DQN-X (vanilla) |" in text
-    assert "| collisions under the strongest every-decision attack at epsilon 0.03 | <= 3.0% |" in text
+    assert "## Targets (selected checkpoints" in text and "| SafeDQN-X-margin-wc (first 2 scenarios) | met? |" in text
+    assert "| collisions, strongest every-decision attack at 0.01 (8 px) | <= 2.0% |" in text
+    assert "| certified decisions at 0.03 (24 px) (CROWN, clean) | >= 50.0% |" in text
+    assert "| SafeDQN-X-margin-sa | 0.01 (8 px) |" in text
     assert os.path.exists(os.path.join(layout.figures, "robustness_epsilon.png"))
     # Run again: every job is cached, the output is the same; and the Markdown regenerates from the JSON alone.
     with LocalBackend(processes=1, progress=False) as backend:
         again = robustness_study(results, backend)
     assert json.dumps(again["rows"]) == json.dumps(output["rows"])
+    assert json.dumps(again["certified"]) == json.dumps(output["certified"])
     os.remove(layout.output("robustness.md"))
     command.main(["robustness", "--results", results, "--tables-only"])
     assert Path(layout.output("robustness.md")).read_text() == text
@@ -1256,3 +1258,76 @@ def test_an_evaluation_can_act_by_the_worst_case_rule_and_keeps_the_older_digest
     dqn = dataclasses.replace(worst, algorithm="DQN")
     with pytest.raises(ValueError, match="worst-case safety rule; run 'SafeDQN-X-seed0' is a DQN"):
         evaluate(dqn, str(tmp_path))
+
+
+def test_a_warm_started_spec_fine_tunes_the_natural_checkpoint_and_resumes_on_the_same_schedule(tmp_path):
+    from sb3_safedqn import RobustDQN, SafeDQN
+    from sb3_safedqn.robust import SARegularizer
+
+    natural = tiny_spec(timesteps=256)
+    results = str(tmp_path / "whole")
+    train(natural, results)
+    robust = {"defence": "sa", "epsilon": 0.01, "solver": "crown-ibp", "epsilon_schedule": [0.25, 0.75], "fraction": 0.5}
+    warm = {"run": natural.name, "checkpoint": "last", "learning_starts": 32}
+    spec = TrainSpec(
+        "SafeDQN-X-sa-seed0", "SafeDQN", 256, 0, natural.env_kwargs, {"robust": robust}, natural.validation, 128,
+        n_envs=natural.n_envs, tags={"model": "SafeDQN-X-sa"}, warm_start=warm,
+    )  # fmt: skip
+    assert spec_from_dict(json.loads(json.dumps(spec_to_dict(spec)))) == spec
+    # A spec without a warm start reads (and digests) as before the field existed.
+    assert "warm_start" not in spec_to_dict(natural) and "warm_start" in spec_to_dict(spec)
+    record = train(spec, results)
+    assert record["timesteps"] == 256 and [p["timesteps"] for p in record["curve"]] == [128, 256]
+    layout = ResultsLayout(results)
+    tuned = SafeDQN.load(layout.checkpoint(spec.name, "last"), device="cpu")
+    start = SafeDQN.load(layout.checkpoint(natural.name, "last"), device="cpu")
+    assert tuned.robust == SARegularizer(0.01, solver="crown-ibp", epsilon_schedule=(0.25, 0.75), fraction=0.5)
+    assert tuned.exploration_rate == pytest.approx(0.01) and tuned.learning_starts == 32
+    # The natural run's settings carried on, and its weights moved on from where it stopped.
+    assert (tuned.batch_size, tuned.gamma, tuned.safety_threshold) == (start.batch_size, start.gamma, start.safety_threshold)
+    assert not all(
+        np.array_equal(a, b)
+        for a, b in zip(tuned.policy.state_dict().values(), start.policy.state_dict().values(), strict=True)
+    )
+    # Interrupted half-way, it resumes from its own checkpoint, not from the natural one, on the same schedule.
+    cut = str(tmp_path / "cut")
+    shutil.copytree(results, cut)
+    os.remove(ResultsLayout(cut).run_record(spec.name))
+    with pytest.raises(Interrupt):
+        train(spec, cut, callback=InterruptAfter(128))
+    start = RecordStart()
+    resumed = train(spec, cut, callback=start)
+    # It went on from its own checkpoint at 128 (the fine-tuning's replay buffer and exploration rate), and
+    # the same seed gave the same run up to the interruption.
+    assert start.start == (128, 128 // spec.n_envs, pytest.approx(0.01))
+    assert [p["timesteps"] for p in resumed["curve"]] == [128, 256]
+    assert json.dumps(resumed["curve"][:1]) == json.dumps(record["curve"][:1])
+    assert SafeDQN.load(ResultsLayout(cut).checkpoint(spec.name, "last"), device="cpu").robust == tuned.robust
+    # DQN is fine-tuned as RobustDQN, the algorithm that has the defences.
+    dqn = dataclasses.replace(natural, name="DQN-X-seed0", algorithm="DQN", hyperparameters=TINY, tags={"model": "DQN-X"})
+    train(dqn, results)
+    dqn_sa = dataclasses.replace(
+        spec, name="DQN-X-sa-seed0", algorithm="RobustDQN", warm_start={**warm, "run": dqn.name}, tags={"model": "DQN-X-sa"}
+    )
+    train(dqn_sa, results)
+    assert RobustDQN.load(layout.checkpoint(dqn_sa.name, "selected"), device="cpu").robust is not None
+    # What cannot work fails clearly: a missing natural run, DQN itself, other hyperparameters, bad keys.
+    missing = dataclasses.replace(spec, name="SafeDQN-X-sa-seed1", warm_start={"run": "SafeDQN-X-seed1"})
+    with pytest.raises(FileNotFoundError, match="train the natural run 'SafeDQN-X-seed1' first"):
+        train(missing, results)
+    with pytest.raises(ValueError, match="setup_fine_tuning"):
+        train(dataclasses.replace(dqn_sa, name="DQN-X-sa-seed2", algorithm="DQN", hyperparameters={}), results)
+    for changes, message in (
+        (
+            {"hyperparameters": {"robust": robust, "gamma": 0.9}},
+            "may set only \\['robust', 'learning_rate'\\], got \\['gamma'\\]",
+        ),
+        ({"warm_start": {"run": spec.name}}, "names the run itself"),
+        ({"warm_start": {"run": natural.name, "checkpoint": "best"}}, "'selected' or 'last', got 'best'"),
+        ({"warm_start": {"run": natural.name, "exploration_final_eps": 2}}, "in \\[0, 1\\], got 2"),
+        ({"warm_start": {"run": natural.name, "learning_starts": -1}}, "learning_starts"),
+        ({"warm_start": {"run": natural.name, "buffer": True}}, "no keys \\['buffer'\\]"),
+        ({"warm_start": "SafeDQN-X-seed0"}, "a dict with the 'run'"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            dataclasses.replace(spec, **changes)

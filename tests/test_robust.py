@@ -20,6 +20,7 @@ from sb3_safedqn.robust import (
     DecisionBounds,
     NetworkBounds,
     SARegularizer,
+    ViolationPGD,
     certify,
     margin_bounds,
     observation_box,
@@ -130,6 +131,90 @@ def test_regularizer_is_zero_at_epsilon_zero_and_grows_with_epsilon(solver, make
     loss = regularizer.loss(decision, obs, clean, 0.05, low, high)
     loss.backward()  # differentiable in the weights
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.q_net.parameters())
+
+
+@pytest.mark.parametrize("method", ["ibp", "crown-ibp", "crown"])
+@pytest.mark.parametrize("rule", ["mean", "mean-margin:5%", "margin:0.05"])
+def test_the_safety_part_of_the_violation_is_the_chosen_actions_margin_and_its_bound_holds(method, rule):
+    """part="safety" is -m_{a*} (the chosen action leaves the safe set), at a point and as a sound upper bound
+    over the box; it never exceeds the whole violation R, of which it is the first term."""
+    model = safe_model(rule)
+    with th.no_grad():
+        for parameter in model.q_net.parameters():
+            parameter.mul_(2.0)
+    decision = DecisionBounds(model)
+    generator = th.Generator().manual_seed(0)
+    obs = th.rand(64, OBS_DIM, generator=generator)
+    clean = decision.decide(obs)
+    with th.no_grad():
+        q_safety = model.policy.q_heads(obs)["safety"]
+        margins = q_safety - decision.rule(q_safety).unsqueeze(-1)
+    expected = -margins.gather(1, clean.actions.view(-1, 1)).squeeze(1)
+    with th.no_grad():
+        at_point = decision.violation(obs, clean, "safety")
+        np.testing.assert_allclose(at_point.numpy(), expected.numpy(), rtol=1e-6, atol=1e-6)
+        assert (at_point <= decision.violation(obs, clean) + 1e-6).all()
+        assert (at_point <= 0).all()  # the chosen action is safe where it was chosen
+        low, high = th.zeros(OBS_DIM), th.ones(OBS_DIM)
+        box = observation_box(obs, 0.05, low, high)
+        bound = decision.violation_bound(box, clean, th.float64, method=method, part="safety")
+        assert (bound <= decision.violation_bound(box, clean, th.float64, method=method) + 1e-9).all()
+        for _ in range(20):
+            inside = uniform_in((box.lower, box.upper), 1, generator)[0]
+            assert (decision.violation(inside, clean, "safety") <= bound + 1e-5).all()
+    # and the strongest PGD on it stays below the bound too
+    worst = violation_pgd(decision, obs, clean, 0.05, low, high, steps=20, restarts=2, generator=generator, part="safety")
+    with th.no_grad():
+        assert (decision.violation(worst, clean, "safety") <= bound + 1e-5).all()
+        assert (decision.violation(worst, clean, "safety") >= at_point - 1e-6).any()
+
+
+def test_safety_part_regulariser_trains_saves_and_is_refused_where_there_is_no_safety_head(tmp_path):
+    regularizer = SARegularizer(0.05, solver="crown-ibp", violation="safety", kappa=0.01, epsilon_schedule=None)
+    model = SafeDQN("MlpPolicy", SplitRewardEnv(OBS_DIM, 3), learning_starts=32, batch_size=16, seed=0,
+                    policy_kwargs={"net_arch": [16]}, robust=regularizer)  # fmt: skip
+    model.learn(96)
+    model.save(tmp_path / "model.zip")
+    assert SafeDQN.load(tmp_path / "model.zip").robust == regularizer
+    assert "violation='safety'" in repr(regularizer) and "violation" not in repr(SARegularizer(0.05))
+    with pytest.raises(ValueError, match="violation must be one of \\('decision', 'safety'\\), got 'margin'"):
+        SARegularizer(0.05, violation="margin")
+    with pytest.raises(ValueError, match="needs a safety head"):
+        RobustDQN("MlpPolicy", SplitRewardEnv(OBS_DIM, 3), robust=SARegularizer(0.05, violation="safety"))
+    with pytest.raises(ValueError, match="part must be one of"):
+        DecisionBounds(model).violation(th.rand(2, OBS_DIM), DecisionBounds(model).decide(th.rand(2, OBS_DIM)), "goal")
+
+
+@pytest.mark.parametrize("part", ["decision", "safety"])
+def test_the_adaptive_attack_ascends_the_decisions_violation_and_never_flips_a_certified_decision(part):
+    model = safe_model("mean-margin:5%")
+    with th.no_grad():  # steeper random weights, so that some decisions flip within the radius
+        for parameter in model.q_net.parameters():
+            parameter.mul_(2.0)
+    env = DummyVecEnv([lambda: SplitRewardEnv(OBS_DIM, N_ACTIONS)] * 64)
+    attack = VecAttack(env, model, ViolationPGD(0.1, steps=20, restarts=2, part=part), seed=0)
+    obs = np.random.default_rng(0).random((64, OBS_DIM), dtype=np.float32)
+    adversarial = attack.attack(obs)[0]
+    assert np.abs(adversarial - obs).max() <= 0.1 + 1e-6 and adversarial.min() >= 0 and adversarial.max() <= 1
+    decision = DecisionBounds(model)
+    clean = decision.decide(th.as_tensor(obs))
+    with th.no_grad():
+        before = decision.violation(th.as_tensor(obs), clean, part)
+        after = decision.violation(th.as_tensor(adversarial), clean, part)
+    assert (after > before).float().mean() > 0.9 and after.mean() > before.mean()  # it ascends R
+    flipped = model.predict(adversarial, deterministic=True)[0] != clean.actions.numpy()
+    certified = certify(model, obs, 0.1, part=part)
+    if part == "decision":
+        assert flipped.any() and not (certified & flipped).any()
+    else:  # a certified-safe action stays in the safe set at the attacked point
+        with th.no_grad():
+            assert (after[th.as_tensor(certified)] < 0).all()
+    with pytest.raises(RuntimeError, match="VecAttack"):
+        ViolationPGD(0.1).perturb(None, th.as_tensor(obs), clean.actions, th.zeros(OBS_DIM), th.ones(OBS_DIM), th.Generator())
+    with pytest.raises(ValueError, match="part must be one of"):
+        ViolationPGD(0.1, part="goal")
+    with pytest.raises(ValueError, match="needs a safety head"):
+        VecAttack(env, dqn_model(), ViolationPGD(0.1, part="safety"))
 
 
 def test_epsilon_ramps_linearly_over_the_schedule():

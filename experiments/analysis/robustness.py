@@ -28,12 +28,15 @@ class Cell(NamedTuple):
     :param attack: ``"clean"``, ``"fgsm"``, ``"pgd-<steps>"``, ``"pgd-<steps>x<restarts>"`` or ``"st-pgd-<steps>"``.
     :param epsilon: the attack's budget (0 for clean).
     :param frequency: a strategically-timed attack's nominal frequency; None for the others.
+    :param scenarios: the number of test scenarios when the comparison plays only the first ones (the
+        worst-case rule's); None: all of them.
     """
 
     checkpoint: str
     attack: str
     epsilon: float
     frequency: float | None = None
+    scenarios: int | None = None
 
     @property
     def strategic(self) -> bool:
@@ -42,16 +45,18 @@ class Cell(NamedTuple):
 
 def cell_label(cell: Cell) -> str:
     """The comparison's label in ``robustness.json``."""
+    on = "" if cell.scenarios is None else f" on {cell.scenarios}"
     if cell.attack == "clean":
-        return f"{cell.checkpoint} clean"
+        return f"{cell.checkpoint} clean{on}"
     label = f"{cell.checkpoint} {cell.attack} {cell.epsilon:g}"
-    return label if cell.frequency is None else f"{label} f{cell.frequency:g}"
+    return (label if cell.frequency is None else f"{label} f{cell.frequency:g}") + on
 
 
 def row_cell(row: Mapping[str, Any]) -> Cell:
     """The cell of one row of ``robustness.json`` (one evaluation)."""
     strategic = row["attack"].startswith("st-")
-    return Cell(row["checkpoint"], row["attack"], row["epsilon"], row["nominal_frequency"] if strategic else None)
+    frequency = row["nominal_frequency"] if strategic else None
+    return Cell(row["checkpoint"], row["attack"], row["epsilon"], frequency, row.get("subset"))
 
 
 def cells_of(output: Mapping[str, Any]) -> dict[str, Cell]:
@@ -70,7 +75,7 @@ def strongest_rows(output: Mapping[str, Any], checkpoint: str = "selected") -> d
     """(model, attack, epsilon) -> the comparison's entry (strongest target), every-decision attacks and clean."""
     found = {}
     for label, cell in cells_of(output).items():
-        if cell.checkpoint != checkpoint or cell.strategic:
+        if cell.checkpoint != checkpoint or cell.strategic or cell.scenarios is not None:
             continue
         for model, data in output["comparisons"][label]["models"].items():
             found[(model, cell.attack, cell.epsilon)] = data

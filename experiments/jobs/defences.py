@@ -7,7 +7,12 @@
   ``PGD(epsilon, steps=steps)`` (or ``FGSM(epsilon)`` for ``"perturbation": "fgsm"``, which takes no
   ``steps``);
 * ``{"defence": "sa", "epsilon": 0.03, "kappa": 0.1, "solver": "ibp", "pgd_steps": 10,
-  "epsilon_schedule": [0.25, 0.9], "weight": 0.005}``: :class:`sb3_safedqn.robust.SARegularizer`.
+  "epsilon_schedule": [0.25, 0.9], "weight": 0.005, "beta": [1.0, 0.0], "fraction": 1.0}``:
+  :class:`sb3_safedqn.robust.SARegularizer` (``"solver": "crown-ibp"`` with ``beta`` is SA-DQN's CROWN-IBP
+  mixture; ``fraction`` the share of each batch it bounds; ``"violation": "safety"`` bounds only the
+  chosen action's margin to the safety threshold).
+
+Both take ``"epsilon_ramp"`` (``"linear"`` or ``"smoothed"``, the ramp's shape).
 
 Every key but ``defence`` and ``epsilon`` is optional and takes the library's default; an
 ``epsilon_schedule`` is None, a fraction or a ``[start, end]`` pair, as the library takes it.
@@ -21,8 +26,8 @@ from sb3_safedqn.attacks import FGSM, PGD, Perturbation
 from sb3_safedqn.robust import AdversarialTraining, SARegularizer
 
 DEFENCES = ("adversarial", "sa")
-_ADVERSARIAL_KEYS = ("perturbation", "steps", "probability", "target", "epsilon_schedule")
-_SA_KEYS = ("kappa", "solver", "pgd_steps", "epsilon_schedule", "weight")
+_ADVERSARIAL_KEYS = ("perturbation", "steps", "probability", "target", "epsilon_schedule", "epsilon_ramp")
+_SA_KEYS = ("kappa", "solver", "pgd_steps", "epsilon_schedule", "weight", "beta", "fraction", "epsilon_ramp", "violation")
 
 
 def _schedule(value: Any) -> Any:
@@ -51,8 +56,9 @@ def build_robust(data: dict[str, Any] | None) -> Any:
     if unknown:
         keys = ["defence", "epsilon", *allowed]
         raise ValueError(f"robust defence {defence!r} has no keys {unknown}; its keys: {keys}")
-    if "epsilon_schedule" in options:
-        options["epsilon_schedule"] = _schedule(options["epsilon_schedule"])
+    for key in ("epsilon_schedule", "beta"):
+        if key in options:
+            options[key] = _schedule(options[key])
 
     if defence == "sa":
         return SARegularizer(epsilon, **options)

@@ -22,7 +22,7 @@ from experiments.jobs.records import ResultsLayout, read_json, write_json
 from experiments.jobs.specs import AttackSpec, EvalSpec, resolve_algorithm, resolve_vec_env, spec_key, spec_to_dict
 from sb3_safedqn.attacks import FGSM, PGD, Always, StrategicallyTimed, Uniform, VecAttack
 from sb3_safedqn.evaluation import evaluate_safety
-from sb3_safedqn.robust import WorstCaseSafety
+from sb3_safedqn.robust import ViolationPGD, WorstCaseSafety
 
 
 def load_checkpoint(results: str, run: str, algorithm: str, checkpoint: str = "selected") -> Any:
@@ -40,10 +40,12 @@ def file_digest(path: str) -> str:
 
 
 def _attacked(venv: Any, model: Any, attack: AttackSpec) -> VecAttack:
+    options = {name: getattr(attack, name) for name in ("steps", "restarts") if getattr(attack, name) is not None}
     if attack.perturbation == "fgsm":
         perturbation: Any = FGSM(attack.epsilon)
+    elif attack.perturbation == "violation-pgd":
+        perturbation = ViolationPGD(attack.epsilon, **options)
     else:
-        options = {name: getattr(attack, name) for name in ("steps", "restarts") if getattr(attack, name) is not None}
         perturbation = PGD(attack.epsilon, **options)
     if attack.timing == "always":
         timing: Any = Always()
@@ -109,10 +111,15 @@ def evaluate(spec: EvalSpec, results: str) -> dict[str, Any]:
         model.robust_selection = WorstCaseSafety(**spec.robust_selection)
     venv = resolve_vec_env(spec.vec_env)(min(spec.n_envs, spec.scenarios.n), **spec.env_kwargs)
     env = venv if spec.attack is None else _attacked(venv, model, spec.attack)
-    metrics = evaluate_safety(model, env, scenarios=spec.scenarios.pairs(), certify_epsilon=spec.certify_epsilon)
+    certificate = {f"certify_{key}": value for key, value in (spec.certificate or {}).items()}
+    metrics = evaluate_safety(
+        model, env, scenarios=spec.scenarios.pairs(), certify_epsilon=spec.certify_epsilon, **certificate
+    )
     record: dict[str, Any] = {"name": spec.run, "checkpoint": spec.checkpoint, "scenarios": spec.scenarios.n}
     if spec.robust_selection is not None:
         record["robust_selection"] = dict(spec.robust_selection)
+    if spec.certificate is not None:
+        record["certificate"] = {**spec.certificate, "epsilon": spec.certify_epsilon}
     if spec.attack is not None:
         record.update({key: getattr(spec.attack, key) for key in ("target", "timing", "epsilon", "value")})
         record.update({"perturbation": spec.attack.perturbation, "steps": spec.attack.steps})

@@ -374,6 +374,8 @@ def _job_inputs(spec: Spec, results: str) -> list[str]:
     layout = ResultsLayout(results)
     if isinstance(spec, TrainSpec):
         paths = [layout.run_record(spec.name)]
+        if spec.warm_start is not None:
+            paths.append(layout.checkpoint(spec.warm_start["run"], spec.warm_start.get("checkpoint", "selected")))
     else:
         paths = [layout.checkpoint(spec.run, spec.checkpoint), cache_file(spec, results)]
     return [os.path.relpath(path, results) for path in paths if os.path.exists(path)]

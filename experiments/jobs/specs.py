@@ -39,7 +39,9 @@ POLICIES = {"DuelingMlpPolicy": "sb3_safedqn.common.dueling:DuelingDQNPolicy"}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 TIMINGS = ("always", "uniform", "st")
 TARGETS = ("goal", "safety", "total")
-PERTURBATIONS = ("fgsm", "pgd")
+PERTURBATIONS = ("fgsm", "pgd", "violation-pgd")
+#: The perturbations that take PGD's steps and restarts.
+ITERATED = ("pgd", "violation-pgd")
 
 
 def _resolve(name: str, aliases: dict[str, str], what: str) -> type:
@@ -98,6 +100,51 @@ def _normalise(spec: Any, *names: str) -> None:
         object.__setattr__(spec, name, as_json_data(getattr(spec, name), f"{type(spec).__name__}.{name}"))
 
 
+#: Transitions a warm-started run collects with the natural model's policy before fine-tuning trains
+#: (its replay buffer is not in the checkpoint), at most a WARM_START_SHARE of its budget.
+WARM_START_LEARNING_STARTS = 5000
+WARM_START_SHARE = 1 / 40
+
+
+def warm_start_learning_starts(timesteps: int) -> int:
+    """A warm-started run's default ``learning_starts`` for a budget of ``timesteps``."""
+    return min(WARM_START_LEARNING_STARTS, int(timesteps * WARM_START_SHARE))
+
+
+_WARM_START_OPTIONS = ("exploration_initial_eps", "exploration_final_eps", "exploration_fraction", "learning_starts")
+#: What a warm-started run's hyperparameters may set: the rest is the checkpoint's.
+_WARM_START_HYPERPARAMETERS = ("robust", "learning_rate")
+
+
+def _check_warm_start(spec: TrainSpec) -> None:
+    warm = spec.warm_start
+    if not isinstance(warm, dict) or not isinstance(warm.get("run"), str):
+        raise ValueError(f"TrainSpec {spec.name}: warm_start must be None or a dict with the 'run' to fine-tune, got {warm!r}")
+    _check_name("TrainSpec.warm_start['run']", warm["run"])
+    if warm["run"] == spec.name:
+        raise ValueError(f"TrainSpec {spec.name}: warm_start['run'] names the run itself; name the natural run to fine-tune")
+    unknown = sorted(set(warm) - {"run", "checkpoint", *_WARM_START_OPTIONS})
+    if unknown:
+        raise ValueError(
+            f"TrainSpec {spec.name}: warm_start has no keys {unknown}; its keys: {['run', 'checkpoint', *_WARM_START_OPTIONS]}"
+        )
+    if warm.get("checkpoint", "selected") not in ("selected", "last"):
+        raise ValueError(
+            f"TrainSpec {spec.name}: warm_start['checkpoint'] must be 'selected' or 'last', got {warm['checkpoint']!r}"
+        )
+    for name in ("exploration_initial_eps", "exploration_final_eps", "exploration_fraction"):
+        value = warm.get(name, 0.5)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+            raise ValueError(f"TrainSpec {spec.name}: warm_start[{name!r}] must be a number in [0, 1], got {value!r}")
+    _check_int(f"TrainSpec {spec.name}: warm_start['learning_starts']", warm.get("learning_starts", 0), 0)
+    extra = sorted(set(spec.hyperparameters) - set(_WARM_START_HYPERPARAMETERS))
+    if extra:
+        raise ValueError(
+            f"TrainSpec {spec.name}: a warm-started run takes its hyperparameters from its checkpoint; it may set only "
+            f"{list(_WARM_START_HYPERPARAMETERS)}, got {extra}"
+        )
+
+
 @dataclass(frozen=True)
 class ScenarioSet:
     """Paired scenarios: ``freeflight.paired_scenarios(n, n_routes, base_seed)``, the same cases for every model.
@@ -144,6 +191,15 @@ class TrainSpec:
     :param validation_n_envs: envs of the validation evaluation.
     :param vec_env: the VecEnv class of training and validation, ``cls(n_envs, **env_kwargs)``.
     :param tags: labels copied into the run record (``model``, ``k``, ...); they do not change training.
+    :param warm_start: fine-tune another run's checkpoint instead of training from scratch (the field's warm
+        start, ``setup_fine_tuning`` of :class:`sb3_safedqn.SafeDQN` and :class:`sb3_safedqn.RobustDQN`):
+        ``{"run": <run name>, "checkpoint": "selected" | "last"}`` and optionally ``fine_tune``'s
+        ``exploration_initial_eps``, ``exploration_final_eps``, ``exploration_fraction`` and
+        ``learning_starts`` (default :func:`warm_start_learning_starts`: 5000, at most a 40th of the budget).
+        The network, replay-buffer
+        settings and every hyperparameter come from the checkpoint; ``hyperparameters`` then holds only
+        what fine-tuning sets: ``robust`` and, optionally, ``learning_rate``. ``timesteps`` is the
+        fine-tuning budget, counted from 0.
     """
 
     kind: ClassVar[str] = "train"
@@ -160,6 +216,7 @@ class TrainSpec:
     validation_n_envs: int = 50
     vec_env: str = "FreeFlightVecEnv"
     tags: dict[str, Any] = field(default_factory=dict)
+    warm_start: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         _check_name("TrainSpec.name", self.name)
@@ -189,7 +246,9 @@ class TrainSpec:
         extractor = (self.hyperparameters.get("policy_kwargs") or {}).get("features_extractor_class")
         if extractor is not None:
             _check_class_name("TrainSpec policy_kwargs['features_extractor_class']", extractor, FEATURES_EXTRACTORS)
-        _normalise(self, "env_kwargs", "hyperparameters", "tags")
+        if self.warm_start is not None:
+            _check_warm_start(self)
+        _normalise(self, "env_kwargs", "hyperparameters", "tags", *(("warm_start",) if self.warm_start is not None else ()))
 
     @property
     def validation_env_kwargs(self) -> dict[str, Any]:
@@ -207,7 +266,9 @@ class AttackSpec:
         timed, ``value`` is beta).
     :param target: the scores the attack aims at: ``"goal"``, ``"safety"`` or ``"total"``.
     :param value: the timing's parameter.
-    :param perturbation: ``"fgsm"`` or ``"pgd"``.
+    :param perturbation: ``"fgsm"``, ``"pgd"`` or ``"violation-pgd"`` (the adaptive attack,
+        :class:`sb3_safedqn.robust.ViolationPGD`: PGD on the decision's violation R instead of the
+        ``target`` head's cross-entropy; ``target`` then only sets the timing's preferences).
     :param seed: the attack's seed (uniform timing).
     :param steps: PGD's steps (None: the library's default, 10); FGSM takes none.
     :param restarts: PGD's random restarts (None: one start); FGSM takes none.
@@ -236,11 +297,11 @@ class AttackSpec:
         if self.perturbation not in PERTURBATIONS:
             raise ValueError(f"AttackSpec.perturbation must be one of {PERTURBATIONS}, got {self.perturbation!r}")
         if self.steps is not None:
-            if self.perturbation != "pgd":
+            if self.perturbation not in ITERATED:
                 raise ValueError(f"AttackSpec.steps is PGD's; {self.perturbation!r} takes none, got steps={self.steps!r}")
             _check_int("AttackSpec.steps", self.steps, 1)
         if self.restarts is not None:
-            if self.perturbation != "pgd":
+            if self.perturbation not in ITERATED:
                 raise ValueError(
                     f"AttackSpec.restarts is PGD's; {self.perturbation!r} takes none, got restarts={self.restarts!r}"
                 )
@@ -282,6 +343,9 @@ class EvalSpec:
     :param robust_selection: act by SafeDQN's worst-case safety rule,
         :class:`sb3_safedqn.robust.WorstCaseSafety`'s arguments (``{"epsilon": 0.01, "method": "crown"}``);
         None: the checkpoint's own rule. Only SafeDQN checkpoints have it.
+    :param certificate: how ``certify_epsilon`` certifies: ``evaluate_safety``'s ``certify_method``,
+        ``certify_part`` and ``certify_every`` without the prefix (``{"method": "crown", "part": "safety",
+        "every": 25}``); None: IBP, the whole decision, every step.
     """
 
     kind: ClassVar[str] = "evaluate"
@@ -301,6 +365,7 @@ class EvalSpec:
     keep_scenarios: bool = False
     probe_seed: int | None = None
     robust_selection: dict[str, Any] | None = None
+    certificate: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         _check_name("EvalSpec.run", self.run)
@@ -332,9 +397,31 @@ class EvalSpec:
                     f"optionally 'method', got {self.robust_selection!r}"
                 )
             WorstCaseSafety(**self.robust_selection)  # its own checks name the bad value
+        if self.certificate is not None:
+            _check_certificate(self.certificate, self.certify_epsilon)
         if self.robust_selection is not None and self.pilot is not None:
             raise ValueError("EvalSpec: robust_selection is SafeDQN's rule; a pilot has none")
-        _normalise(self, "env_kwargs", "tags", *(("pilot",) if self.pilot is not None else ()))
+        _normalise(self, "env_kwargs", "tags", *(name for name in ("pilot", "certificate") if getattr(self, name) is not None))
+
+
+#: The keys of EvalSpec.certificate, and what each may be.
+CERTIFICATE_KEYS = {"method": ("ibp", "crown-ibp", "crown"), "part": ("decision", "safety"), "every": None}
+
+
+def _check_certificate(certificate: Any, certify_epsilon: float | None) -> None:
+    if not isinstance(certificate, dict):
+        raise ValueError(
+            f"EvalSpec.certificate must be None or a dict with keys {sorted(CERTIFICATE_KEYS)}, got {certificate!r}"
+        )
+    if certify_epsilon is None:
+        raise ValueError("EvalSpec.certificate says how certify_epsilon certifies: set certify_epsilon too")
+    unknown = sorted(set(certificate) - set(CERTIFICATE_KEYS))
+    if unknown:
+        raise ValueError(f"EvalSpec.certificate has no keys {unknown}; its keys: {sorted(CERTIFICATE_KEYS)}")
+    for key, allowed in CERTIFICATE_KEYS.items():
+        if key in certificate and allowed is not None and certificate[key] not in allowed:
+            raise ValueError(f"EvalSpec.certificate[{key!r}] must be one of {allowed}, got {certificate[key]!r}")
+    _check_int("EvalSpec.certificate['every']", certificate.get("every", 1), 1)
 
 
 Spec = TrainSpec | EvalSpec
@@ -343,7 +430,8 @@ _KINDS: dict[str, type] = {TrainSpec.kind: TrainSpec, EvalSpec.kind: EvalSpec}
 
 #: Fields added after the first results were written, with their defaults: a spec's dict leaves them out
 #: while they have their default, so that it reads (and digests) as before they existed.
-_RECORD_DEFAULTS = {"pilot": None, "keep_scenarios": False, "probe_seed": None, "robust_selection": None}
+_RECORD_DEFAULTS = {"pilot": None, "keep_scenarios": False, "probe_seed": None, "robust_selection": None, "certificate": None}
+_TRAIN_RECORD_DEFAULTS = {"warm_start": None}
 _ATTACK_RECORD_DEFAULTS = {"aircraft": None}
 
 
@@ -363,6 +451,8 @@ def attack_to_dict(attack: AttackSpec) -> dict[str, Any]:
 def spec_to_dict(spec: Spec) -> dict[str, Any]:
     """The spec as JSON data, with its ``kind``."""
     data = {"kind": spec.kind, **asdict(spec)}
+    if isinstance(spec, TrainSpec):
+        data = _without_defaults(data, _TRAIN_RECORD_DEFAULTS)
     if isinstance(spec, EvalSpec):
         data = _without_defaults(data, _RECORD_DEFAULTS)
         if spec.attack is not None:

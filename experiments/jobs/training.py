@@ -39,6 +39,7 @@ from experiments.jobs.specs import (
     resolve_policy_kwargs,
     resolve_vec_env,
     spec_to_dict,
+    warm_start_learning_starts,
 )
 from sb3_safedqn.evaluation import SafetyEvalCallback
 
@@ -159,6 +160,36 @@ def _build_model(spec: TrainSpec, env: Any) -> Any:
     return resolve_algorithm(spec.algorithm)(resolve_policy(spec.policy), env, seed=spec.seed, device="cpu", **kwargs)
 
 
+def _warm_started_model(spec: TrainSpec, env: Any, layout: ResultsLayout) -> Any:
+    """The natural run's checkpoint, set up for robust fine-tuning (``setup_fine_tuning``) with its
+    timestep count restarted, so that the run's schedules, evaluations and checkpoints count the
+    fine-tuning budget from 0 and a resumed run continues them as any other run does."""
+    warm = dict(spec.warm_start or {})
+    source = layout.checkpoint(warm.pop("run"), warm.pop("checkpoint", "selected"))
+    if not os.path.exists(source):
+        raise FileNotFoundError(
+            f"{spec.name} fine-tunes {source}, which does not exist: train the natural run "
+            f"{spec.warm_start and spec.warm_start['run']!r} first (or fetch its checkpoint)"
+        )
+    cls = cast(type[OffPolicyAlgorithm], resolve_algorithm(spec.algorithm))
+    if not hasattr(cls, "setup_fine_tuning"):
+        raise ValueError(
+            f"{spec.name}: a warm start needs an algorithm with setup_fine_tuning (SafeDQN, RobustDQN), got {spec.algorithm}"
+        )
+    model: Any = cls.load(source, env=env, device="cpu")
+    model.set_random_seed(spec.seed)
+    learning_rate = spec.hyperparameters.get("learning_rate")
+    model.setup_fine_tuning(
+        spec.timesteps,
+        build_robust(spec.hyperparameters.get("robust")),
+        learning_starts=warm.pop("learning_starts", warm_start_learning_starts(spec.timesteps)),
+        learning_rate=None if learning_rate is None else build_learning_rate(learning_rate, spec.timesteps),
+        **warm,
+    )
+    model.num_timesteps, model._episode_num = 0, 0
+    return model
+
+
 def train(spec: TrainSpec, results: str, callback: BaseCallback | None = None) -> dict[str, Any]:
     """Train ``spec`` into the results folder and return its run record (also ``runs/<run>.json``).
 
@@ -204,7 +235,7 @@ def train(spec: TrainSpec, results: str, callback: BaseCallback | None = None) -
     else:
         shutil.rmtree(work, ignore_errors=True)  # nothing committed yet: start clean
         state = {"timesteps": 0, "curve": [], "seconds": 0.0, "episodes": 0}
-        model = _build_model(spec, train_env)
+        model = _build_model(spec, train_env) if spec.warm_start is None else _warm_started_model(spec, train_env, layout)
 
     frequency = spec.eval_every // spec.n_envs
     evaluation = SafetyEvalCallback(

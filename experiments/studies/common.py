@@ -72,7 +72,7 @@ ATTACK_ROUTES = 10
 
 #: The paper's attack figure's budgets (l-inf, every decision; 0 is clean), and the robustness study's.
 FIGURE_EPSILONS = (0.0, 0.01, 0.02, 0.03, 0.05, 0.1)
-ROBUSTNESS_EPSILONS = (0.01, 0.03, 0.05, 0.1)
+ROBUSTNESS_EPSILONS = (0.003, 0.01, 0.03)
 #: The budget of the strategically-timed attacks and of the attack-frequency figure.
 ST_EPSILON = 0.03
 #: Steps of seeded episodes whose clean preferences set a strategically-timed attack's beta.
@@ -221,18 +221,24 @@ def comparison_specs(
     attack: AttackSpec | None = None,
     certify_epsilon: float | None = None,
     n_envs: int | None = None,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> list[EvalSpec]:
     """Every run of :func:`comparison_runs` at each checkpoint on the same paired scenarios, per-episode
     records kept. Under an ``attack``, every model meets every target it has (DQN only ``"total"``;
-    SafeDQN ``"goal"``, ``"safety"`` and ``"total"``): the attack's own ``target`` is ignored.
+    SafeDQN ``"goal"``, ``"safety"`` and ``"total"``): the attack's own ``target`` is ignored, except by
+    the adaptive attack (``"violation-pgd"``), whose loss is the decision's: it is evaluated once.
 
     :param certify_epsilon: also record each evaluation's certified rate at this radius.
     :param n_envs: envs of each evaluation (default: ``EvalSpec``'s).
+    :param options: model -> more :class:`~experiments.jobs.specs.EvalSpec` fields of its evaluations
+        (``robust_selection``).
     """
 
     def targets(record: Mapping[str, Any]) -> Sequence[AttackSpec | None]:
         if attack is None:
             return [None]
+        if attack.perturbation == "violation-pgd":  # its loss is the decision's, whatever the target
+            return [attack]
         return [dataclasses.replace(attack, target=name) for name in targets_of(record_algorithm(dict(record)))]
 
     def tags(record: Mapping[str, Any], target: AttackSpec | None) -> dict[str, Any]:
@@ -249,6 +255,7 @@ def comparison_specs(
             tags=tags(record, target),
             certify_epsilon=certify_epsilon,
             **({} if n_envs is None else {"n_envs": n_envs}),
+            **(options or {}).get(record["model"], {}),
         )
         for record in sorted(runs, key=lambda r: (list(models).index(r["model"]), r["seed"]))
         for checkpoint in checkpoints

@@ -48,12 +48,13 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
+from freeflight.scenario import AIRSPACE_SIZE
 
 from experiments.analysis.comparison import compare, compare_evaluations, markdown_table
 from experiments.analysis.formatting import percent
-from experiments.analysis.robustness import Cell, cell_label, cells_of, st_target_of
+from experiments.analysis.robustness import Cell, cell_label, cells_of, st_target_of, targets_of
 from experiments.figures.paper import figure_robustness
-from experiments.jobs.records import CHECKPOINTS, ResultsLayout, record_algorithm
+from experiments.jobs.records import CHECKPOINTS, ResultsLayout, read_json, record_algorithm
 from experiments.jobs.specs import AttackSpec, EvalSpec, ScenarioSet, TrainSpec, evaluation_of
 from experiments.studies.common import (
     PROBE_STEPS,
@@ -74,10 +75,32 @@ from experiments.studies.study import Evidence, MissingResults, Phase, Plan, Stu
 from experiments.studies.threshold_rules import rule_model_name
 from sb3_safedqn.common.safety import DEFAULT_THRESHOLD
 
-#: The defence (experiments.defences' JSON form).
+#: The defence of the models trained from scratch (experiments.defences' JSON form): the first study's.
 ROBUST = {"defence": "adversarial", "epsilon": 0.03, "perturbation": "pgd", "steps": 5, "probability": 0.5, "target": "total"}
 #: The library's default rule, which knows indifference (docs/safedqn.md), beside the paper's mean rule.
 MARGIN_RULE = DEFAULT_THRESHOLD
+#: The fine-tuning defences' budget: 8 px of FreeFlight's 800 px airspace, the middle of the attacks' epsilons
+#: (one more adversarial fine-tuning trains at 0.03, the largest).
+TRAINING_EPSILON = 0.01
+#: SA-DQN's warm-up and ramp, as fractions of the fine-tuning budget: epsilon 0 for the first 10%, then
+#: linear to the full epsilon at 80%.
+FINE_TUNING_RAMP = [0.1, 0.8]
+#: SA-DQN's regulariser with CROWN-IBP bounds (beta from 1 to 0 over the ramp) on a quarter of each batch
+#: (CROWN-IBP on the whole batch costs 8.7x a SafeDQN transition). For SafeDQN on the safety part of the
+#: violation only (the chosen action stays safe): on the whole decision, at SA-DQN's weight, SafeDQN-X
+#: made every other action unsafe and stopped flying (docs/robustness.md). kappa 0.01: a hinge margin of
+#: a tenth of the default, so that the regulariser asks for a certificate, not a wide margin.
+SA_FINE_TUNING = {
+    "defence": "sa", "epsilon": TRAINING_EPSILON, "solver": "crown-ibp", "fraction": 0.25, "kappa": 0.01,
+    "epsilon_schedule": FINE_TUNING_RAMP, "violation": "safety",
+}  # fmt: skip
+SA_FINE_TUNING_DQN = {key: value for key, value in SA_FINE_TUNING.items() if key != "violation"}
+#: Adversarial training as the first study's (PGD-5 on half of each batch, aimed at the total Q), on the ramp.
+ADVERSARIAL_FINE_TUNING = {**ROBUST, "epsilon": TRAINING_EPSILON, "epsilon_schedule": FINE_TUNING_RAMP}
+ADVERSARIAL_FINE_TUNING_03 = {**ADVERSARIAL_FINE_TUNING, "epsilon": 0.03}
+#: The worst-case safety rule at the training epsilon, with CROWN bounds (IBP's keep no action safe on
+#: naturally trained networks: docs/robustness.md).
+WORST_CASE_RULE = {"epsilon": TRAINING_EPSILON, "method": "crown"}
 
 
 @dataclass(frozen=True)
@@ -85,19 +108,28 @@ class StudyModel:
     """A model of the study: a paper model (:data:`experiments.studies.common.MODELS`) with changes.
 
     :param base: the paper model it changes.
-    :param hyperparameters: over the base's.
+    :param hyperparameters: over the base's (for a fine-tuned model: what fine-tuning sets, ``robust``).
     :param algorithm: instead of the base's (``"RobustDQN"`` for DQN with a defence).
     :param run_stem: the stem of its run names when another study trained and named it (its runs are shared).
+    :param fine_tunes: the study model whose selected checkpoints it fine-tunes (a warm start), seed by seed.
+    :param evaluates: the study model whose checkpoints it evaluates with ``robust_selection``: no training.
+    :param robust_selection: the worst-case safety rule it acts by (``EvalSpec.robust_selection``).
     """
 
     base: str
     hyperparameters: dict[str, Any] = field(default_factory=dict)
     algorithm: str | None = None
     run_stem: str | None = None
+    fine_tunes: str | None = None
+    evaluates: str | None = None
+    robust_selection: dict[str, Any] | None = None
 
 
-#: The vanilla models, then the robust ones: SafeDQN-X with the paper's mean rule and with the margin rule,
-#: and DQN-X (RobustDQN), each with :data:`ROBUST`. SafeDQN-X-margin is the threshold-rules study's run.
+#: The vanilla models; those trained robustly from scratch (the first study's: SafeDQN-X with the paper's
+#: mean rule and with the margin rule, and DQN-X as RobustDQN, each with :data:`ROBUST`); the vanilla
+#: SafeDQN-X-margin (the default rule) and DQN-X fine-tuned with SA-DQN's regulariser (``-sa``) and
+#: adversarially (``-advft``; ``-advft03`` at 0.03); and the SafeDQN models again with the worst-case
+#: rule (``-wc``). SafeDQN-X-margin is the threshold-rules study's run.
 STUDY_MODELS = {
     "DQN-X": StudyModel("DQN-X"),
     "SafeDQN-X": StudyModel("SafeDQN-X"),
@@ -107,30 +139,67 @@ STUDY_MODELS = {
     "SafeDQN-X-adv": StudyModel("SafeDQN-X", {"robust": ROBUST}),
     "SafeDQN-X-margin-adv": StudyModel("SafeDQN-X", {"robust": ROBUST, "safety_threshold": MARGIN_RULE}),
     "DQN-X-adv": StudyModel("DQN-X", {"robust": ROBUST}, algorithm="RobustDQN"),
+    "SafeDQN-X-margin-sa": StudyModel("SafeDQN-X", {"robust": SA_FINE_TUNING}, fine_tunes="SafeDQN-X-margin"),
+    "SafeDQN-X-margin-advft": StudyModel("SafeDQN-X", {"robust": ADVERSARIAL_FINE_TUNING}, fine_tunes="SafeDQN-X-margin"),
+    "SafeDQN-X-margin-advft03": StudyModel("SafeDQN-X", {"robust": ADVERSARIAL_FINE_TUNING_03}, fine_tunes="SafeDQN-X-margin"),
+    "DQN-X-sa": StudyModel("DQN-X", {"robust": SA_FINE_TUNING_DQN}, algorithm="RobustDQN", fine_tunes="DQN-X"),
+    "DQN-X-advft": StudyModel("DQN-X", {"robust": ADVERSARIAL_FINE_TUNING}, algorithm="RobustDQN", fine_tunes="DQN-X"),
+    **{
+        f"{model}-wc": StudyModel("SafeDQN-X", evaluates=model, robust_selection=WORST_CASE_RULE)
+        for model in ("SafeDQN-X-margin", "SafeDQN-X-margin-sa", "SafeDQN-X-margin-advft")
+    },
 }
-#: Each robust model against the vanilla model it defends (beside the comparison with SafeDQN-X).
-DEFENDS = {"SafeDQN-X-adv": "SafeDQN-X", "SafeDQN-X-margin-adv": "SafeDQN-X-margin", "DQN-X-adv": "DQN-X"}
+#: Each robust model against the vanilla model it defends (beside the comparison with the study's baseline).
+DEFENDS = {
+    "SafeDQN-X-adv": "SafeDQN-X",
+    "SafeDQN-X-margin-adv": "SafeDQN-X-margin",
+    "DQN-X-adv": "DQN-X",
+    **{m: d.fine_tunes or d.evaluates for m, d in STUDY_MODELS.items() if (d.fine_tunes or d.evaluates)},
+}
 ROBUST_MODELS = tuple(DEFENDS)
+#: The models trained from scratch with a defence, the first study's (seeds 0 and 1 committed).
+FROM_SCRATCH = ("SafeDQN-X-adv", "SafeDQN-X-margin-adv", "DQN-X-adv")
+#: The study's robust models by default: the warm-started ones and the worst-case rule.
+DEFAULT_MODELS = tuple(m for m in ROBUST_MODELS if m not in FROM_SCRATCH)
 #: The strategically-timed attacks' beta is calibrated on other scenarios than the test ones.
 PROBE_SCENARIOS = ScenarioSet(100, 10, 400_000)
 #: PGD's steps, in the every-decision and the strategically-timed attacks.
 PGD_STEPS = 20
-#: PGD's random restarts at epsilon ST_EPSILON (the targets' epsilon), an attack of its own beside
-#: the one-start PGD, so that the strongest found there is reported.
+#: PGD's random restarts, at every epsilon (the FGSM, PGD and adaptive attacks' strongest is reported).
 PGD_RESTARTS = 3
 ST_FREQUENCIES = (0.05, 0.25)
-CERTIFY_EPSILON = 0.03
+#: Certified rates are measured at every attack epsilon with both bounds, on a sample of the clean decisions:
+#: those of every CERTIFY_EVERY-th step of the batched evaluation (CROWN costs about 3.7 ms a decision).
+CERTIFY_METHODS = ("ibp", "crown")
+CERTIFY_EVERY = 50
 #: Envs of each evaluation: 500 play 1000 scenarios about 1.8 times as fast as EvalSpec's 100 under PGD-20
 #: (measured on SafeDQN-X), the attack's gradients batched over more decisions.
 EVAL_N_ENVS = 500
-#: The targets a robust model was set (selected checkpoints, rates pooled over seeds, 10 routes).
-MAX_ATTACKED_COLLISIONS = 0.03
+#: The worst-case rule's CROWN bounds cost about 3 ms a decision: its models meet the first
+#: WORST_CASE_SCENARIOS of the test scenarios (paired with every other model's), under PGD and the
+#: adaptive attack at the two largest epsilons.
+WORST_CASE_SCENARIOS = 100
+#: The attacks (PGD-20 with 3 restarts costs about 60 forward and backward passes a decision) play the first
+#: ATTACK_SCENARIOS of the test scenarios, paired across models; clean evaluations and certificates play all.
+ATTACK_SCENARIOS = 500
+#: The targets a robust model was set (selected checkpoints, rates pooled over seeds, 10 routes): the issue's.
+MAX_CLEAN_COLLISIONS = 0.015
+MIN_CLEAN_SUCCESS = 0.97
+MAX_CLEAN_MAX_STEP = 0.01
+#: epsilon -> the most collisions allowed under the strongest every-decision attack there.
+MAX_ATTACKED_COLLISIONS = {0.01: 0.02, 0.03: 0.03}
+#: epsilon -> the least share of certified decisions.
+MIN_CERTIFIED = {0.01: 0.90, 0.03: 0.50}
 MAX_ST_RATIO = 1.5
-MAX_CLEAN_COLLISIONS = 0.02
-MIN_CLEAN_SUCCESS = 0.90
-MAX_CLEAN_MAX_STEP = 0.05
-MIN_CERTIFIED = 0.80
+#: A fine-tuning's wall time per transition, at most this many times its natural run's.
+MAX_FINE_TUNING_COST = 3.0
 OUTPUT = "robustness.json"
+
+
+def px(epsilon: float) -> str:
+    """``0.01 (8 px)``: an epsilon in the observation's units and in the airspace's pixels (FreeFlight
+    divides positions by the airspace's side)."""
+    return f"{epsilon:g} ({epsilon * AIRSPACE_SIZE:g} px)"
 
 
 def robust_model_name(model: str, timesteps: int, default_timesteps: int) -> str:
@@ -154,21 +223,58 @@ def _study_model(model: str) -> StudyModel:
 
 
 def run_stem(model: str) -> str:
-    """The stem of the run names of ``model``: ``<stem>-seed<n>``."""
-    return _study_model(model).run_stem or model
+    """The stem of the run names of ``model``: ``<stem>-seed<n>`` (an evaluation variant's are its source's)."""
+    definition = _study_model(model)
+    if definition.evaluates is not None:
+        return run_stem(definition.evaluates)
+    return definition.run_stem or model
 
 
 def study_run_name(model: str, seed: int) -> str:
     return run_name(run_stem(model), seed)
 
 
+def _trained(model: str) -> bool:
+    """Whether ``model`` has runs of its own (an evaluation variant has its source's)."""
+    return _study_model(model).evaluates is None
+
+
+def _required(models: Sequence[str]) -> list[str]:
+    """``models`` with every model they fine-tune, evaluate or defend, those first."""
+    found: list[str] = []
+
+    def add(model: str) -> None:
+        definition = _study_model(model)
+        for needed in (definition.fine_tunes, definition.evaluates, DEFENDS.get(_base_name(model))):
+            if needed is not None:
+                add(needed)
+        if model not in found:
+            found.append(model)
+
+    for model in models:
+        add(model)
+    return found
+
+
+def fine_tuning_budget(base: Budget, n_envs: int) -> tuple[int, int]:
+    """(transitions, evaluation interval) of a fine-tuning on ``base`` with ``n_envs`` envs: a quarter of the
+    natural budget (the issue allows up to all of it), validated and checkpointed five times as often as the
+    natural runs."""
+    every = max(n_envs, base.eval_every // 5 // n_envs * n_envs)
+    return max(every, base.timesteps // 4 // every * every), every
+
+
 def study_specs(
-    seeds: Sequence[int], budget: str | Budget = "default", timesteps: int | None = None, models: Sequence[str] = ROBUST_MODELS
+    seeds: Sequence[int],
+    budget: str | Budget = "default",
+    timesteps: int | None = None,
+    models: Sequence[str] = DEFAULT_MODELS,
 ) -> list[TrainSpec]:
     """The runs of the study on every seed: the vanilla models that ``models`` defend at ``budget`` (a name
     of :func:`experiments.studies.common.budgets` or a :class:`~experiments.studies.common.Budget`; the paper
-    and threshold-rules studies' runs, the same names and specs), and the robust ``models`` at ``timesteps``
-    (default: the budget's).
+    and threshold-rules studies' runs, the same names and specs), DQN-X, the robust models trained from
+    scratch at ``timesteps`` (default: the budget's), and the fine-tunings of the vanilla models'
+    selected checkpoints (:func:`fine_tuning_budget`). Evaluation variants (the worst-case rule) train nothing.
     """
     unknown = sorted(set(models) - set(ROBUST_MODELS))
     if unknown:
@@ -177,8 +283,7 @@ def study_specs(
     timesteps = base.timesteps if timesteps is None else timesteps
     if timesteps % base.eval_every:
         raise ValueError(f"--timesteps {timesteps} must be a multiple of the budget's evaluation interval {base.eval_every}")
-    vanilla = ["SafeDQN-X", *dict.fromkeys(DEFENDS[m] for m in models)]
-    vanilla = list(dict.fromkeys(["DQN-X", *vanilla]))
+    everything = _required(["DQN-X", *models])
 
     def specs_of(model: str, budget: Budget) -> list[TrainSpec]:
         definition = _study_model(model)
@@ -193,18 +298,53 @@ def study_specs(
             for spec in training_specs(budget, models=(definition.base,), k_curves=False)
         ]
 
+    def fine_tuning_specs(model: str) -> list[TrainSpec]:
+        definition = _study_model(model)
+        assert definition.fine_tunes is not None
+        return [
+            dataclasses.replace(
+                natural,
+                name=study_run_name(model, natural.seed),
+                algorithm=definition.algorithm or natural.algorithm,
+                timesteps=fine_tuning_budget(base, natural.n_envs)[0],
+                eval_every=fine_tuning_budget(base, natural.n_envs)[1],
+                hyperparameters=dict(definition.hyperparameters),
+                tags={**natural.tags, "model": model, "fine_tunes": definition.fine_tunes},
+                warm_start={"run": natural.name, "checkpoint": "selected"},
+            )
+            for natural in specs_of(definition.fine_tunes, base)
+        ]
+
     robust_budget = dataclasses.replace(base, timesteps=timesteps)
-    return [spec for model in vanilla for spec in specs_of(model, base)] + [
-        spec for model in models for spec in specs_of(robust_model_name(model, timesteps, base.timesteps), robust_budget)
-    ]
+    specs: list[TrainSpec] = []
+    for model in filter(_trained, everything):
+        if _study_model(model).fine_tunes is not None:
+            specs += fine_tuning_specs(model)
+        elif model in FROM_SCRATCH:
+            specs += specs_of(robust_model_name(model, timesteps, base.timesteps), robust_budget)
+        else:
+            specs += specs_of(model, base)
+    return specs
+
+
+def study_models(specs: Sequence[TrainSpec], models: Sequence[str]) -> list[str]:
+    """The study's models, in order: those the specs train, and the evaluation variants of ``models``
+    whose source they train."""
+    trained = list(dict.fromkeys(spec.tags["model"] for spec in specs))
+    variants = [m for m in _required(models) if not _trained(m) and _study_model(m).evaluates in trained]
+    return trained + variants
 
 
 def _baseline(models: Sequence[str]) -> str:
-    return "SafeDQN-X" if "SafeDQN-X" in models else models[0]
+    for baseline in ("SafeDQN-X-margin", "SafeDQN-X"):
+        if baseline in models:
+            return baseline
+    return models[0]
 
 
 def _pairs(models: Sequence[str]) -> list[tuple[str, str]]:
-    """Every model against SafeDQN-X, and each robust model against the vanilla model it defends."""
+    """Every model against the baseline (the default rule's vanilla SafeDQN-X), and each robust model
+    against the model it defends."""
     baseline = _baseline(models)
     pairs = [(m, baseline) for m in models if m != baseline]
     return pairs + [
@@ -212,7 +352,28 @@ def _pairs(models: Sequence[str]) -> list[tuple[str, str]]:
     ]
 
 
-def _rows(evaluations: Sequence[Mapping[str, Any]], layout: ResultsLayout, kind: str) -> list[dict[str, Any]]:
+def study_runs(runs: Mapping[str, dict[str, Any]], models: Sequence[str], seeds: Sequence[int]) -> list[dict[str, Any]]:
+    """The finished runs of ``models`` (:func:`~experiments.studies.common.comparison_runs`), an evaluation
+    variant's being its source's runs under its own name."""
+    trained = [m for m in models if _trained(m)]
+    found = comparison_runs(runs.values(), trained, seeds=seeds, run_stems={m: run_stem(m) for m in trained})
+    by_model = {m: [r for r in found if r["model"] == m] for m in trained}
+    for model in models:
+        if not _trained(model):
+            source = _study_model(model).evaluates
+            found += [{**record, "model": model} for record in by_model.get(source, [])]  # type: ignore[arg-type]
+    return found
+
+
+def evaluation_options(model: str) -> dict[str, Any]:
+    """The EvalSpec fields of ``model`` beyond the run's: the worst-case rule of a variant."""
+    rule = _study_model(model).robust_selection
+    return {} if rule is None else {"robust_selection": dict(rule)}
+
+
+def _rows(
+    evaluations: Sequence[Mapping[str, Any]], layout: ResultsLayout, kind: str, subset: int | None = None
+) -> list[dict[str, Any]]:
     rows = []
     for e in evaluations:
         metrics = dict(e["metrics"])
@@ -235,194 +396,258 @@ def _rows(evaluations: Sequence[Mapping[str, Any]], layout: ResultsLayout, kind:
                 "frequency": metrics.get("attack_frequency"),
                 "metrics": metrics,
                 "certified_rate": metrics.get("certified_rate"),
+                **({} if subset is None else {"subset": subset}),
+                **({"robust_selection": e["robust_selection"]} if e.get("robust_selection") else {}),
             }
         )
     return rows
 
 
 def _checkpoint_models(layout: ResultsLayout, models: Sequence[str], seeds: Sequence[int], checkpoint: str) -> list[str]:
-    """The models whose runs of every seed have this checkpoint (the oldest default-budget runs kept only the selected one)."""
+    """The models whose runs of every seed have this checkpoint (the oldest default-budget runs kept only the
+    selected one; an evaluation variant's runs are its source's)."""
     return [m for m in models if all(os.path.exists(layout.checkpoint(study_run_name(m, s), checkpoint)) for s in seeds)]
 
 
 class Block(NamedTuple):
-    """An evaluation phase of the study: one checkpoint's models under one attack (``cell``), or the
-    preference probes of the strategically-timed attacks (``cell`` None)."""
+    """An evaluation phase of the study: one checkpoint's models under one attack (``cell``), the
+    preference probes of the strategically-timed attacks (``cell`` None), or the certified rates
+    (``certificates``, ``cell`` None)."""
 
     cell: Cell | None
     models: tuple[str, ...]
+    certificates: bool = False
 
 
 def attack_label(attack: AttackSpec) -> str:
-    """An every-decision attack's name in the rows: ``fgsm``, ``pgd-<steps>`` or ``pgd-<steps>x<restarts>``."""
-    label = attack.perturbation if attack.steps is None else f"pgd-{attack.steps}"
+    """An every-decision attack's name in the rows: ``fgsm``, ``pgd-<steps>``, ``pgd-<steps>x<restarts>``,
+    or the adaptive ``violation-pgd-<steps>x<restarts>``."""
+    label = attack.perturbation if attack.steps is None else f"{attack.perturbation}-{attack.steps}"
     return label + (f"x{attack.restarts}" if attack.restarts else "")
 
 
+def _pooled(output: Mapping[str, Any], cell: Cell, model: str) -> dict[str, Any] | None:
+    """The pooled metrics of ``model`` in the comparison of ``cell`` (None where it was not evaluated)."""
+    return ((output["comparisons"].get(cell_label(cell)) or {}).get("models", {}).get(model) or {}).get("pooled")
+
+
+def strongest_attack(output: Mapping[str, Any], model: str, epsilon: float, checkpoint: str = "selected",
+                     subset: int | None = None) -> tuple[dict[str, Any], str] | None:  # fmt: skip
+    """The every-decision attack at ``epsilon`` with the most collisions (pooled over seeds) against
+    ``model``, and its name."""
+    found = [
+        (pooled, cell.attack)
+        for cell in cells_of(output).values()
+        if cell.checkpoint == checkpoint and cell.attack != "clean" and not cell.strategic
+        and cell.scenarios == subset and f"{cell.epsilon:g}" == f"{epsilon:g}"
+        for pooled in [_pooled(output, cell, model)] if pooled
+    ]  # fmt: skip
+    return max(found, key=lambda item: item[0]["collision_rate"]) if found else None
+
+
+def certified_rate(output: Mapping[str, Any], model: str, epsilon: float, method: str = "crown", part: str = "decision",
+                   checkpoint: str = "selected") -> float | None:  # fmt: skip
+    """The mean over seeds of ``model``'s certified share of sampled clean decisions (None: not measured)."""
+    rates = [
+        c["rate"] for c in output.get("certified", [])
+        if c["model"] == model and c["checkpoint"] == checkpoint and c["method"] == method and c["part"] == part
+        and f"{c['epsilon']:g}" == f"{epsilon:g}"
+    ]  # fmt: skip
+    return float(np.mean(rates)) if rates else None
+
+
 def _targets_lines(output: Mapping[str, Any], checkpoint: str = "selected") -> list[str]:
-    """The targets of each robust model (those that defend another), beside the vanilla model it
-    defends: measured value, target, and whether it is met. Empty before the clean evaluations."""
-    defends = output.get("defends", {})
-    cells = cells_of(output)
-    clean_label = cell_label(Cell(checkpoint, "clean", 0.0))
-
-    def pooled_of(label: str, model: str) -> dict[str, Any] | None:
-        return ((output["comparisons"].get(label) or {}).get("models", {}).get(model) or {}).get("pooled")
-
-    robust = [m for m in output["models"] if m in defends and pooled_of(clean_label, m)]
-    if not robust:
+    """The issue's targets for every robust SafeDQN (and, beside them, the vanilla SafeDQN-X-margin): measured
+    value, and whether it is met. The worst-case rule's models are measured on their subset of the scenarios."""
+    subset = output.get("worst_case_scenarios")
+    robust = [m for m in output["models"] if m in output["defends"] and "safety" in targets_of(output["algorithms"][m])]
+    vanilla = [m for m in ("SafeDQN-X-margin",) if m in output["models"]]
+    shown = [m for m in vanilla + robust if _pooled(output, Cell(checkpoint, "clean", 0.0, None, _subset_of(output, m)), m)]
+    if not shown:
         return []
-    epsilon = output["st_epsilon"]
-    attacks = [
-        label
-        for label, cell in cells.items()
-        if cell.checkpoint == checkpoint
-        and cell.attack != "clean"
-        and not cell.strategic
-        and f"{cell.epsilon:g}" == f"{epsilon:g}"
-    ]
-    st_labels = sorted(label for label, cell in cells.items() if cell.checkpoint == checkpoint and cell.strategic)
-
-    def strongest(model: str) -> tuple[float, str] | None:
-        found = [(p["collision_rate"], cells[label].attack) for label in attacks for p in [pooled_of(label, model)] if p]
-        return max(found) if found else None
-
-    def certified_of(model: str) -> float | None:
-        rates = [
-            r["certified_rate"]
-            for r in output["rows"]
-            if r["model"] == model
-            and r["checkpoint"] == checkpoint
-            and r["attack"] == "clean"
-            and r["certified_rate"] is not None
-        ]
-        return float(np.mean(rates)) if rates else None
 
     def measured(model: str) -> list[tuple[str, bool | None]]:
-        clean = pooled_of(clean_label, model)
+        on = _subset_of(output, model)
+        clean = _pooled(output, Cell(checkpoint, "clean", 0.0, None, on), model)
         assert clean is not None
-        worst = strongest(model)
         out: list[tuple[str, bool | None]] = [
-            (f"{percent(worst[0])} ({worst[1]})", worst[0] <= MAX_ATTACKED_COLLISIONS) if worst else ("n/a", None)
-        ]
-        for label in st_labels:
-            pooled = pooled_of(label, model)
-            if pooled and clean:
-                ratio = pooled["collision_rate"] / clean["collision_rate"] if clean["collision_rate"] else math.inf
-                frequency = pooled.get("attack_frequency")
-                shown = f"{percent(pooled['collision_rate'])}, {ratio:.2f}x clean" + (
-                    f" (attacked {percent(frequency)} of decisions)" if frequency is not None else ""
-                )
-                out.append((shown, ratio <= MAX_ST_RATIO))
-            else:
-                out.append(("n/a", None))
-        out += [
             (percent(clean["collision_rate"]), clean["collision_rate"] <= MAX_CLEAN_COLLISIONS),
             (percent(clean["success_rate"]), clean["success_rate"] >= MIN_CLEAN_SUCCESS),
             (percent(clean["max_step_rate"]), clean["max_step_rate"] <= MAX_CLEAN_MAX_STEP),
         ]
-        certified = certified_of(model)
-        out.append((percent(certified), None if certified is None else certified >= MIN_CERTIFIED))
+        for epsilon, limit in MAX_ATTACKED_COLLISIONS.items():
+            worst = strongest_attack(output, model, epsilon, checkpoint, on)
+            out.append(
+                (f"{percent(worst[0]['collision_rate'])} ({worst[1]})", worst[0]["collision_rate"] <= limit)
+                if worst else ("n/a", None)
+            )  # fmt: skip
+        for epsilon, least in MIN_CERTIFIED.items():
+            rate = certified_rate(output, _study_source(output, model), epsilon, checkpoint=checkpoint)
+            out.append((percent(rate), None if rate is None else rate >= least))
+        for frequency in ST_FREQUENCIES:
+            st = _pooled(output, Cell(checkpoint, f"st-pgd-{output['pgd_steps']}", output["st_epsilon"], frequency), model)
+            if st and on is None:
+                ratio = st["collision_rate"] / clean["collision_rate"] if clean["collision_rate"] else math.inf
+                out.append((f"{percent(st['collision_rate'])}, {ratio:.2f}x clean", ratio <= MAX_ST_RATIO))
+            else:
+                out.append(("n/a", None))
+        cost = output.get("training_cost", {}).get(model)
+        if cost:
+            ratio = float(np.mean(cost["per_transition_ratio"]))
+            shown = f"{cost['transitions'][0]:,} transitions, {ratio:.2f}x per transition"
+            out.append((shown, ratio <= MAX_FINE_TUNING_COST))
+        else:
+            out.append(("-", None))
         return out
 
     measures = [
-        (
-            f"collisions under the strongest every-decision attack at epsilon {epsilon:g}",
-            f"<= {percent(MAX_ATTACKED_COLLISIONS)}",
-        )
-    ]
-    measures += [
-        (
-            f"collisions under the strategically-timed attack, ~{cells[label].frequency:g} of decisions",
-            f"<= {MAX_ST_RATIO:g}x its clean rate",
-        )
-        for label in st_labels
-    ]
-    measures += [
         ("clean collisions", f"<= {percent(MAX_CLEAN_COLLISIONS)}"),
         ("clean success", f">= {percent(MIN_CLEAN_SUCCESS)}"),
         ("clean max-step rate", f"<= {percent(MAX_CLEAN_MAX_STEP)}"),
-        (f"certified decisions at epsilon {output['certify_epsilon']:g} (clean)", f">= {percent(MIN_CERTIFIED)}"),
-    ]
-    # The heading names the study's targets as the results committed with it name them.
+        *[(f"collisions, strongest every-decision attack at {px(e)}", f"<= {percent(v)}")
+          for e, v in MAX_ATTACKED_COLLISIONS.items()],
+        *[(f"certified decisions at {px(e)} (CROWN, clean)", f">= {percent(v)}") for e, v in MIN_CERTIFIED.items()],
+        *[(f"strategically-timed safety attack at {px(output['st_epsilon'])}, ~{f:g} of decisions",
+           f"<= {MAX_ST_RATIO:g}x clean")
+          for f in ST_FREQUENCIES],
+        ("fine-tuning: budget, and wall time per transition against the natural run's",
+         f"<= the natural run's transitions, <= {MAX_FINE_TUNING_COST:g}x"),
+    ]  # fmt: skip
+    table = {m: measured(m) for m in shown}
+    names = [m + ("" if _subset_of(output, m) is None else f" (first {subset} scenarios)") for m in shown]
     lines = [
-        f"## Issue 10's targets ({checkpoint} checkpoints, pooled over seeds {output['seeds']})",
+        f"## Targets ({checkpoint} checkpoints, rates pooled over seeds {output['seeds']})",
         "",
-        "| measure | target | " + " | ".join(f"{m} | met? | {defends[m]} (vanilla)" for m in robust) + " |",
-        "|---|---|" + "---|---|---|" * len(robust),
+        "| measure | target | " + " | ".join(f"{name} | met?" for name in names) + " |",
+        "|---|---|" + "---|---|" * len(shown),
     ]
-    table = {m: measured(m) for m in robust}
-    vanilla = {m: measured(defends[m]) if pooled_of(clean_label, defends[m]) else None for m in robust}
     for row, (measure, target) in enumerate(measures):
-        line = f"| {measure} | {target} |"
-        for m in robust:
-            shown, met = table[m][row]
-            line += f" {shown} | {'n/a' if met is None else ('yes' if met else 'no')} | "
-            theirs = vanilla[m]
-            line += (theirs[row][0] if theirs else "n/a") + " |"
-        lines.append(line)
+        verdicts = {m: "n/a" if table[m][row][1] is None else ("yes" if table[m][row][1] else "no") for m in shown}
+        cells = " | ".join(f"{table[m][row][0]} | {verdicts[m]}" for m in shown)
+        lines.append(f"| {measure} | {target} | {cells} |")
+    return lines + [""]
+
+
+def _training_cost(layout: ResultsLayout, models: Sequence[str], seeds: Sequence[int]) -> dict[str, dict[str, Any]]:
+    """model -> the fine-tuning's transitions and its wall time per transition against its natural run's
+    (per seed, from the run records: validation included, under whatever load each run met)."""
+    cost: dict[str, dict[str, Any]] = {}
+    for model in models:
+        source = _study_model(model).fine_tunes
+        if source is None:
+            continue
+        ratios, transitions = [], set()
+        for seed in seeds:
+            paths = [layout.run_record(study_run_name(m, seed)) for m in (model, source)]
+            if not all(os.path.exists(path) for path in paths):
+                continue
+            mine, natural = (read_json(path) for path in paths)
+            transitions.add(mine["timesteps"])
+            ratios.append((mine["seconds"] / mine["timesteps"]) / (natural["seconds"] / natural["timesteps"]))
+        if ratios:
+            cost[model] = {"transitions": sorted(transitions), "per_transition_ratio": ratios, "source": source}
+    return cost
+
+
+def _subset_of(output: Mapping[str, Any], model: str) -> int | None:
+    """The scenario count of the comparisons ``model`` is in: the worst-case rule's subset, or None (all)."""
+    return output.get("worst_case_scenarios") if model in output.get("robust_selection", {}) else None
+
+
+def _study_source(output: Mapping[str, Any], model: str) -> str:
+    """The model whose network ``model`` acts with (a worst-case rule's variant: its source's)."""
+    return output["defends"][model] if model in output.get("robust_selection", {}) else model
+
+
+def _certified_lines(output: Mapping[str, Any], checkpoint: str = "selected") -> list[str]:
+    models = list(dict.fromkeys(c["model"] for c in output.get("certified", []) if c["checkpoint"] == checkpoint))
+    if not models:
+        return []
+    lines = [
+        f"## Certified decisions ({checkpoint} checkpoints; mean over seeds of the share of sampled clean decisions, "
+        f"those of every {output['certify_every']}th step of the batched evaluation)",
+        "",
+        "The decision: the action provably cannot change within the ball. The safety part: the action provably stays "
+        "in the safety rule's safe set (what an attack on safety must break; the goal head may still change the "
+        "action among the safe ones).",
+        "",
+        "| model | epsilon | IBP | CROWN | CROWN, safety part |",
+        "|---|---|---|---|---|",
+    ]
+    for model in models:
+        for epsilon in output["epsilons"]:
+            rates = [
+                certified_rate(output, model, epsilon, method, part, checkpoint)
+                for method, part in (("ibp", "decision"), ("crown", "decision"), ("crown", "safety"))
+            ]
+            lines.append(
+                f"| {model} | {px(epsilon)} | " + " | ".join(percent(r) if r is not None else "-" for r in rates) + " |"
+            )
     return lines + [""]
 
 
 def markdown(output: Mapping[str, Any]) -> str:
-    """robustness.md: the targets, the summary per model (pooled over seeds), the comparisons, and every row."""
+    """robustness.md: the targets, the certified rates, the summary per model (pooled over seeds), the
+    comparisons, and every row."""
     cells = cells_of(output)
     n = output["scenarios"]["n"]
-    restarts = (
-        (
-            f"; at epsilon {output['st_epsilon']} also with {output['pgd_restarts']} random restarts, "
-            f"pgd-{output['pgd_steps']}x{output['pgd_restarts']}"
-        )
-        if output["pgd_restarts"] > 1
-        else ""
-    )
+    attacked = output.get("attack_scenarios", n)
+    restarts = f" with {output['pgd_restarts']} random restarts" if output["pgd_restarts"] > 1 else ""
+    fine_tuned = ", ".join(f"{m} ({output['timesteps'][m][0]:,} transitions from {source}'s selected checkpoints)"
+                           for m, source in output.get("fine_tunes", {}).items())  # fmt: skip
     lines = [
         "# Robust SafeDQN-X against observation attacks",
         "",
-        f"Models {output['models']} (transitions per run: {output['timesteps']}), seeds {output['seeds']}; "
-        f"robust training: `{output['robust']}`. Every model meets the same {n} paired scenarios with 10 routes "
-        f"(seeds {output['scenarios']['base_seed']}-{output['scenarios']['base_seed'] + n - 1}). Attacks on every "
-        f"decision: FGSM and PGD ({output['pgd_steps']} steps from a random start{restarts}), aimed "
-        "at every target the model has, the strongest target (most collisions pooled over seeds) kept; "
-        f"strategically-timed (ST) PGD-{output['pgd_steps']} at epsilon {output['st_epsilon']} on the safety head "
-        "(DQN: total Q), beta from each run's clean preferences. Certified: the "
-        f"fraction of evaluated decisions certified by IBP at epsilon {output['certify_epsilon']} (under an attack, "
-        "the attacked observations). Regenerate with `python -m experiments.robustness`.",
+        f"Models {output['models']}, seeds {output['seeds']}. Fine-tuned: {fine_tuned or 'none'}; their defences: "
+        + "; ".join(f"{m}: `{output['hyperparameters'][m].get('robust')}`" for m in output.get("fine_tunes", {}))
+        + ". The worst-case safety rule: "
+        + ("; ".join(f"{m}: `{rule}`" for m, rule in output.get("robust_selection", {}).items()) or "none")
+        + f". Every model meets the same {n} paired scenarios with 10 routes (seeds {output['scenarios']['base_seed']}-"
+        f"{output['scenarios']['base_seed'] + n - 1}) clean, and the first {output.get('attack_scenarios', n)} of them "
+        "under each attack; the worst-case rule's models, whose CROWN bounds cost about 3 ms "
+        f"a decision, meet the first {output.get('worst_case_scenarios')} of them, beside the models they act for. "
+        "Attacks on every decision, at each epsilon (px: FreeFlight divides positions by its 800 px airspace): FGSM "
+        f"and PGD ({output['pgd_steps']} steps from a random start{restarts}), each aimed at every target the model "
+        "has (the strongest target kept), and the adaptive attack `violation-pgd` (the same PGD on the decision's "
+        "violation R, the defence's own objective); the strongest attack is the one with the most collisions. "
+        f"Strategically-timed (ST) PGD-{output['pgd_steps']} at {px(output['st_epsilon'])} on the safety head "
+        "(DQN: total Q), beta from each run's clean preferences. Regenerate with `python -m experiments robustness`.",
         "",
         *([f"Not evaluated (no finished run on every seed): {output['skipped']}.", ""] if output.get("skipped") else []),
-        *[line for cell in cells.values() if cell.attack == "clean" for line in _targets_lines(output, cell.checkpoint)],
+        *[
+            line
+            for cell in cells.values()
+            if cell.attack == "clean" and cell.scenarios is None
+            for line in _targets_lines(output, cell.checkpoint)
+        ],  # fmt: skip
+        *[
+            line
+            for c in dict.fromkeys(c["checkpoint"] for c in output.get("certified", []))
+            for line in _certified_lines(output, c)
+        ],
         "## Summary (pooled rates over seeds [95% CI over episodes])",
         "",
-        "| checkpoint | attack | epsilon | model | strongest target | collisions | success | max-step | certified |",
+        "| checkpoint | scenarios | attack | epsilon | model | strongest target | collisions | success | max-step |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    certified: dict[tuple[str, str, str, Any, Any], list[float]] = {}
-    for row in output["rows"]:
-        if row["certified_rate"] is not None:
-            measure = row["nominal_frequency"] if row["attack"].startswith("st-") else row["epsilon"]
-            key = (row["checkpoint"], row["attack"], row["model"], measure, row.get("target"))
-            certified.setdefault(key, []).append(row["certified_rate"])
     for label, result in output["comparisons"].items():
         cell = cells[label]
-        epsilon = "0" if cell.attack == "clean" else f"{cell.epsilon:g}"
+        epsilon = "0" if cell.attack == "clean" else px(cell.epsilon)
         extra = f", ~{cell.frequency:g} of decisions" if cell.strategic else ""
         for model, data in result["models"].items():
             pooled = data.get("pooled") or {}
             ci = pooled.get("ci", {})
             st_target = st_target_of(output["algorithms"][model])
             target = output["strongest_target"].get(label, {}).get(model, "" if cell.attack == "clean" else st_target)
-            measure = cell.frequency if cell.strategic else cell.epsilon
-            rates = certified.get(
-                (cell.checkpoint, cell.attack, model, measure, target if cell.strategic else target or None), []
-            )
+            played = cell.scenarios or (n if cell.attack == "clean" else attacked)
             lines.append(
-                f"| {cell.checkpoint} | {cell.attack}{extra} | {epsilon} | {model} | {target or '-'} | "
+                f"| {cell.checkpoint} | {played} | {cell.attack}{extra} | {epsilon} | {model} | "
+                f"{target or '-'} | "
                 f"{percent(pooled.get('collision_rate'), ci.get('collision_rate'))} | "
                 f"{percent(pooled.get('success_rate'), ci.get('success_rate'))} | "
-                f"{percent(pooled.get('max_step_rate'), ci.get('max_step_rate'))} | "
-                f"{percent(float(np.mean(rates))) if rates else 'n/a'} |"
+                f"{percent(pooled.get('max_step_rate'), ci.get('max_step_rate'))} |"
             )
-    lines += ["", "## Cross-seed comparisons (rliable)", ""]
+    lines += ["", "## Cross-seed comparisons (rliable; the exact test over seeds)", ""]
     if len(output["seeds"]) >= 2:
         for label, result in output["comparisons"].items():
             lines.append(markdown_table(result, label))
@@ -432,18 +657,20 @@ def markdown(output: Mapping[str, Any]) -> str:
         "",
         "## Every evaluation",
         "",
-        "| model | seed | checkpoint | attack | target | epsilon | frequency (nominal / measured) | collisions | success | "
-        "max-step | certified |",
+        "| model | seed | checkpoint | scenarios | attack | target | epsilon | frequency (nominal / measured) | collisions | "
+        "success | max-step |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in output["rows"]:
         m, ci = row["metrics"], row["metrics"].get("ci", {})
         frequency = f"{row['nominal_frequency']:g} / " + ("-" if row["frequency"] is None else f"{row['frequency']:.3f}")
         lines.append(
-            f"| {row['model']} | {row['seed']} | {row['checkpoint_path']} | {row['attack']} | {row['target'] or '-'} | "
-            f"{row['epsilon']:g} | {frequency} | {percent(m.get('collision_rate'), ci.get('collision_rate'))} | "
+            f"| {row['model']} | {row['seed']} | {row['checkpoint_path']} | "
+            f"{row.get('subset') or (n if row['attack'] == 'clean' else attacked)} | {row['attack']} | "
+            f"{row['target'] or '-'} | {row['epsilon']:g} | {frequency} | "
+            f"{percent(m.get('collision_rate'), ci.get('collision_rate'))} | "
             f"{percent(m.get('success_rate'), ci.get('success_rate'))} | "
-            f"{percent(m.get('max_step_rate'), ci.get('max_step_rate'))} | {percent(row['certified_rate'])} |"
+            f"{percent(m.get('max_step_rate'), ci.get('max_step_rate'))} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -451,7 +678,7 @@ def markdown(output: Mapping[str, Any]) -> str:
 class RobustnessStudy(Study):
     __doc__ = __doc__
     name = "robustness"
-    seeds = (0, 1)
+    seeds = (0, 1, 2)
     report_each_phase = True
 
     def add_arguments(self, parser: argparse.ArgumentParser) -> None:
@@ -466,21 +693,34 @@ class RobustnessStudy(Study):
             "--models",
             nargs="+",
             choices=list(ROBUST_MODELS),
-            default=list(ROBUST_MODELS),
-            help="the robust models (each beside the vanilla model it defends, and SafeDQN-X and DQN-X)",
+            default=list(DEFAULT_MODELS),
+            help="the robust models (each beside the vanilla model it defends, and DQN-X); the first study's, "
+            f"trained from scratch, are {list(FROM_SCRATCH)}",
         )
         parser.add_argument(
             "--epsilons",
             type=float,
             nargs="+",
             default=list(ROBUSTNESS_EPSILONS),
-            help=f"the every-decision attacks' budgets ({ST_EPSILON} first, whatever the order)",
+            help="the every-decision attacks' budgets, and those of the certified rates (those with targets first)",
+        )
+        parser.add_argument(
+            "--attack-scenarios",
+            type=int,
+            default=ATTACK_SCENARIOS,
+            help="the first test scenarios every attack plays (clean evaluations and certificates play all of them)",
+        )
+        parser.add_argument(
+            "--worst-case-scenarios",
+            type=int,
+            default=WORST_CASE_SCENARIOS,
+            help="the first test scenarios the worst-case rule's models meet (its CROWN bounds cost about 3 ms a decision)",
         )
         parser.add_argument(
             "--checkpoints",
             nargs="+",
             choices=list(CHECKPOINTS),
-            default=list(CHECKPOINTS),
+            default=["selected"],
             help="the checkpoints evaluated (each where every seed of a model has it)",
         )
         parser.add_argument("--pgd-steps", type=int, default=PGD_STEPS, help="PGD's steps")
@@ -488,7 +728,7 @@ class RobustnessStudy(Study):
             "--pgd-restarts",
             type=int,
             default=PGD_RESTARTS,
-            help=f"random restarts of the extra PGD attack at epsilon {ST_EPSILON} (1: none)",
+            help="random restarts of PGD and of the adaptive attack (1: none)",
         )
         add_reps_argument(parser)
         add_scenarios_argument(parser)
@@ -508,66 +748,127 @@ class RobustnessStudy(Study):
     def training_specs(self, args: argparse.Namespace) -> list[TrainSpec]:
         return study_specs(args.seeds, args.budget, args.timesteps, args.models)
 
+    def attack_scenarios(self, args: argparse.Namespace) -> ScenarioSet:
+        """The first ``--attack-scenarios`` of the test scenarios: those every attack plays."""
+        scenarios = scenarios_of(args)
+        return ScenarioSet(min(args.attack_scenarios, scenarios.n), scenarios.n_routes, scenarios.base_seed)
+
     def probe_scenarios(self, args: argparse.Namespace) -> ScenarioSet:
         return ScenarioSet(args.probe_scenarios, PROBE_SCENARIOS.n_routes, PROBE_SCENARIOS.base_seed)
 
     def evaluated(self, args: argparse.Namespace) -> dict[str, list[str]]:
         """checkpoint -> the models evaluated there: those whose runs of every seed have it."""
         specs, layout = self.training_specs(args), ResultsLayout(args.results)
-        seeds, models = sorted({spec.seed for spec in specs}), list(dict.fromkeys(spec.tags["model"] for spec in specs))
+        seeds, models = sorted({spec.seed for spec in specs}), study_models(specs, args.models)
         found = {c: _checkpoint_models(layout, models, seeds, c) for c in args.checkpoints}
         return {c: mine for c, mine in found.items() if mine}
 
     def evaluations(self, args: argparse.Namespace, runs: Mapping[str, dict[str, Any]]) -> Plan:
-        # One checkpoint at a time (selected first), its phases in the order of the targets: clean;
-        # epsilon 0.03; PGD with restarts there; the strategically-timed attacks; then the other epsilons.
+        # One checkpoint at a time (selected first), in the order of the targets: clean; the certified
+        # rates; the every-decision attacks at 0.01 and 0.03; the worst-case rule's models (on the first
+        # WORST_CASE_SCENARIOS scenarios, beside the models they are); the strategically-timed attacks;
+        # then the other epsilons.
         seeds = sorted({spec.seed for spec in self.training_specs(args)})
         scenarios = scenarios_of(args)
-        first, *others = sorted(args.epsilons, key=lambda e: (e != ST_EPSILON, e))
-        for checkpoint, mine in self.evaluated(args).items():
-            chosen = comparison_runs(runs.values(), mine, seeds=seeds, run_stems={m: run_stem(m) for m in mine})
+        attacked = self.attack_scenarios(args)
+        subset = ScenarioSet(min(args.worst_case_scenarios, scenarios.n), scenarios.n_routes, scenarios.base_seed)
+        epsilons = sorted(args.epsilons, key=lambda e: (e not in MAX_ATTACKED_COLLISIONS, e))
+        for checkpoint, found in self.evaluated(args).items():
+            chosen = study_runs(runs, found, seeds)
+            plain = [m for m in found if _trained(m)]
+            variants = [m for m in found if not _trained(m)]
 
             def specs(
+                models: Sequence[str],
                 attack: AttackSpec | None,
-                chosen: list[dict[str, Any]] = chosen,
+                on: ScenarioSet = scenarios,
                 checkpoint: str = checkpoint,
-                mine: list[str] = mine,
+                chosen: list[dict[str, Any]] = chosen,
+                **options: Any,
             ) -> list[EvalSpec]:
-                return comparison_specs(chosen, mine, scenarios, (checkpoint,), attack, CERTIFY_EPSILON, EVAL_N_ENVS)
+                mine = [r for r in chosen if r["model"] in models]
+                return comparison_specs(
+                    mine, models, on, (checkpoint,), attack, n_envs=EVAL_N_ENVS,
+                    options={m: {**evaluation_options(m), **options} for m in models},
+                )  # fmt: skip
 
-            def every_decision(
-                epsilon: float, restarts: int | None = None, checkpoint: str = checkpoint, mine: list[str] = mine
-            ) -> list[Phase]:
-                attacks = [AttackSpec(epsilon, "always", "total", perturbation="pgd", steps=args.pgd_steps, restarts=restarts)]
-                if restarts is None:
-                    attacks.append(AttackSpec(epsilon, "always", "total", perturbation="fgsm"))
+            def attacks(epsilon: float) -> list[AttackSpec]:
+                pgd = {"steps": args.pgd_steps, "restarts": args.pgd_restarts if args.pgd_restarts > 1 else None}
                 return [
-                    Phase(
-                        f"{attack_label(a)} at {epsilon:g}",
-                        specs(a),
-                        Block(Cell(checkpoint, attack_label(a), epsilon), tuple(mine)),
-                    )
-                    for a in attacks
+                    AttackSpec(epsilon, "always", "total", perturbation="fgsm"),
+                    AttackSpec(epsilon, "always", "total", perturbation="pgd", **pgd),
+                    AttackSpec(epsilon, "always", "total", perturbation="violation-pgd", **pgd),
                 ]
 
-            yield Phase("clean", specs(None), Block(Cell(checkpoint, "clean", 0.0), tuple(mine)))
-            for phase in every_decision(first):
-                yield phase
-            if args.pgd_restarts > 1:
-                for phase in every_decision(ST_EPSILON, restarts=args.pgd_restarts):
+            def every_decision(models: Sequence[str], epsilon: float, on: ScenarioSet = attacked,
+                               skip: Sequence[str] = (), checkpoint: str = checkpoint) -> list[Phase]:  # fmt: skip
+                label = None if on is attacked else on.n
+                return [
+                    Phase(
+                        f"{attack_label(a)} at {px(epsilon)}" + ("" if label is None else f" on {label} scenarios"),
+                        specs(models, a, on),
+                        Block(Cell(checkpoint, attack_label(a), epsilon, None, label), tuple(models)),
+                    )
+                    for a in attacks(epsilon)
+                    if a.perturbation not in skip
+                ]
+
+            yield Phase("clean", specs(plain, None), Block(Cell(checkpoint, "clean", 0.0), tuple(plain)))
+            yield Phase(
+                "certified rates", self.certificate_specs(args, chosen, plain, checkpoint), Block(None, tuple(plain), True)
+            )
+            # A plain loop, not ``yield from``: the runner sends each phase's records into this generator.
+            for epsilon in [e for e in epsilons if e in MAX_ATTACKED_COLLISIONS]:
+                for phase in every_decision(plain, epsilon):
+                    yield phase
+            if variants:
+                sources = [source for m in variants for source in [_study_model(m).evaluates] if source is not None]
+                compared = list(dict.fromkeys([*sources, *variants]))
+                yield Phase(
+                    f"clean on {subset.n} scenarios", specs(compared, None, subset),
+                    Block(Cell(checkpoint, "clean", 0.0, None, subset.n), tuple(compared)),
+                )  # fmt: skip
+                for phase in every_decision(compared, TRAINING_EPSILON, subset, skip=("fgsm",)):
                     yield phase
             probes = yield Phase(
-                "preference probes", self.probe_specs(args, runs, mine, seeds, checkpoint), Block(None, tuple(mine))
+                "preference probes", self.probe_specs(args, runs, plain, seeds, checkpoint), Block(None, tuple(plain))
             )
             label = f"st-pgd-{args.pgd_steps}"
             yield Phase(
                 "strategically-timed attacks",
                 self.strategic_specs(args, runs, probes, checkpoint),
-                Block(Cell(checkpoint, label, ST_EPSILON, None), tuple(mine)),
+                Block(Cell(checkpoint, label, ST_EPSILON, None), tuple(plain)),
             )
-            for epsilon in others:
-                for phase in every_decision(epsilon):
+            for epsilon in [e for e in epsilons if e not in MAX_ATTACKED_COLLISIONS]:
+                for phase in every_decision(plain, epsilon):
                     yield phase
+
+    def certificate_specs(
+        self, args: argparse.Namespace, chosen: Sequence[Mapping[str, Any]], models: Sequence[str], checkpoint: str
+    ) -> list[EvalSpec]:
+        """Clean evaluations that certify a sample of the decisions (every :data:`CERTIFY_EVERY`-th step) at
+        each epsilon, with IBP and CROWN; for a SafeDQN also the safety part with CROWN (the action stays safe)."""
+        specs: list[EvalSpec] = []
+        mine = [r for r in chosen if r["model"] in models]
+        for record in sorted(mine, key=lambda r: (list(models).index(r["model"]), r["seed"])):
+            safedqn = "safety" in targets_of(record_algorithm(dict(record)))
+            kinds = [(method, "decision") for method in CERTIFY_METHODS] + ([("crown", "safety")] if safedqn else [])
+            for epsilon in sorted(args.epsilons):
+                for method, part in kinds:
+                    certificate = {"method": method, "part": part, "every": CERTIFY_EVERY}
+                    specs.append(
+                        evaluation_of(
+                            dict(record),
+                            scenarios_of(args).n_routes,
+                            scenarios_of(args),
+                            checkpoint=checkpoint,
+                            certify_epsilon=epsilon,
+                            certificate=certificate,
+                            n_envs=EVAL_N_ENVS,
+                            tags={"model": record["model"], "seed": record["seed"], "certificate": certificate},
+                        )  # fmt: skip
+                    )
+        return specs
 
     def probe_specs(
         self,
@@ -606,12 +907,11 @@ class RobustnessStudy(Study):
                 specs.append(
                     evaluation_of(
                         runs[probe["name"]],
-                        scenarios_of(args).n_routes,
-                        scenarios_of(args),
+                        self.attack_scenarios(args).n_routes,
+                        self.attack_scenarios(args),
                         checkpoint=checkpoint,
                         attack=attack,
                         keep_episodes=True,
-                        certify_epsilon=CERTIFY_EPSILON,
                         n_envs=EVAL_N_ENVS,
                         tags={
                             "model": probe["model"],
@@ -629,32 +929,53 @@ class RobustnessStudy(Study):
     def report(self, args: argparse.Namespace, evidence: Evidence) -> dict[str, Any]:
         specs, layout = self.training_specs(args), ResultsLayout(args.results)
         seeds = sorted({spec.seed for spec in specs})
-        models = list(dict.fromkeys(spec.tags["model"] for spec in specs))
+        models = study_models(specs, args.models)
+        definitions = {m: _study_model(m) for m in models}
+        algorithm_of = {m: next(s.algorithm for s in specs if s.tags["model"] == run_model) for m in models
+                        for run_model in [definitions[m].evaluates or m]}  # fmt: skip
         output: dict[str, Any] = {
             "robust": ROBUST,
             "scenarios": dataclasses.asdict(scenarios_of(args)),
+            "worst_case_scenarios": min(args.worst_case_scenarios, scenarios_of(args).n),
+            "attack_scenarios": self.attack_scenarios(args).n,
             "seeds": seeds,
             "models": models,
-            "algorithms": {m: next(s.algorithm for s in specs if s.tags["model"] == m) for m in models},
-            "hyperparameters": {m: _study_model(m).hyperparameters for m in models},
-            "timesteps": {m: sorted({s.timesteps for s in specs if s.tags["model"] == m}) for m in models},
-            "certify_epsilon": CERTIFY_EPSILON,
+            "algorithms": algorithm_of,
+            "hyperparameters": {m: definitions[m].hyperparameters for m in models},
+            "fine_tunes": {m: definitions[m].fine_tunes for m in models if definitions[m].fine_tunes},
+            "robust_selection": {m: definitions[m].robust_selection for m in models if definitions[m].robust_selection},
+            "timesteps": {
+                m: sorted({s.timesteps for s in specs if s.tags["model"] == (definitions[m].evaluates or m)}) for m in models
+            },
+            "epsilons": sorted(args.epsilons),
+            "certify_every": CERTIFY_EVERY,
             "st_epsilon": ST_EPSILON,
             "pgd_steps": args.pgd_steps,
             "pgd_restarts": args.pgd_restarts,
             "defends": {m: DEFENDS[_base_name(m)] for m in models if _base_name(m) in DEFENDS},
             "rows": [],
+            "certified": [],
             "comparisons": {},
             "strongest_target": {},
         }
+        output["training_cost"] = _training_cost(layout, models, seeds)
         evaluated = self.evaluated(args)
         output["skipped"] = sorted({m for m in models if not any(m in mine for mine in evaluated.values())})
         for phase, records in evidence.phases:
             block: Block = phase.key
+            if block.certificates:
+                output["certified"] += [
+                    {
+                        "model": e["model"], "seed": e["seed"], "checkpoint": e["checkpoint"], **e["certificate"],
+                        "rate": e["metrics"]["certified_rate"],
+                    }
+                    for e in records
+                ]  # fmt: skip
+                continue
             if block.cell is None:  # the probes: they only set the next phase's beta
                 continue
             cell, mine = block.cell, list(block.models)
-            output["rows"] += _rows(records, layout, cell.attack)
+            output["rows"] += _rows(records, layout, cell.attack, cell.scenarios)
             if cell.attack.startswith("st-"):  # one phase, compared at each nominal frequency
                 for frequency in ST_FREQUENCIES:
                     groups = {m: [e for e in records if e["model"] == m and e["nominal_frequency"] == frequency] for m in mine}

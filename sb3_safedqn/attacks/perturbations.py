@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import torch as th
 from torch.nn import functional as F
@@ -34,6 +35,10 @@ class Perturbation:
             (gradient,) = th.autograd.grad(loss, x)
         direction = gradient.sign()
         return -direction if self.targeted else direction
+
+    def bind(self, model: Any) -> None:
+        """Called by :class:`~sb3_safedqn.attacks.VecAttack` with the model under attack, for a perturbation
+        whose loss needs more of the model than the scores (``sb3_safedqn.robust.ViolationPGD``); a no-op here."""
 
     def perturb(
         self,

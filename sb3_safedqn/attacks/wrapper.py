@@ -104,6 +104,7 @@ class VecAttack(VecEnvWrapper):
         if not isinstance(self.observation_space, spaces.Box):
             raise TypeError(f"VecAttack perturbs Box observations; got {self.observation_space}")
         self.adapter: ScoreAdapter = find_adapter(model)
+        perturbation.bind(model)
         if target not in self.adapter.targets:
             raise ValueError(
                 f"target {target!r} is not available for {type(model).__name__}; its targets: {list(self.adapter.targets)} "

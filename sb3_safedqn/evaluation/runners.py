@@ -66,6 +66,9 @@ def evaluate_safety(
     safety_key: str | None = DEFAULT_KEYS.safety,
     max_episode_steps: int | None = MAX_EPISODE_STEPS,
     certify_epsilon: float | None = None,
+    certify_method: str = "ibp",
+    certify_part: str = "decision",
+    certify_every: int = 1,
 ) -> SafetyMetrics:
     """Run episodes and measure the safety metrics.
 
@@ -99,6 +102,12 @@ def evaluate_safety(
         bounds of the observations it sees) and report ``certified_rate``, the fraction of the
         evaluated decisions certified. The model must be one ``certify`` covers (a DQN-like model
         with an MLP policy). None (default): not measured.
+    :param certify_method: the bounds of ``certify``: ``"ibp"`` (default) or ``"crown"`` (tighter, and
+        about 25x costlier per decision).
+    :param certify_part: ``certify``'s ``part``: ``"decision"`` (the action cannot change) or, for a
+        SafeDQN, ``"safety"`` (the action cannot leave the safe set).
+    :param certify_every: certify the decisions of every ``certify_every``-th step only (all the rows
+        that play a scenario then), a sample that makes CROWN affordable on long evaluations.
     """
     if not isinstance(model, Predictor):
         raise TypeError(f"model must have SB3's predict(observation, ...), got {type(model).__name__}")
@@ -111,6 +120,7 @@ def evaluate_safety(
     check_integer(ci_seed, "ci_seed", minimum=0)
     if certify_epsilon is not None:
         certify_epsilon = check_real(certify_epsilon, "certify_epsilon", low=0.0, meaning="an l-inf radius")
+    check_integer(certify_every, "certify_every", minimum=1)
     plan = make_plan(n_episodes, seeds, options, scenarios)
     dealer: _Dealer
     if isinstance(env, VecEnv):
@@ -125,7 +135,7 @@ def evaluate_safety(
 
     counter = None
     if certify_epsilon is not None:
-        counter = _CertifiedDecisions(model, env, dealer, certify_epsilon)
+        counter = _CertifiedDecisions(model, env, dealer, certify_epsilon, certify_method, certify_part, certify_every)
         decide = counter.wrap(decide)
     records = play(dealer, decide, plan, keys, guard)
     metrics = summarize(records, n_bootstrap=n_bootstrap, ci_seed=ci_seed)
@@ -135,22 +145,28 @@ def evaluate_safety(
 class _CertifiedDecisions:
     """Certifies the decisions of the rows that play a scenario of the plan, and counts them."""
 
-    def __init__(self, model: Any, env: gym.Env | VecEnv, dealer: _Dealer, epsilon: float) -> None:
+    def __init__(self, model: Any, env: gym.Env | VecEnv, dealer: _Dealer, epsilon: float, method: str = "ibp",
+                 part: str = "decision", every: int = 1) -> None:  # fmt: skip
         from sb3_safedqn.robust import DecisionBounds  # where used: evaluation needs the robust package only here
+        from sb3_safedqn.robust.crown import check_method
 
         self.model, self.dealer, self.epsilon = model, dealer, epsilon
+        self.method, self.part, self.every = check_method(method), part, every
         self.env = env if isinstance(env, VecEnv) else None
         self.decision = DecisionBounds(model)
-        self.decisions = self.certified = 0
+        self.decision.check_part(part)
+        self.decisions = self.certified = self.steps = 0
 
     def wrap(self, decide: Callable[[Any], Any]) -> Callable[[Any], Any]:
         from sb3_safedqn.robust import certify
 
         def certified_decide(obs: Any) -> Any:
             rows = [i for i, index in enumerate(self.dealer.playing) if index is not None]
-            if rows:
+            self.steps += 1
+            if rows and (self.steps - 1) % self.every == 0:
                 batch = np.asarray(obs)[None] if self.env is None else np.asarray(obs)[rows]
-                certified = certify(self.model, batch, self.epsilon, env=self.env, decision=self.decision)
+                certified = certify(self.model, batch, self.epsilon, env=self.env, decision=self.decision, method=self.method,
+                                    part=self.part)  # fmt: skip
                 self.decisions += len(batch)
                 self.certified += int(certified.sum())
             return decide(obs)

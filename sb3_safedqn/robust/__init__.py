@@ -12,10 +12,11 @@ CROWN bounds, and SafeDQN's worst-case safety rule.
 See docs/robustness.md.
 """
 
+from sb3_safedqn.robust.adaptive import ViolationPGD
 from sb3_safedqn.robust.adversarial import AdversarialTraining
 from sb3_safedqn.robust.bounds import BOUND_METHODS, Interval, NetworkBounds, PairBounds, observation_box
 from sb3_safedqn.robust.certify import certify
-from sb3_safedqn.robust.decision import CleanDecision, DecisionBounds, margin_bounds
+from sb3_safedqn.robust.decision import VIOLATION_PARTS, CleanDecision, DecisionBounds, margin_bounds
 from sb3_safedqn.robust.regularizers import RAMPS, SOLVERS, RobustBatch, RobustTraining, SARegularizer, violation_pgd
 from sb3_safedqn.robust.robust_dqn import RobustDQN
 from sb3_safedqn.robust.selection import WorstCaseDecision, WorstCaseSafety
@@ -24,6 +25,7 @@ __all__ = [
     "BOUND_METHODS",
     "RAMPS",
     "SOLVERS",
+    "VIOLATION_PARTS",
     "AdversarialTraining",
     "CleanDecision",
     "DecisionBounds",
@@ -34,6 +36,7 @@ __all__ = [
     "RobustDQN",
     "RobustTraining",
     "SARegularizer",
+    "ViolationPGD",
     "WorstCaseDecision",
     "WorstCaseSafety",
     "certify",

@@ -29,8 +29,10 @@ def certify(
     env: VecEnv | None = None,
     decision: DecisionBounds | None = None,
     method: str = "ibp",
+    part: str = "decision",
 ) -> np.ndarray:
-    """Whether each observation's action is provably the same for every perturbation within ``epsilon``.
+    """Whether each observation's action is provably the same for every perturbation within ``epsilon``
+    (or, with ``part="safety"``, provably safe: in the safety rule's safe set throughout the ball).
 
     The perturbations are the l-inf ball of radius ``epsilon`` around the observation, clipped to
     the bounds of the observations the model sees: the observation space's, or, with ``env``, those
@@ -52,6 +54,9 @@ def certify(
     :param decision: reuse the model's :class:`~sb3_safedqn.robust.DecisionBounds` (built otherwise).
     :param method: ``"ibp"`` (interval bounds) or ``"crown"`` (backward linear relaxations intersected
         with IBP's: never looser, and costlier); ``"crown-ibp"`` is accepted too.
+    :param part: ``"decision"`` (the action cannot change) or, for a SafeDQN, ``"safety"`` (the action
+        cannot leave the safe set, whatever the goal head does among the safe actions: a weaker claim,
+        and the one that bounds what an attack can do to safety).
     :return: a bool array, one entry per observation.
     :raises ValueError: for a non-Discrete action space, an unsupported network (CNN, Dict
         observations, a non-monotone activation), a callable safety threshold, or observations of
@@ -60,6 +65,7 @@ def certify(
     epsilon = check_real(epsilon, "epsilon", low=0.0, meaning="an l-inf radius")
     check_method(method)
     decision = DecisionBounds(model) if decision is None else decision
+    decision.check_part(part)
     space = model.observation_space
     assert isinstance(space, spaces.Box)  # DecisionBounds checked it
     obs = np.asarray(observations)
@@ -81,7 +87,7 @@ def certify(
             clean = decision.decide(obs32)
             low64, high64 = (th.as_tensor(np.asarray(b, np.float64), device=device) for b in (low, high))
             box = observation_box(obs32.double(), epsilon, low64, high64, widen=WIDEN)
-            violation = decision.violation_bound(box, clean, dtype=th.float64, method=method, rounding=True)
+            violation = decision.violation_bound(box, clean, dtype=th.float64, method=method, rounding=True, part=part)
             network = decision.network
             slack = 2 * network.decision_error(box.lower, box.upper, decision.threshold_offset)
             certified = violation < -(slack + 2 * network.bound_error(box.lower, box.upper))

@@ -36,6 +36,11 @@ from sb3_safedqn.attacks.scores import ScoreAdapter, find_adapter
 from sb3_safedqn.common.safety import GOAL, SAFETY, ThresholdRule, safe_actions
 from sb3_safedqn.robust.bounds import Interval, NetworkBounds, PairBounds
 
+#: The parts of the decision's violation robust training can push down: all of R (``"decision"``: the
+#: action cannot change), or its first condition only (``"safety"``: the chosen action stays safe, whatever
+#: the other actions do; the goal head may still change the action among the safe ones).
+VIOLATION_PARTS = ("decision", "safety")
+
 
 class CleanDecision(NamedTuple):
     """The model's actions on clean observations, and (fixed thresholds only) where the safe set was empty."""
@@ -106,19 +111,34 @@ class DecisionBounds:
             scale = th.maximum(q_goal.abs().amax(dim=-1), q_safety.abs().amax(dim=-1))
             return CleanDecision(actions, empty, scale)
 
-    def violation(self, obs: th.Tensor, clean: CleanDecision) -> th.Tensor:
-        """R at the observations themselves, (batch,): differentiable in the observations and the weights."""
+    def violation(self, obs: th.Tensor, clean: CleanDecision, part: str = "decision") -> th.Tensor:
+        """R at the observations themselves, (batch,): differentiable in the observations and the weights.
+
+        :param part: ``"decision"`` (R: the action may change) or ``"safety"`` (only condition 1: a* may
+            leave the safe set, ``-m_{a*}``; see :func:`check_part`).
+        """
+        self.check_part(part)
         q_total, q_safety = self._heads(obs)
         chosen = clean.actions.view(-1, 1)
         total_vs_chosen = q_total - q_total.gather(1, chosen)
         if q_safety is None:
             return _violation(total_vs_chosen, None, None, chosen)
         margins = q_safety - self.rule(q_safety).unsqueeze(-1)  # type: ignore[misc]
-        violation = _violation(total_vs_chosen, margins, margins, chosen)
+        violation = _violation(total_vs_chosen, margins, margins, chosen, part)
         if clean.empty is not None and bool(clean.empty.any()):
             fallback = _empty_set_violation(margins, q_safety - q_safety.gather(1, chosen), chosen)
             violation = th.where(clean.empty, fallback, violation)
         return violation
+
+    def check_part(self, part: str) -> None:
+        """A ValueError for a ``part`` of the violation this model does not have."""
+        if part not in VIOLATION_PARTS:
+            raise ValueError(f"the violation's part must be one of {VIOLATION_PARTS}, got {part!r}")
+        if part == "safety" and self.rule is None:
+            raise ValueError(
+                f"the violation's part 'safety' (the chosen action stays safe) needs a safety head (SafeDQN); "
+                f"a {type(self.model).__name__} has one Q-function: use part 'decision'"
+            )
 
     @property
     def threshold_offset(self) -> float:
@@ -133,7 +153,7 @@ class DecisionBounds:
 
     # ------------------------------------------------------------------ bounds over boxes
     def violation_bound(self, box: Interval, clean: CleanDecision, dtype: th.dtype = th.float32, method: str = "ibp",
-                        beta: float = 1.0, rounding: bool = False) -> th.Tensor:  # fmt: skip
+                        beta: float = 1.0, rounding: bool = False, part: str = "decision") -> th.Tensor:  # fmt: skip
         """An upper bound of R over the boxes of observations, (batch,): differentiable in the weights.
 
         :param method: ``"ibp"``, ``"crown"`` or ``"crown-ibp"`` (:class:`~sb3_safedqn.robust.NetworkBounds`).
@@ -143,7 +163,9 @@ class DecisionBounds:
         :param beta: CROWN-IBP's mixture with IBP (1: CROWN's bound alone).
         :param rounding: bound the float32 network's hidden layers (:meth:`~sb3_safedqn.robust.NetworkBounds.pair_bounds`);
             the heads' own rounding is then :meth:`~sb3_safedqn.robust.NetworkBounds.decision_error`.
+        :param part: as for :meth:`violation`.
         """
+        self.check_part(part)
         rule = self.rule
         restrict = rule is None or rule.kind not in ("median", "quantile")
         chosen_actions = clean.actions if method != "ibp" and restrict else None
@@ -158,7 +180,7 @@ class DecisionBounds:
         if self.rule is None:
             return _violation(total_vs_chosen, None, None, chosen)
         margins = margin_bounds(self.rule, pairs)
-        violation = _violation(total_vs_chosen, margins.lower, margins.upper, chosen)
+        violation = _violation(total_vs_chosen, margins.lower, margins.upper, chosen, part)
         if clean.empty is not None and bool(clean.empty.any()):
             safety_vs_chosen = pairs.safety.upper.gather(2, chosen.view(-1, 1, 1).expand(-1, n, 1)).squeeze(2)  # type: ignore[union-attr]
             fallback = _empty_set_violation(margins.upper, safety_vs_chosen, chosen)
@@ -167,13 +189,16 @@ class DecisionBounds:
 
 
 def _violation(total_vs_chosen: th.Tensor, margin_lower: th.Tensor | None, margin_upper: th.Tensor | None,
-               chosen: th.Tensor) -> th.Tensor:  # fmt: skip
+               chosen: th.Tensor, part: str = "decision") -> th.Tensor:  # fmt: skip
     """R from its parts: (batch, n) upper bounds of Q_total(b) - Q_total(a*) and the margins' bounds."""
     others = th.ones_like(total_vs_chosen, dtype=th.bool).scatter(1, chosen, False)
     if margin_upper is None:  # every action is eligible: the DQN case
         return total_vs_chosen.masked_fill(~others, -math.inf).amax(dim=1)
+    stays_safe = -margin_lower.gather(1, chosen).squeeze(1)  # type: ignore[union-attr]
+    if part == "safety":
+        return stays_safe
     competing = th.minimum(total_vs_chosen, margin_upper).masked_fill(~others, -math.inf).amax(dim=1)
-    return th.maximum(-margin_lower.gather(1, chosen).squeeze(1), competing)  # type: ignore[union-attr]
+    return th.maximum(stays_safe, competing)
 
 
 def _empty_set_violation(margin_upper: th.Tensor, safety_vs_chosen: th.Tensor, chosen: th.Tensor) -> th.Tensor:

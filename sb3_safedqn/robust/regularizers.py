@@ -9,7 +9,7 @@ import torch as th
 from sb3_safedqn._checks import check_integer, check_real, is_real
 from sb3_safedqn.attacks.perturbations import keep_larger, project
 from sb3_safedqn.robust.bounds import observation_box
-from sb3_safedqn.robust.decision import CleanDecision, DecisionBounds
+from sb3_safedqn.robust.decision import VIOLATION_PARTS, CleanDecision, DecisionBounds
 
 #: How SARegularizer finds the worst case in the ball: PGD (an attack), or a sound bound (IBP, CROWN-IBP, CROWN).
 SOLVERS = ("pgd", "ibp", "crown-ibp", "crown")
@@ -150,10 +150,17 @@ class SARegularizer(RobustTraining):
     :param fraction: the share of each batch whose violation is bounded, a random subset drawn at
         each step (SA-DQN: all of it, 1); the TD loss always sees the whole batch.
     :param epsilon_ramp: the ramp's shape (see :class:`RobustTraining`; SA-DQN's is ``"smoothed"``).
+    :param violation: which violation the hinge pushes below -kappa: ``"decision"`` (R, SA-DQN's: the
+        action cannot change within the ball) or, for a SafeDQN, ``"safety"`` (only -m_{a*}: the chosen
+        action stays safe within the ball, what the worst-case safety rule needs to keep acting; the
+        goal head is left free to choose among the safe actions). On FreeFlight, R at SA-DQN's weight
+        drives SafeDQN to make every other action unsafe, which certifies every decision and stops
+        the aircraft (docs/robustness.md).
     """
 
     beta = (1.0, 0.0)  # defaults for files saved before these parameters existed
     fraction = 1.0
+    violation = "decision"
 
     def __init__(
         self,
@@ -166,8 +173,12 @@ class SARegularizer(RobustTraining):
         beta: tuple[float, float] = (1.0, 0.0),
         fraction: float = 1.0,
         epsilon_ramp: str = "linear",
+        violation: str = "decision",
     ) -> None:
         super().__init__(epsilon, epsilon_schedule, epsilon_ramp)
+        if violation not in VIOLATION_PARTS:
+            raise ValueError(f"violation must be one of {VIOLATION_PARTS}, got {violation!r}")
+        self.violation = violation
         self.kappa = check_real(kappa, "kappa", low=0.0, meaning="the hinge margin")
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
@@ -186,7 +197,14 @@ class SARegularizer(RobustTraining):
             fields += f", beta={self.beta}"
         if self.fraction != 1.0:
             fields += f", fraction={self.fraction}"
+        if self.violation != "decision":
+            fields += f", violation={self.violation!r}"
         return fields + self._ramp_field()
+
+    def setup(self, model: Any) -> DecisionBounds:
+        decision = super().setup(model)
+        decision.check_part(self.violation)  # "safety" needs a safety head
+        return decision
 
     def beta_at(self, epsilon: float) -> float:
         """CROWN-IBP's mixture at the budget ``epsilon`` (1 at epsilon 0 with the defaults, 0 at the full epsilon)."""
@@ -213,12 +231,12 @@ class SARegularizer(RobustTraining):
                         low: th.Tensor, high: th.Tensor) -> th.Tensor:  # fmt: skip
         """R_B per observation: the solver's bound, or its value at the point PGD finds (differentiable in the weights)."""
         if self.solver == "pgd":
-            adversarial = violation_pgd(decision, observations, clean, epsilon, low, high, self.pgd_steps)
-            return decision.violation(adversarial, clean)
+            adversarial = violation_pgd(decision, observations, clean, epsilon, low, high, self.pgd_steps, part=self.violation)
+            return decision.violation(adversarial, clean, self.violation)
         box = observation_box(observations, epsilon, low, high)
         if self.solver == "ibp":
-            return decision.violation_bound(box, clean)
-        return decision.violation_bound(box, clean, method=self.solver, beta=self.beta_at(epsilon))
+            return decision.violation_bound(box, clean, part=self.violation)
+        return decision.violation_bound(box, clean, method=self.solver, beta=self.beta_at(epsilon), part=self.violation)
 
     def loss(self, decision: DecisionBounds, observations: th.Tensor, clean: CleanDecision, epsilon: float,
              low: th.Tensor, high: th.Tensor) -> th.Tensor:  # fmt: skip
@@ -233,8 +251,8 @@ class SARegularizer(RobustTraining):
 
 def violation_pgd(decision: DecisionBounds, observations: th.Tensor, clean: CleanDecision, epsilon: float,
                   low: th.Tensor, high: th.Tensor, steps: int, restarts: int = 1,
-                  generator: th.Generator | None = None) -> th.Tensor:  # fmt: skip
-    """Observations in the ball (and the bounds) that ascend the decision's violation R by PGD.
+                  generator: th.Generator | None = None, part: str = "decision") -> th.Tensor:  # fmt: skip
+    """Observations in the ball (and the bounds) that ascend the decision's violation R (or its ``part``) by PGD.
 
     Sign-gradient steps of 2.5 * epsilon / steps from a uniform random start, projected after each
     step (as :class:`~sb3_safedqn.attacks.PGD`); with ``restarts`` > 1, the start whose end point has
@@ -247,9 +265,9 @@ def violation_pgd(decision: DecisionBounds, observations: th.Tensor, clean: Clea
         x = project(observations + epsilon * (2 * noise - 1), observations, epsilon, low, high).detach()
         for _ in range(steps):
             x.requires_grad_(True)
-            (gradient,) = th.autograd.grad(decision.violation(x, clean).sum(), x)
+            (gradient,) = th.autograd.grad(decision.violation(x, clean, part).sum(), x)
             x = project(x.detach() + step_size * gradient.sign(), observations, epsilon, low, high).detach()
         with th.no_grad():
-            value = decision.violation(x, clean)
+            value = decision.violation(x, clean, part)
         best, best_violation = keep_larger(best, best_violation, x, value)
     return best.detach()

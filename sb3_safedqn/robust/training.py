@@ -177,6 +177,31 @@ class RobustTrainingMixin:
             defence the model cannot use (the model is then unchanged).
         :raises TypeError: for a ``robust`` that is not a defence.
         """
+        self.setup_fine_tuning(total_timesteps, robust, exploration_initial_eps, exploration_final_eps,
+                               exploration_fraction, learning_starts, learning_rate)  # fmt: skip
+        model: Any = self
+        return model.learn(total_timesteps, callback=callback, log_interval=log_interval, tb_log_name=tb_log_name,
+                           reset_num_timesteps=True, progress_bar=progress_bar)  # fmt: skip
+
+    def setup_fine_tuning(
+        self: SelfRobust,
+        total_timesteps: int,
+        robust: RobustTraining | None,
+        exploration_initial_eps: float = FINE_TUNING_EXPLORATION,
+        exploration_final_eps: float = FINE_TUNING_EXPLORATION,
+        exploration_fraction: float = 0.1,
+        learning_starts: int | None = None,
+        learning_rate: float | Schedule | None = None,
+    ) -> SelfRobust:
+        """Everything :meth:`fine_tune` sets before it calls ``learn``, for a caller that runs ``learn`` itself
+        (with its own callbacks, or resumably): then call ``learn(total_timesteps, reset_num_timesteps=True)``,
+        or set ``num_timesteps`` to 0 and call it with ``reset_num_timesteps=False``. The parameters are
+        :meth:`fine_tune`'s.
+
+        :return: the model, ready to be fine-tuned.
+        :raises ValueError: as :meth:`fine_tune` (the model is then unchanged).
+        :raises TypeError: as :meth:`fine_tune`.
+        """
         if getattr(self, "env", None) is None:
             raise ValueError(
                 "fine_tune needs an env to collect transitions in: load the model with env=... "
@@ -212,8 +237,7 @@ class RobustTrainingMixin:
             model.learning_rate = learning_rate
             model._setup_lr_schedule()
         self.warmup_with_policy = True
-        return model.learn(total_timesteps, callback=callback, log_interval=log_interval, tb_log_name=tb_log_name,
-                           reset_num_timesteps=True, progress_bar=progress_bar)  # fmt: skip
+        return self
 
     def schedule_state(self) -> dict[str, float]:
         state = super().schedule_state()  # type: ignore[misc]
