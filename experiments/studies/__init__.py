@@ -11,6 +11,7 @@ from experiments.studies import (
     paper,
     paper_settings,
     path_length,
+    reward_design,
     robustness,
     safety_head,
     threshold_rules,
@@ -33,5 +34,6 @@ STUDIES: dict[str, Study] = {
         analysis,
         ablation,
         safety_head,
+        reward_design,
     )
 }
