@@ -722,8 +722,13 @@ def test_the_robustness_study_fine_tunes_the_vanilla_runs_it_shares_with_the_oth
     assert models[-3:] == ["SafeDQN-X-margin-wc", "SafeDQN-X-margin-sa-wc", "SafeDQN-X-margin-advft-wc"]
     assert robustness.study_run_name("SafeDQN-X-margin-sa-wc", 2) == "SafeDQN-X-margin-sa-seed2"
     assert robustness.study_run_name("SafeDQN-X-margin-wc", 1) == "SafeDQN-X-meanmargin5pct-seed1"
-    assert robustness.evaluation_options("SafeDQN-X-margin-wc") == {"robust_selection": robustness.WORST_CASE_RULE}
-    assert robustness.evaluation_options("SafeDQN-X-margin-sa") == {}
+    assert robustness.evaluation_options("SafeDQN-X-margin-wc", "selected") == {
+        "checkpoint": "selected",
+        "robust_selection": robustness.WORST_CASE_RULE,
+    }
+    # A fine-tuning is evaluated at its last checkpoint, the one trained at the full epsilon, in every comparison.
+    assert robustness.evaluation_options("SafeDQN-X-margin-sa", "selected") == {"checkpoint": "last"}
+    assert robustness.evaluation_options("SafeDQN-X-margin-sa-wc", "selected")["checkpoint"] == "last"
     pairs = robustness._pairs(models)
     assert ("DQN-X-sa", "DQN-X") in pairs and ("SafeDQN-X-margin-sa-wc", "SafeDQN-X-margin-sa") in pairs
     assert all(baseline in ("SafeDQN-X-margin", robustness.DEFENDS.get(m)) for m, baseline in pairs)
@@ -783,6 +788,14 @@ def test_the_robustness_study_trains_evaluates_certifies_and_reports_the_stronge
     # The worst-case rule acts on its source's checkpoint, on the first 2 scenarios, beside its source there.
     worst_case = [r for r in rows if r["model"] == "SafeDQN-X-margin-wc"]
     assert worst_case and all(r.get("subset") == 2 and r["run"] == "SafeDQN-X-meanmargin5pct-seed0" for r in worst_case)
+    # The fine-tunings are compared in the selected checkpoints' cells at their last checkpoint; the others at their selected.
+    assert all(r["checkpoint"] == "selected" for r in rows)
+    assert {r["checkpoint_path"].rsplit(".", 2)[1] for r in rows if r["model"] in ("SafeDQN-X-margin-sa", "DQN-X-advft")} == {
+        "last"
+    }
+    assert {r["checkpoint_path"].rsplit(".", 2)[1] for r in rows if r["model"] in ("DQN-X", "SafeDQN-X-margin-wc")} == {
+        "selected"
+    }
     assert all(r["robust_selection"] == {"epsilon": 0.01, "method": "crown"} for r in worst_case)
     assert {r["model"] for r in rows if r.get("subset") == 2} == {"SafeDQN-X-margin", "SafeDQN-X-margin-wc"}
     # The strongest target per model is the one with the most collisions.

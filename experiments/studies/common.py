@@ -231,7 +231,7 @@ def comparison_specs(
     :param certify_epsilon: also record each evaluation's certified rate at this radius.
     :param n_envs: envs of each evaluation (default: ``EvalSpec``'s).
     :param options: model -> more :class:`~experiments.jobs.specs.EvalSpec` fields of its evaluations
-        (``robust_selection``).
+        (``robust_selection``; a ``checkpoint`` there replaces the one of ``checkpoints``).
     """
 
     def targets(record: Mapping[str, Any]) -> Sequence[AttackSpec | None]:
@@ -249,13 +249,12 @@ def comparison_specs(
             dict(record),
             scenarios.n_routes,
             scenarios,
-            checkpoint=checkpoint,
             keep_episodes=True,
             attack=target,
             tags=tags(record, target),
             certify_epsilon=certify_epsilon,
             **({} if n_envs is None else {"n_envs": n_envs}),
-            **(options or {}).get(record["model"], {}),
+            **{"checkpoint": checkpoint, **(options or {}).get(record["model"], {})},
         )
         for record in sorted(runs, key=lambda r: (list(models).index(r["model"]), r["seed"]))
         for checkpoint in checkpoints

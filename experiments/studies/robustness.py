@@ -98,6 +98,11 @@ SA_FINE_TUNING_DQN = {key: value for key, value in SA_FINE_TUNING.items() if key
 #: Adversarial training as the first study's (PGD-5 on half of each batch, aimed at the total Q), on the ramp.
 ADVERSARIAL_FINE_TUNING = {**ROBUST, "epsilon": TRAINING_EPSILON, "epsilon_schedule": FINE_TUNING_RAMP}
 ADVERSARIAL_FINE_TUNING_03 = {**ADVERSARIAL_FINE_TUNING, "epsilon": 0.03}
+#: The checkpoint of a fine-tuning every comparison evaluates: its last. Its selected checkpoint (the best
+#: clean validation score) fell at 20,000-80,000 of the 200,000 transitions in the first runs, before or at the
+#: start of the ramp (epsilon 0 to 0.004), where the defence has barely acted; the last has trained at the
+#: full epsilon for the last fifth of the budget.
+FINE_TUNED_CHECKPOINT = "last"
 #: The worst-case safety rule at the training epsilon, with CROWN bounds (IBP's keep no action safe on
 #: naturally trained networks: docs/robustness.md).
 WORST_CASE_RULE = {"epsilon": TRAINING_EPSILON, "method": "crown"}
@@ -365,10 +370,19 @@ def study_runs(runs: Mapping[str, dict[str, Any]], models: Sequence[str], seeds:
     return found
 
 
-def evaluation_options(model: str) -> dict[str, Any]:
-    """The EvalSpec fields of ``model`` beyond the run's: the worst-case rule of a variant."""
+def checkpoint_of(model: str, checkpoint: str) -> str:
+    """The checkpoint of ``model``'s runs that the comparisons of ``checkpoint`` evaluate: a fine-tuning's last
+    (:data:`FINE_TUNED_CHECKPOINT`), any other run's ``checkpoint``."""
+    definition = _study_model(model)
+    trained = _study_model(definition.evaluates) if definition.evaluates is not None else definition
+    return FINE_TUNED_CHECKPOINT if trained.fine_tunes is not None else checkpoint
+
+
+def evaluation_options(model: str, checkpoint: str) -> dict[str, Any]:
+    """The EvalSpec fields of ``model`` beyond the run's, in the comparisons of ``checkpoint``: its checkpoint
+    (:func:`checkpoint_of`) and a variant's worst-case rule."""
     rule = _study_model(model).robust_selection
-    return {} if rule is None else {"robust_selection": dict(rule)}
+    return {"checkpoint": checkpoint_of(model, checkpoint), **({} if rule is None else {"robust_selection": dict(rule)})}
 
 
 def _rows(
@@ -383,7 +397,9 @@ def _rows(
                 "seed": e["seed"],
                 "run": e["name"],
                 "checkpoint": e["checkpoint"],
-                "checkpoint_path": os.path.relpath(layout.checkpoint(e["name"], e["checkpoint"]), layout.root),
+                "checkpoint_path": os.path.relpath(
+                    layout.checkpoint(e["name"], e.get("evaluated_checkpoint", e["checkpoint"])), layout.root
+                ),
                 "attack": kind,
                 "perturbation": e.get("perturbation"),
                 "steps": e.get("steps"),
@@ -417,6 +433,8 @@ class Block(NamedTuple):
     cell: Cell | None
     models: tuple[str, ...]
     certificates: bool = False
+    #: the checkpoint slot of a phase without a cell (the certificates')
+    checkpoint: str | None = None
 
 
 def attack_label(attack: AttackSpec) -> str:
@@ -789,7 +807,7 @@ class RobustnessStudy(Study):
                 mine = [r for r in chosen if r["model"] in models]
                 return comparison_specs(
                     mine, models, on, (checkpoint,), attack, n_envs=EVAL_N_ENVS,
-                    options={m: {**evaluation_options(m), **options} for m in models},
+                    options={m: {**evaluation_options(m, checkpoint), **options} for m in models},
                 )  # fmt: skip
 
             def attacks(epsilon: float) -> list[AttackSpec]:
@@ -815,7 +833,9 @@ class RobustnessStudy(Study):
 
             yield Phase("clean", specs(plain, None), Block(Cell(checkpoint, "clean", 0.0), tuple(plain)))
             yield Phase(
-                "certified rates", self.certificate_specs(args, chosen, plain, checkpoint), Block(None, tuple(plain), True)
+                "certified rates",
+                self.certificate_specs(args, chosen, plain, checkpoint),
+                Block(None, tuple(plain), True, checkpoint),
             )
             # A plain loop, not ``yield from``: the runner sends each phase's records into this generator.
             for epsilon in [e for e in epsilons if e in MAX_ATTACKED_COLLISIONS]:
@@ -861,7 +881,7 @@ class RobustnessStudy(Study):
                             dict(record),
                             scenarios_of(args).n_routes,
                             scenarios_of(args),
-                            checkpoint=checkpoint,
+                            checkpoint=checkpoint_of(record["model"], checkpoint),
                             certify_epsilon=epsilon,
                             certificate=certificate,
                             n_envs=EVAL_N_ENVS,
@@ -885,7 +905,7 @@ class RobustnessStudy(Study):
                 runs[study_run_name(m, s)],
                 probe_scenarios.n_routes,
                 probe_scenarios,
-                checkpoint=checkpoint,
+                checkpoint=checkpoint_of(m, checkpoint),
                 attack=AttackSpec(0.0, "always", st_target_of(record_algorithm(runs[study_run_name(m, s)]))),
                 probe_steps=PROBE_STEPS,
                 tags={"model": m, "seed": s, "figure": "probe"},
@@ -909,7 +929,7 @@ class RobustnessStudy(Study):
                         runs[probe["name"]],
                         self.attack_scenarios(args).n_routes,
                         self.attack_scenarios(args),
-                        checkpoint=checkpoint,
+                        checkpoint=checkpoint_of(probe["model"], checkpoint),
                         attack=attack,
                         keep_episodes=True,
                         n_envs=EVAL_N_ENVS,
@@ -961,8 +981,14 @@ class RobustnessStudy(Study):
         output["training_cost"] = _training_cost(layout, models, seeds)
         evaluated = self.evaluated(args)
         output["skipped"] = sorted({m for m in models if not any(m in mine for mine in evaluated.values())})
-        for phase, records in evidence.phases:
+        for phase, evaluated_records in evidence.phases:
             block: Block = phase.key
+            slot = block.cell.checkpoint if block.cell is not None else block.checkpoint
+            # A fine-tuning's evaluations are of its last checkpoint (checkpoint_of): compared in the slot's cells.
+            records = [
+                {**e, "checkpoint": slot or e["checkpoint"], "evaluated_checkpoint": e["checkpoint"]}
+                for e in evaluated_records
+            ]
             if block.certificates:
                 output["certified"] += [
                     {
