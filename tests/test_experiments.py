@@ -719,7 +719,8 @@ def test_the_robustness_study_fine_tunes_the_vanilla_runs_it_shares_with_the_oth
     assert spec_key(default["SafeDQN-X-meanmargin5pct-seed0"]) == spec_key(margin["SafeDQN-X-meanmargin5pct-seed0"])
     # The worst-case rule's models train nothing: they act on their source's runs.
     models = robustness.study_models(specs, robustness.DEFAULT_MODELS)
-    assert models[-3:] == ["SafeDQN-X-margin-wc", "SafeDQN-X-margin-sa-wc", "SafeDQN-X-margin-advft-wc"]
+    assert models[-2:] == ["SafeDQN-X-margin-wc", "SafeDQN-X-margin-sa-wc"]
+    assert robustness.study_models(specs, ["SafeDQN-X-margin-advft-wc"]) == [*models[:-2], "SafeDQN-X-margin-advft-wc"]
     assert robustness.study_run_name("SafeDQN-X-margin-sa-wc", 2) == "SafeDQN-X-margin-sa-seed2"
     assert robustness.study_run_name("SafeDQN-X-margin-wc", 1) == "SafeDQN-X-meanmargin5pct-seed1"
     assert robustness.evaluation_options("SafeDQN-X-margin-wc", "selected") == {
@@ -817,7 +818,7 @@ def test_the_robustness_study_trains_evaluates_certifies_and_reports_the_stronge
     for m in ("DQN-X", "SafeDQN-X-margin-sa"):  # CROWN is never looser than IBP
         assert certified[(m, 0.01, "crown", "decision")] >= certified[(m, 0.01, "ibp", "decision")]
     text = Path(layout.output("robustness.md")).read_text()
-    assert "## Targets (selected checkpoints" in text and "| SafeDQN-X-margin-wc (first 2 scenarios) | met? |" in text
+    assert "## Targets (selected checkpoints, the fine-tunings' last" in text and "| SafeDQN-X-margin-wc (first 2 scenarios) | met? |" in text
     assert "| collisions, strongest every-decision attack at 0.01 (8 px) | <= 2.0% |" in text
     assert "| certified decisions at 0.03 (24 px) (CROWN, clean) | >= 50.0% |" in text
     assert "| SafeDQN-X-margin-sa | 0.01 (8 px) |" in text

@@ -60,10 +60,11 @@ def figure_epsilon(output: Mapping[str, Any], results: str) -> str | None:
             ax.set_xlabel("epsilon: px of the 800 px airspace (observation units); 0 = clean")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
+        attacked = output.get("attack_scenarios", output["scenarios"]["n"])
         fig.suptitle(
-            f"The strongest every-decision attack per model and epsilon (most collisions over FGSM, PGD and the adaptive "
-            f"attack, every target), {checkpoint} checkpoints, {output['scenarios']['n']} paired 10-route scenarios, "
-            f"seeds {output['seeds']}; 95% intervals over episodes",
+            "The strongest every-decision attack per model and epsilon (most collisions over FGSM, PGD and the adaptive "
+            f"attack, every target)\n{checkpoint} checkpoints (fine-tunings: last), {output['scenarios']['n']} paired "
+            f"10-route scenarios clean and {attacked} under attack, seeds {output['seeds']}; 95% intervals over episodes",
             fontsize=9,
         )
         axes[1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))

@@ -164,8 +164,9 @@ DEFENDS = {
 ROBUST_MODELS = tuple(DEFENDS)
 #: The models trained from scratch with a defence, the first study's (seeds 0 and 1 committed).
 FROM_SCRATCH = ("SafeDQN-X-adv", "SafeDQN-X-margin-adv", "DQN-X-adv")
-#: The study's robust models by default: the warm-started ones and the worst-case rule.
-DEFAULT_MODELS = tuple(m for m in ROBUST_MODELS if m not in FROM_SCRATCH)
+#: The study's robust models by default: the warm-started ones and the worst-case rule (on the vanilla and the
+#: SA-fine-tuned model: SafeDQN-X-margin-advft-wc, whose CROWN decisions cost as much, is left to ``--models``).
+DEFAULT_MODELS = tuple(m for m in ROBUST_MODELS if m not in (*FROM_SCRATCH, "SafeDQN-X-margin-advft-wc"))
 #: The strategically-timed attacks' beta is calibrated on other scenarios than the test ones.
 PROBE_SCENARIOS = ScenarioSet(100, 10, 400_000)
 #: PGD's steps, in the every-decision and the strategically-timed attacks.
@@ -534,7 +535,7 @@ def _targets_lines(output: Mapping[str, Any], checkpoint: str = "selected") -> l
     table = {m: measured(m) for m in shown}
     names = [m + ("" if _subset_of(output, m) is None else f" (first {subset} scenarios)") for m in shown]
     lines = [
-        f"## Targets ({checkpoint} checkpoints, rates pooled over seeds {output['seeds']})",
+        f"## Targets ({checkpoint} checkpoints, the fine-tunings' last; rates pooled over seeds {output['seeds']})",
         "",
         "| measure | target | " + " | ".join(f"{name} | met?" for name in names) + " |",
         "|---|---|" + "---|---|" * len(shown),
@@ -699,6 +700,10 @@ class RobustnessStudy(Study):
     seeds = (0, 1, 2)
     report_each_phase = True
 
+    def __init__(self) -> None:
+        #: (id of a phase's records, reps) -> (the records, kept so that the id stays theirs; the phase's part)
+        self._parts: dict[tuple[int, int], tuple[Any, dict[str, Any]]] = {}
+
     def add_arguments(self, parser: argparse.ArgumentParser) -> None:
         add_budget_argument(parser, "default", ("default", "smoke"))
         parser.add_argument(
@@ -783,9 +788,9 @@ class RobustnessStudy(Study):
 
     def evaluations(self, args: argparse.Namespace, runs: Mapping[str, dict[str, Any]]) -> Plan:
         # One checkpoint at a time (selected first), in the order of the targets: clean; the certified
-        # rates; the every-decision attacks at 0.01 and 0.03; the worst-case rule's models (on the first
-        # WORST_CASE_SCENARIOS scenarios, beside the models they are); the strategically-timed attacks;
-        # then the other epsilons.
+        # rates; the every-decision attacks at 0.01; the worst-case rule's models (on the first
+        # WORST_CASE_SCENARIOS scenarios, beside the models they act for); the attacks at 0.03; the
+        # strategically-timed attacks; then the other epsilons.
         seeds = sorted({spec.seed for spec in self.training_specs(args)})
         scenarios = scenarios_of(args)
         attacked = self.attack_scenarios(args)
@@ -838,17 +843,22 @@ class RobustnessStudy(Study):
                 Block(None, tuple(plain), True, checkpoint),
             )
             # A plain loop, not ``yield from``: the runner sends each phase's records into this generator.
-            for epsilon in [e for e in epsilons if e in MAX_ATTACKED_COLLISIONS]:
+            with_targets = [e for e in epsilons if e in MAX_ATTACKED_COLLISIONS]
+            for epsilon in with_targets[:1]:
                 for phase in every_decision(plain, epsilon):
                     yield phase
             if variants:
                 sources = [source for m in variants for source in [_study_model(m).evaluates] if source is not None]
                 compared = list(dict.fromkeys([*sources, *variants]))
                 yield Phase(
-                    f"clean on {subset.n} scenarios", specs(compared, None, subset),
+                    f"clean on {subset.n} scenarios",
+                    specs(compared, None, subset),
                     Block(Cell(checkpoint, "clean", 0.0, None, subset.n), tuple(compared)),
                 )  # fmt: skip
                 for phase in every_decision(compared, TRAINING_EPSILON, subset, skip=("fgsm",)):
+                    yield phase
+            for epsilon in with_targets[1:]:
+                for phase in every_decision(plain, epsilon):
                     yield phase
             probes = yield Phase(
                 "preference probes", self.probe_specs(args, runs, plain, seeds, checkpoint), Block(None, tuple(plain))
@@ -943,6 +953,43 @@ class RobustnessStudy(Study):
                 )
         return specs
 
+    def _phase_part(
+        self, args: argparse.Namespace, block: Block, evaluated_records: Sequence[Mapping[str, Any]], layout: ResultsLayout
+    ) -> dict[str, Any]:
+        """One phase's rows, certified rates, comparisons and strongest targets."""
+        part: dict[str, Any] = {"certified": [], "rows": [], "comparisons": {}, "strongest_target": {}}
+        slot = block.cell.checkpoint if block.cell is not None else block.checkpoint
+        # A fine-tuning's evaluations are of its last checkpoint (checkpoint_of): compared in the slot's cells.
+        records = [
+            {**e, "checkpoint": slot or e["checkpoint"], "evaluated_checkpoint": e["checkpoint"]} for e in evaluated_records
+        ]
+        if block.certificates:
+            part["certified"] = [
+                {
+                    "model": e["model"], "seed": e["seed"], "checkpoint": e["checkpoint"], **e["certificate"],
+                    "rate": e["metrics"]["certified_rate"],
+                }
+                for e in records
+            ]  # fmt: skip
+            return part
+        if block.cell is None:  # the probes: they only set the next phase's beta
+            return part
+        cell, mine = block.cell, list(block.models)
+        part["rows"] = _rows(records, layout, cell.attack, cell.scenarios)
+        if cell.attack.startswith("st-"):  # one phase, compared at each nominal frequency
+            for frequency in ST_FREQUENCIES:
+                groups = {m: [e for e in records if e["model"] == m and e["nominal_frequency"] == frequency] for m in mine}
+                label = cell_label(cell._replace(frequency=frequency))
+                part["comparisons"][label] = compare(groups, _pairs(mine), reps=args.reps)
+            return part
+        attacked = cell.attack != "clean"
+        compared = compare_evaluations(records, mine, _baseline(mine), (cell.checkpoint,), attacked, _pairs(mine), args.reps)
+        label = cell_label(cell)
+        part["comparisons"][label] = compared["comparisons"][cell.checkpoint]
+        if attacked:
+            part["strongest_target"][label] = {m: t[cell.checkpoint] for m, t in compared["strongest_target"].items()}
+        return part
+
     def outputs(self, args: argparse.Namespace) -> tuple[str, ...]:
         return (OUTPUT,)
 
@@ -981,41 +1028,19 @@ class RobustnessStudy(Study):
         output["training_cost"] = _training_cost(layout, models, seeds)
         evaluated = self.evaluated(args)
         output["skipped"] = sorted({m for m in models if not any(m in mine for mine in evaluated.values())})
+        current = {id(records) for _, records in evidence.phases}
+        self._parts = {key: value for key, value in self._parts.items() if key[0] in current}  # another run's
         for phase, evaluated_records in evidence.phases:
-            block: Block = phase.key
-            slot = block.cell.checkpoint if block.cell is not None else block.checkpoint
-            # A fine-tuning's evaluations are of its last checkpoint (checkpoint_of): compared in the slot's cells.
-            records = [
-                {**e, "checkpoint": slot or e["checkpoint"], "evaluated_checkpoint": e["checkpoint"]}
-                for e in evaluated_records
-            ]
-            if block.certificates:
-                output["certified"] += [
-                    {
-                        "model": e["model"], "seed": e["seed"], "checkpoint": e["checkpoint"], **e["certificate"],
-                        "rate": e["metrics"]["certified_rate"],
-                    }
-                    for e in records
-                ]  # fmt: skip
-                continue
-            if block.cell is None:  # the probes: they only set the next phase's beta
-                continue
-            cell, mine = block.cell, list(block.models)
-            output["rows"] += _rows(records, layout, cell.attack, cell.scenarios)
-            if cell.attack.startswith("st-"):  # one phase, compared at each nominal frequency
-                for frequency in ST_FREQUENCIES:
-                    groups = {m: [e for e in records if e["model"] == m and e["nominal_frequency"] == frequency] for m in mine}
-                    label = cell_label(cell._replace(frequency=frequency))
-                    output["comparisons"][label] = compare(groups, _pairs(mine), reps=args.reps)
-                continue
-            attacked = cell.attack != "clean"
-            compared = compare_evaluations(
-                records, mine, _baseline(mine), (cell.checkpoint,), attacked, _pairs(mine), args.reps
-            )
-            label = cell_label(cell)
-            output["comparisons"][label] = compared["comparisons"][cell.checkpoint]
-            if attacked:
-                output["strongest_target"][label] = {m: t[cell.checkpoint] for m, t in compared["strongest_target"].items()}
+            # The report is written after every phase from all the phases so far: each phase's part is computed
+            # once (its records do not change within a run), so that the study does not slow down as it goes.
+            key = (id(evaluated_records), args.reps)
+            if key not in self._parts:
+                self._parts[key] = (evaluated_records, self._phase_part(args, phase.key, evaluated_records, layout))
+            part = self._parts[key][1]
+            output["certified"] += part["certified"]
+            output["rows"] += part["rows"]
+            output["comparisons"].update(part["comparisons"])
+            output["strongest_target"].update(part["strongest_target"])
         return {OUTPUT: output}
 
     def tables(self, args: argparse.Namespace, outputs: Mapping[str, Any], results: str) -> dict[str, Any]:
