@@ -818,7 +818,8 @@ def test_the_robustness_study_trains_evaluates_certifies_and_reports_the_stronge
     for m in ("DQN-X", "SafeDQN-X-margin-sa"):  # CROWN is never looser than IBP
         assert certified[(m, 0.01, "crown", "decision")] >= certified[(m, 0.01, "ibp", "decision")]
     text = Path(layout.output("robustness.md")).read_text()
-    assert "## Targets (selected checkpoints, the fine-tunings' last" in text and "| SafeDQN-X-margin-wc (first 2 scenarios) | met? |" in text
+    assert "## Targets (selected checkpoints, the fine-tunings' last" in text
+    assert "| SafeDQN-X-margin-wc (first 2 scenarios) | met? |" in text
     assert "| collisions, strongest every-decision attack at 0.01 (8 px) | <= 2.0% |" in text
     assert "| certified decisions at 0.03 (24 px) (CROWN, clean) | >= 50.0% |" in text
     assert "| SafeDQN-X-margin-sa | 0.01 (8 px) |" in text
