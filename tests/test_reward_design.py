@@ -17,7 +17,7 @@ from experiments.jobs.specs import spec_from_dict, spec_key, spec_to_dict
 from experiments.jobs.training import _same_training
 from experiments.studies import STUDIES, networks, reward_design, robustness, threshold_rules
 from experiments.studies.study import run
-from tests.test_experiments import TINY_BUDGET, study_args
+from tests.test_experiments import TINY_BUDGET, one_torch_thread, study_args  # noqa: F401 (an autouse fixture)
 
 COMMITTED = Path(__file__).resolve().parents[1] / "results"
 SAFE, DUELING = reward_design.MODELS
@@ -29,17 +29,6 @@ CHANGES = {
     "collisionx10": {"collision_penalty": -10.0},
     "goalx0.1": {"goal_reward": 0.1},
 }
-
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """As every job runs: one torch thread, so that the 2 cores are not oversubscribed."""
-    import torch as th
-
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def _without(spec, *names):

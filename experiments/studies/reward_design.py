@@ -48,7 +48,7 @@ from experiments.figures.reward_design import figure_success
 from experiments.jobs.records import CHECKPOINTS
 from experiments.jobs.settings import REWARD_PARAMETERS
 from experiments.jobs.specs import TrainSpec
-from experiments.studies import networks
+from experiments.studies import safety_head
 from experiments.studies.common import (
     TEST_SCENARIOS,
     Budget,
@@ -63,7 +63,6 @@ from experiments.studies.common import (
 from experiments.studies.paper import CPU_SECONDS_PER_MILLION
 from experiments.studies.safety_head import DEFAULT_RULE_MODEL, DUELING
 from experiments.studies.study import Evidence, MissingResults, Phase, Plan, Study
-from sb3_safedqn.common.safety import DEFAULT_THRESHOLD
 from sb3_safedqn.evaluation import HIGHER_IS_BETTER, cross_seed_statistics
 
 #: The models, in the tables' order: SafeDQN-X with the default rule, and its control.
@@ -165,17 +164,9 @@ def study_specs(
     unknown = [design for design in designs if design not in DESIGNS]
     if unknown:
         raise ValueError(f"unknown reward designs {unknown}; choose from {list(DESIGNS)}")
-    plain = networks.study_specs(seeds, budget_of(budget, seeds), "dueling")
-    ours = [
-        dataclasses.replace(
-            spec,
-            name=run_name(DEFAULT_RULE_MODEL, spec.seed),
-            hyperparameters={**spec.hyperparameters, "safety_threshold": DEFAULT_THRESHOLD},
-            tags={**spec.tags, "model": DEFAULT_RULE_MODEL, "rule": DEFAULT_THRESHOLD},
-        )
-        for spec in plain
-        if spec.tags["model"] == "SafeDQN-X"
-    ] + [spec for spec in plain if spec.tags["model"] == DUELING]
+    # The safety-head study's default-rule SafeDQN-X and DQN-X-dueling, at this budget: the same specs.
+    shared = safety_head.study_specs(seeds, budget)
+    ours = [spec for model in (DEFAULT_RULE_MODEL, DUELING) for spec in shared if spec.tags["model"] == model]
     specs = []
     for design in dict.fromkeys([OURS, *designs]):
         for spec in ours:

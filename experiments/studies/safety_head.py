@@ -39,6 +39,7 @@ from experiments.jobs.records import CHECKPOINTS
 from experiments.jobs.specs import TrainSpec
 from experiments.studies import networks
 from experiments.studies.common import (
+    Budget,
     add_reps_argument,
     add_scenarios_argument,
     budget_of,
@@ -71,10 +72,10 @@ EARLY = 200_000
 OUTPUT = "safety_head"
 
 
-def study_specs(seeds: Sequence[int]) -> list[TrainSpec]:
+def study_specs(seeds: Sequence[int], budget: str | Budget = "paper") -> list[TrainSpec]:
     """DQN-X, SafeDQN-X and DQN-X-dueling (the networks study's dueling variant, the same runs), and SafeDQN-X
-    with the default rule, on every seed."""
-    specs = networks.study_specs(seeds, budget_of("paper", seeds), "dueling")
+    with the default rule, on every seed, at ``budget`` (the paper's by default)."""
+    specs = networks.study_specs(seeds, budget_of(budget, seeds), "dueling")
     default_rule = [
         dataclasses.replace(
             spec,
