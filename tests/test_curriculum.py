@@ -58,3 +58,21 @@ def test_a_density_curriculum_trades_airspaces_for_aircraft():
     model.learn(160, callback=curriculum)
     assert curriculum.stage == 1 and model.env.get_attr("n_aircraft", 0) == [4]
     assert np.isfinite(model.replay_buffer.safety_rewards[: model.replay_buffer.pos]).all()
+
+
+def test_a_run_loaded_in_its_stage_keeps_that_env_and_switches_are_seeded(tmp_path):
+    airspaces = freeflight.FreeFlightMultiAgentVecEnv
+
+    def run():
+        curriculum = EnvCurriculum([(0, lambda: VecMonitor(airspaces(4, 2))), (64, lambda: VecMonitor(airspaces(2, 4)))])
+        model = SafeDQN("MlpPolicy", curriculum.env_at(0), learning_starts=16, buffer_size=1000, batch_size=8, seed=3)
+        return curriculum, model.learn(128, callback=curriculum)
+
+    (curriculum, model), (_, twin) = run(), run()
+    stored = slice(0, model.replay_buffer.pos)
+    np.testing.assert_array_equal(model.replay_buffer.observations[stored], twin.replay_buffer.observations[stored])
+    model.save(tmp_path / "m")
+    env = curriculum.env_at(model.num_timesteps)  # the stage's env, as the experiments' runner resumes
+    resumed = SafeDQN.load(tmp_path / "m", env=env)
+    resumed.learn(32, callback=curriculum, reset_num_timesteps=False)
+    assert resumed.env is env and curriculum.stage == 1

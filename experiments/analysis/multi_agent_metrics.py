@@ -18,10 +18,13 @@ resamples whole scenarios (a cluster bootstrap), not flights.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from freeflight.multi_agent_vec_env import ScenarioSummary
+
+from sb3_safedqn.evaluation import EpisodeRecords
 
 #: Resamples of the cluster bootstrap, and its seed.
 N_BOOTSTRAP = 2000
@@ -42,6 +45,12 @@ def ratio_interval(
     ratios = np.divide(numerators[picks].sum(axis=1), totals, out=np.zeros(n_bootstrap), where=totals > 0)
     low, high = np.quantile(ratios, [0.025, 0.975])
     return [float(low), float(high)]
+
+
+def evaluation_records(evaluation: Mapping[str, Any]) -> tuple[EpisodeRecords, list[ScenarioSummary]]:
+    """A multi-agent evaluation record's per-flight records and scenario summaries (as the evaluation job keeps them)."""
+    summaries = [ScenarioSummary(**{**s, "tags": tuple(s["tags"])}) for s in evaluation["scenario_summaries"]]
+    return EpisodeRecords(**evaluation["records"]), summaries
 
 
 def flight_metrics(

@@ -34,3 +34,48 @@ def figure_scenario(flight: Mapping[str, Any], results: str, title: str) -> str:
         figure.savefig(path, dpi=110)
         plt.close(figure)
     return path
+
+
+SCALING_FILE = "multi_agent_scaling.png"
+
+
+def figure_scaling(data: Mapping[str, Any], results: str) -> str:
+    """NMAC and success per flight against the aircraft count: each trained model's mean over seeds with
+    the range over seeds, each pilot with its 95% interval over scenarios; into ``results``/figures."""
+    entries = data["entries"]
+    models = list(dict.fromkeys(e["model"] for e in entries))
+    with plt.style.context("default"):
+        figure, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+        for ax, measure, label in zip(
+            axes, ("nmac_per_flight", "success_per_flight"), ("NMAC per flight (%)", "success per flight (%)"), strict=True
+        ):
+            for model in models:
+                mine = [e for e in entries if e["model"] == model]
+                counts = sorted({e["aircraft"] for e in mine})
+                values = [[100 * e[measure] for e in mine if e["aircraft"] == n] for n in counts]
+                if mine[0]["seed"] is None:  # a pilot: one evaluation per count
+                    low = [100 * next(e for e in mine if e["aircraft"] == n)["ci"][measure][0] for n in counts]
+                    high = [100 * next(e for e in mine if e["aircraft"] == n)["ci"][measure][1] for n in counts]
+                    centre = [v[0] for v in values]
+                    style = {"linestyle": "--", "marker": "s"}
+                else:
+                    low, high = [min(v) for v in values], [max(v) for v in values]
+                    centre = [float(np.mean(v)) for v in values]
+                    style = {"linestyle": "-", "marker": "o"}
+                errors = np.array([np.subtract(centre, low), np.subtract(high, centre)])
+                ax.errorbar(counts, centre, yerr=errors, capsize=3, label=model, **style)
+            ax.set_xlabel("aircraft per airspace")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=7)
+        figure.suptitle(
+            "shared models trained at 20 aircraft; bars: range over seeds (models), 95% interval over scenarios (pilots)",
+            fontsize=9,
+        )
+        folder = ResultsLayout(results).figures
+        os.makedirs(folder, exist_ok=True)
+        path = os.path.join(folder, SCALING_FILE)
+        figure.tight_layout()
+        figure.savefig(path, dpi=110)
+        plt.close(figure)
+    return path

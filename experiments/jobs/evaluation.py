@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import time
 from typing import Any, cast
 
 import numpy as np
@@ -112,10 +113,14 @@ def evaluate(spec: EvalSpec, results: str) -> dict[str, Any]:
     venv = resolve_vec_env(spec.vec_env)(min(spec.n_envs, spec.scenarios.n), **spec.env_kwargs)
     env = venv if spec.attack is None else _attacked(venv, model, spec.attack)
     certificate = {f"certify_{key}": value for key, value in (spec.certificate or {}).items()}
+    wall, cpu = time.perf_counter(), time.process_time()
     metrics = evaluate_safety(
         model, env, scenarios=spec.scenarios.pairs(), certify_epsilon=spec.certify_epsilon, **certificate
     )
     record: dict[str, Any] = {"name": spec.run, "checkpoint": spec.checkpoint, "scenarios": spec.scenarios.n}
+    # What playing the scenarios cost this process (the model's decisions, the env and any attack): the
+    # evaluation's speed, not part of what it measures.
+    record["seconds"] = {"wall": time.perf_counter() - wall, "cpu": time.process_time() - cpu}
     if spec.robust_selection is not None:
         record["robust_selection"] = dict(spec.robust_selection)
     if spec.certificate is not None:

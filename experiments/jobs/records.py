@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 from typing import Any
@@ -52,9 +53,10 @@ class ResultsLayout:
         return os.path.join(self.root, "runs", f"{run}.json")
 
     def checkpoint(self, run: str, which: str) -> str:
-        """``which`` is ``"selected"`` (best validation score) or ``"last"`` (end of training)."""
-        if which not in CHECKPOINTS:
-            raise ValueError(f"checkpoint must be one of {CHECKPOINTS}, got {which!r}")
+        """``which`` is ``"selected"`` (best validation score), ``"last"`` (end of training) or a milestone
+        ``"t<transitions>"`` (:func:`milestone_checkpoint`)."""
+        if not is_checkpoint(which):
+            raise ValueError(f"checkpoint must be one of {CHECKPOINTS} or a milestone 't<transitions>', got {which!r}")
         return os.path.join(self.root, "checkpoints", f"{run}.{which}.zip")
 
     def work_dir(self, run: str) -> str:
@@ -79,6 +81,16 @@ class ResultsLayout:
 
 
 CHECKPOINTS = ("selected", "last")
+
+
+def milestone_checkpoint(timesteps: int) -> str:
+    """The checkpoint name of a run's model at ``timesteps`` transitions (a ``TrainSpec.milestones`` entry)."""
+    return f"t{timesteps}"
+
+
+def is_checkpoint(which: Any) -> bool:
+    """Whether ``which`` names a checkpoint: one of :data:`CHECKPOINTS` or a milestone."""
+    return isinstance(which, str) and (which in CHECKPOINTS or re.fullmatch(r"t[1-9]\d*", which) is not None)
 
 
 def record_algorithm(record: dict[str, Any]) -> str:

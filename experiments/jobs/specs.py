@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import freeflight
 
 from experiments.jobs.defences import validate_robust
-from experiments.jobs.records import record_algorithm
+from experiments.jobs.records import is_checkpoint, record_algorithm
 from experiments.jobs.schedules import validate_learning_rate
 from experiments.jobs.settings import as_json_data, evaluation_env_kwargs, load_settings
 from sb3_safedqn.attacks.wrapper import TARGET_LABELS
@@ -33,7 +33,10 @@ VEC_ENVS = {
     "experiments.multi_agent:aircraft_rows": "experiments.jobs.vec_envs:aircraft_rows",
 }
 #: SB3 features extractors by name, for ``policy_kwargs["features_extractor_class"]`` (a class cannot be JSON data).
-FEATURES_EXTRACTORS = {"ResidualMlpExtractor": "sb3_safedqn.common.torch_layers:ResidualMlpExtractor"}
+FEATURES_EXTRACTORS = {
+    "ResidualMlpExtractor": "sb3_safedqn.common.torch_layers:ResidualMlpExtractor",
+    "NeighbourAttentionExtractor": "sb3_safedqn.common.neighbour_attention:NeighbourAttentionExtractor",
+}
 #: Policies beyond the algorithms' own aliases (``"MlpPolicy"``, ...), for ``TrainSpec.policy``.
 POLICIES = {"DuelingMlpPolicy": "sb3_safedqn.common.dueling:DuelingDQNPolicy"}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -145,6 +148,40 @@ def _check_warm_start(spec: TrainSpec) -> None:
         )
 
 
+def _check_curriculum(spec: TrainSpec) -> None:
+    stages: Any = spec.curriculum
+    shaped = isinstance(stages, (list, tuple)) and len(stages) > 0
+    shaped = shaped and all(isinstance(s, (list, tuple)) and len(s) == 2 and isinstance(s[1], dict) for s in stages)
+    starts = [s[0] for s in stages] if shaped else []
+    if not shaped or any(not isinstance(t, int) or isinstance(t, bool) for t in starts):
+        raise ValueError(
+            f"TrainSpec {spec.name}: curriculum must be None or a non-empty list of [first transition, env settings] "
+            f"pairs, got {stages!r}"
+        )
+    if starts[0] != 0 or starts != sorted(set(starts)) or starts[-1] >= spec.timesteps:
+        raise ValueError(
+            f"TrainSpec {spec.name}: the curriculum's first transitions must start at 0 and increase, all below "
+            f"timesteps ({spec.timesteps}), got {starts}"
+        )
+    if spec.warm_start is not None:
+        raise ValueError(f"TrainSpec {spec.name}: a warm-started run has no curriculum (it fine-tunes in env_kwargs)")
+    object.__setattr__(spec, "curriculum", [[start, dict(settings)] for start, settings in stages])
+
+
+def _check_milestones(spec: TrainSpec) -> None:
+    milestones = spec.milestones
+    valid = isinstance(milestones, (list, tuple)) and all(
+        isinstance(t, int) and not isinstance(t, bool) and 0 < t <= spec.timesteps and t % spec.eval_every == 0
+        for t in milestones
+    )
+    if not valid or list(milestones) != sorted(set(milestones)):
+        raise ValueError(
+            f"TrainSpec {spec.name}: milestones must be distinct increasing multiples of eval_every ({spec.eval_every}) "
+            f"in (0, timesteps={spec.timesteps}], got {milestones!r}"
+        )
+    object.__setattr__(spec, "milestones", list(milestones))
+
+
 @dataclass(frozen=True)
 class ScenarioSet:
     """Paired scenarios: ``freeflight.paired_scenarios(n, n_routes, base_seed)``, the same cases for every model.
@@ -191,6 +228,14 @@ class TrainSpec:
     :param validation_n_envs: envs of the validation evaluation.
     :param vec_env: the VecEnv class of training and validation, ``cls(n_envs, **env_kwargs)``.
     :param tags: labels copied into the run record (``model``, ``k``, ...); they do not change training.
+    :param curriculum: a curriculum over training envs (:class:`sb3_safedqn.common.curriculum.EnvCurriculum`):
+        ``[[first transition, env settings over env_kwargs], ...]``, the first at 0, in increasing order;
+        the training env of a stage is ``vec_env(n_envs, **{**env_kwargs, **settings})`` (as many rows in
+        every stage; for multi-agent FreeFlight, ``{"n_aircraft": 5}`` and so on). Validation plays
+        ``env_kwargs``, the target. None: ``env_kwargs`` throughout.
+    :param milestones: transitions (each a multiple of ``eval_every``) at which the model is also kept
+        as the checkpoint ``t<transitions>`` (:func:`experiments.jobs.records.milestone_checkpoint`), to evaluate a budget's
+        intermediate points; ``[]``: none.
     :param warm_start: fine-tune another run's checkpoint instead of training from scratch (the field's warm
         start, ``setup_fine_tuning`` of :class:`sb3_safedqn.SafeDQN` and :class:`sb3_safedqn.RobustDQN`):
         ``{"run": <run name>, "checkpoint": "selected" | "last"}`` and optionally ``fine_tune``'s
@@ -217,6 +262,8 @@ class TrainSpec:
     vec_env: str = "FreeFlightVecEnv"
     tags: dict[str, Any] = field(default_factory=dict)
     warm_start: dict[str, Any] | None = None
+    curriculum: list[Any] | None = None
+    milestones: list[int] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         _check_name("TrainSpec.name", self.name)
@@ -248,7 +295,11 @@ class TrainSpec:
             _check_class_name("TrainSpec policy_kwargs['features_extractor_class']", extractor, FEATURES_EXTRACTORS)
         if self.warm_start is not None:
             _check_warm_start(self)
-        _normalise(self, "env_kwargs", "hyperparameters", "tags", *(("warm_start",) if self.warm_start is not None else ()))
+        if self.curriculum is not None:
+            _check_curriculum(self)
+        _check_milestones(self)
+        optional = [name for name in ("warm_start", "curriculum") if getattr(self, name) is not None]
+        _normalise(self, "env_kwargs", "hyperparameters", "tags", *optional)
 
     @property
     def validation_env_kwargs(self) -> dict[str, Any]:
@@ -371,8 +422,11 @@ class EvalSpec:
         _check_name("EvalSpec.run", self.run)
         _check_class_name("EvalSpec.algorithm", self.algorithm, ALGORITHMS)
         _check_class_name("EvalSpec.vec_env", self.vec_env, VEC_ENVS)
-        if self.checkpoint not in ("selected", "last"):
-            raise ValueError(f"EvalSpec.checkpoint must be 'selected' or 'last', got {self.checkpoint!r}")
+        if not is_checkpoint(self.checkpoint):
+            raise ValueError(
+                "EvalSpec.checkpoint must be 'selected', 'last' or a run's milestone 't<transitions>', "
+                f"got {self.checkpoint!r}"
+            )
         _check_int("EvalSpec.n_envs", self.n_envs, 1)
         _check_int("EvalSpec.probe_steps", self.probe_steps, 0)
         if self.probe_steps and self.attack is None:
@@ -431,7 +485,7 @@ _KINDS: dict[str, type] = {TrainSpec.kind: TrainSpec, EvalSpec.kind: EvalSpec}
 #: Fields added after the first results were written, with their defaults: a spec's dict leaves them out
 #: while they have their default, so that it reads (and digests) as before they existed.
 _RECORD_DEFAULTS = {"pilot": None, "keep_scenarios": False, "probe_seed": None, "robust_selection": None, "certificate": None}
-_TRAIN_RECORD_DEFAULTS = {"warm_start": None}
+_TRAIN_RECORD_DEFAULTS: dict[str, Any] = {"warm_start": None, "curriculum": None, "milestones": []}
 _ATTACK_RECORD_DEFAULTS = {"aircraft": None}
 
 
@@ -506,6 +560,7 @@ def training_spec(
     hyperparameters: dict[str, Any] | None = None,
     settings_algorithm: str | None = None,
     tags: dict[str, Any] | None = None,
+    **fields: Any,
 ) -> TrainSpec:
     """A :class:`TrainSpec` from the YAML settings (``hyperparams/<algorithm>.yml``) with overrides.
 
@@ -513,8 +568,10 @@ def training_spec(
     :param hyperparameters: hyperparameters over the YAML's (``policy_kwargs`` merge key by key).
     :param settings_algorithm: the YAML file to read, when it is not ``algorithm.lower()`` (for a
         ``"package.module:Class"`` algorithm).
+    :param fields: the other :class:`TrainSpec` fields (``n_envs`` and ``policy`` over the YAML's).
     """
     settings = load_settings(settings_algorithm or algorithm).with_overrides(env_kwargs, hyperparameters)
+    fields = {"n_envs": settings.n_envs, "policy": settings.policy, **fields}
     return TrainSpec(
         name=name,
         algorithm=algorithm,
@@ -524,9 +581,8 @@ def training_spec(
         hyperparameters=settings.model_kwargs(),
         validation=validation,
         eval_every=eval_every,
-        n_envs=settings.n_envs,
-        policy=settings.policy,
         tags=tags or {},
+        **fields,
     )
 
 

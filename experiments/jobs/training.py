@@ -30,7 +30,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecMonitor
 
 from experiments.jobs.defences import build_robust
-from experiments.jobs.records import ResultsLayout, read_json, write_json
+from experiments.jobs.records import ResultsLayout, milestone_checkpoint, read_json, write_json
 from experiments.jobs.schedules import build_learning_rate
 from experiments.jobs.specs import (
     TrainSpec,
@@ -41,6 +41,7 @@ from experiments.jobs.specs import (
     spec_to_dict,
     warm_start_learning_starts,
 )
+from sb3_safedqn.common.curriculum import EnvCurriculum
 from sb3_safedqn.evaluation import SafetyEvalCallback
 
 STATE = "state.json"
@@ -190,6 +191,17 @@ def _warm_started_model(spec: TrainSpec, env: Any, layout: ResultsLayout) -> Any
     return model
 
 
+def _curriculum(spec: TrainSpec, vec_env: Any) -> EnvCurriculum | None:
+    """The spec's curriculum as an :class:`EnvCurriculum` whose stages build ``vec_env`` with each stage's settings."""
+    if spec.curriculum is None:
+        return None
+
+    def stage(settings: dict[str, Any]) -> Any:
+        return lambda: VecMonitor(vec_env(spec.n_envs, **{**spec.env_kwargs, **settings}))
+
+    return EnvCurriculum([(start, stage(settings)) for start, settings in spec.curriculum], verbose=1)
+
+
 def train(spec: TrainSpec, results: str, callback: BaseCallback | None = None) -> dict[str, Any]:
     """Train ``spec`` into the results folder and return its run record (also ``runs/<run>.json``).
 
@@ -215,7 +227,9 @@ def train(spec: TrainSpec, results: str, callback: BaseCallback | None = None) -
     state_path = os.path.join(work, STATE)
 
     vec_env = resolve_vec_env(spec.vec_env)
-    train_env = VecMonitor(vec_env(spec.n_envs, **spec.env_kwargs))
+    curriculum = _curriculum(spec, vec_env)
+    resumed_at = read_json(state_path)["timesteps"] if os.path.exists(state_path) else 0
+    train_env = VecMonitor(vec_env(spec.n_envs, **spec.env_kwargs)) if curriculum is None else curriculum.env_at(resumed_at)
     # No more envs than scenarios: each scenario's outcome depends on its seed alone, not on the batch.
     validation_env = vec_env(min(spec.validation_n_envs, spec.validation.n), **spec.validation_env_kwargs)
     if os.path.exists(state_path):
@@ -255,11 +269,9 @@ def train(spec: TrainSpec, results: str, callback: BaseCallback | None = None) -
     for item in callbacks:
         # Count calls from the start of training, so that the schedules do not restart on resume.
         item.n_calls = model.num_timesteps // spec.n_envs
-    model.learn(
-        spec.timesteps - model.num_timesteps,
-        callback=CallbackList([_AtStepEnd(callbacks)] + ([callback] if callback is not None else [])),
-        reset_num_timesteps=False,
-    )
+    extra = [c for c in (curriculum, callback) if c is not None]
+    callbacks_of_learn = CallbackList([_AtStepEnd(callbacks), *extra])
+    model.learn(spec.timesteps - model.num_timesteps, callback=callbacks_of_learn, reset_num_timesteps=False)
     if model.num_timesteps < spec.timesteps:
         raise RuntimeError(
             f"training of {spec.name} stopped at {model.num_timesteps:,} of {spec.timesteps:,} transitions "
@@ -268,6 +280,8 @@ def train(spec: TrainSpec, results: str, callback: BaseCallback | None = None) -
 
     shutil.copyfile(os.path.join(work, "best_model.zip"), layout.checkpoint(spec.name, "selected"))
     model.save(layout.checkpoint(spec.name, "last"))
+    for timesteps in spec.milestones:
+        shutil.copyfile(_checkpoint(work, spec.name, timesteps), layout.checkpoint(spec.name, milestone_checkpoint(timesteps)))
     record = {
         **spec.tags,
         "name": spec.name,

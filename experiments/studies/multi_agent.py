@@ -25,10 +25,9 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from freeflight.multi_agent_vec_env import ScenarioSummary
 
 from experiments.analysis.formatting import percent
-from experiments.analysis.multi_agent_metrics import flight_metrics, paired_difference
+from experiments.analysis.multi_agent_metrics import evaluation_records, flight_metrics, paired_difference
 from experiments.figures.common import read_output
 from experiments.figures.multi_agent import figure_scenario
 from experiments.jobs.evaluation import load_checkpoint
@@ -38,7 +37,6 @@ from experiments.jobs.settings import evaluation_env_kwargs, load_settings
 from experiments.jobs.specs import AttackSpec, EvalSpec, ScenarioSet, TrainSpec, training_spec
 from experiments.studies.common import MODELS, ST_EPSILON
 from experiments.studies.study import Evidence, MissingResults, Phase, Plan, Study
-from sb3_safedqn.evaluation import EpisodeRecords
 
 #: Controlled aircraft per airspace in training, and the scaling evaluation's counts.
 TRAIN_AIRCRAFT = 10
@@ -129,10 +127,11 @@ def evaluation_spec(
     n_aircraft: int,
     n_scenarios: int,
     attack: AttackSpec | None = None,
+    checkpoint: str = "selected",
     **tags: Any,
 ) -> EvalSpec:
     """Every flight of ``n_scenarios`` test airspaces of ``n_aircraft``, played out side by side, by a
-    trained run (``record``) or a baseline pilot (``record`` None), clean or under ``attack``."""
+    trained run's ``checkpoint`` (``record``) or a baseline pilot (``record`` None), clean or under ``attack``."""
     airspaces = max(1, min(n_scenarios, EVAL_ROWS // n_aircraft))
     player: dict[str, Any] = (
         {"run": name.replace(" ", "-"), "algorithm": PILOT, "pilot": BASELINES[name]}
@@ -145,6 +144,7 @@ def evaluation_spec(
         scenarios=flights(n_scenarios, TEST_BASE_SEED, n_aircraft),
         n_envs=airspaces * n_aircraft,
         attack=attack,
+        checkpoint=checkpoint,
         keep_episodes=True,
         keep_scenarios=True,
         vec_env=VEC_ENV,
@@ -152,16 +152,19 @@ def evaluation_spec(
     )
 
 
-def probe_spec(model: str, seed: int, record: Mapping[str, Any]) -> EvalSpec:
-    """The model's clean preferences over :data:`PROBE_STEPS` decisions of the validation airspaces."""
+def probe_spec(
+    model: str, seed: int, record: Mapping[str, Any], n_aircraft: int = TRAIN_AIRCRAFT, target: str | None = None
+) -> EvalSpec:
+    """The model's clean preferences over :data:`PROBE_STEPS` decisions of the validation airspaces of
+    ``n_aircraft``, on ``target``'s scores (by default :data:`ATTACK_TARGETS`' of ``model``)."""
     n_airspaces, base = VALIDATION_AIRSPACES
     return EvalSpec(
         run=record["name"],
         algorithm=record["algorithm"],
-        env_kwargs={**evaluation_env(record), "n_aircraft": TRAIN_AIRCRAFT},
-        scenarios=flights(n_airspaces, base, TRAIN_AIRCRAFT),
-        n_envs=n_airspaces * TRAIN_AIRCRAFT,
-        attack=AttackSpec(0.0, "always", ATTACK_TARGETS[model]),
+        env_kwargs={**evaluation_env(record), "n_aircraft": n_aircraft},
+        scenarios=flights(n_airspaces, base, n_aircraft),
+        n_envs=n_airspaces * n_aircraft,
+        attack=AttackSpec(0.0, "always", target or ATTACK_TARGETS[model]),
         probe_steps=PROBE_STEPS,
         probe_seed=base,
         vec_env=VEC_ENV,
@@ -172,11 +175,6 @@ def probe_spec(model: str, seed: int, record: Mapping[str, Any]) -> EvalSpec:
 def attack_beta(probe: Mapping[str, Any]) -> float:
     """The strategically-timed attack's beta: the (1 - :data:`ATTACK_FREQUENCY`) quantile of the probed preferences."""
     return float(np.quantile(probe["preferences"], 1 - ATTACK_FREQUENCY))
-
-
-def _records(evaluation: Mapping[str, Any]) -> tuple[EpisodeRecords, list[ScenarioSummary]]:
-    summaries = [ScenarioSummary(**{**s, "tags": tuple(s["tags"])}) for s in evaluation["scenario_summaries"]]
-    return EpisodeRecords(**evaluation["records"]), summaries
 
 
 def _line(entry: Mapping[str, Any]) -> str:
@@ -203,12 +201,12 @@ def entries_of(
         for n in aircraft:
             if (name, seed, n) not in clean:
                 continue
-            flown, summaries = _records(clean[(name, seed, n)])
+            flown, summaries = evaluation_records(clean[(name, seed, n)])
             records[(name, seed, n)] = flown
             entries.append({"model": name, "seed": seed, "aircraft": n, "attack": None, **flight_metrics(flown, summaries, n)})
         if (name, seed) in attacked:
             evaluation = attacked[(name, seed)]
-            flown, summaries = _records(evaluation)
+            flown, summaries = evaluation_records(evaluation)
             n = evaluation["aircraft"]
             attack = {
                 "target": evaluation["target"],

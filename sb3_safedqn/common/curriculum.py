@@ -13,7 +13,9 @@ FreeFlight, keep the rows and trade airspaces for aircraft: 64 airspaces of 5 ai
 The switch happens at the end of a rollout (never inside one), so every stored transition is one of
 a single env; the episodes running in the old env end there without a ``done``, as when a run is
 interrupted. A resumed run (``learn(..., reset_num_timesteps=False)``) switches at once to the stage
-its transition count is in.
+its transition count is in, unless it was loaded with :meth:`EnvCurriculum.env_at` of that count. A
+switched-to env is seeded from the model's seed and the transition count (when the model has a seed),
+so a run with a curriculum is as reproducible as one without.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ class EnvCurriculum(BaseCallback):
         self.stages = stages
         #: The stage the model trains in (its index in ``stages``).
         self.stage = 0
+        self._built: tuple[int, VecEnv] | None = None
 
     def stage_at(self, timesteps: int) -> int:
         """The index of the stage that ``timesteps`` transitions are in."""
@@ -56,15 +59,19 @@ class EnvCurriculum(BaseCallback):
 
     def env_at(self, timesteps: int) -> VecEnv:
         """A new VecEnv of the stage that ``timesteps`` transitions are in (the env to build or load a model with)."""
-        env = self.stages[self.stage_at(timesteps)][1]()
+        stage = self.stage_at(timesteps)
+        env = self.stages[stage][1]()
         if not isinstance(env, VecEnv):
             raise TypeError(f"a stage's make_env must return an SB3 VecEnv, got {type(env).__name__}")
+        self._built = (stage, env)
         return env
 
     def _on_training_start(self) -> None:
-        # A fresh run starts in the env it was given; a resumed one may be past later stages already.
+        # A fresh run starts in the env it was given; a resumed one may be past later stages already,
+        # unless it was given this stage's env (env_at of its transition count).
         self.stage = self.stage_at(self.model.num_timesteps)
-        if self.model.num_timesteps > 0 and self.stage > 0:
+        given = self._built is not None and self._built == (self.stage, self.model.env)
+        if self.model.num_timesteps > 0 and self.stage > 0 and not given:
             self._switch(self.stage)
 
     def _on_rollout_end(self) -> None:
@@ -85,6 +92,8 @@ class EnvCurriculum(BaseCallback):
                 "needs as many rows (for multi-agent FreeFlight, trade airspaces for aircraft)"
             )
         model.set_env(env, force_reset=False)  # checks the spaces
+        if model.seed is not None:
+            env.seed(model.seed + model.num_timesteps)
         model._last_obs = env.reset()  # type: ignore[assignment]
         model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
         normalizer = unwrap_vec_normalize(env)
