@@ -5,6 +5,10 @@ experiments, the demo and rl-zoo3 read the same file, the package data of :mod:`
 (the checkout's ``hyperparams/`` links to it). An entry has rl-zoo3's keys: ``n_timesteps``,
 ``policy``, ``n_envs``, ``env_kwargs``, ``policy_kwargs`` (a string, as rl-zoo3 writes it) and the
 algorithm's constructor arguments.
+
+A file may hold several recipes for one env: the env id's own entry (the recipe ``default``, the one
+rl-zoo3 trains) and entries keyed ``<env id>@<name>`` (:func:`recipe_key`), which rl-zoo3 never reads.
+An entry can take the default's keys with YAML's merge key and override some (``<<: *freeflight``).
 """
 
 from __future__ import annotations
@@ -23,6 +27,12 @@ from sb3_safedqn import hyperparams
 from sb3_safedqn.hyperparams import Traversable
 
 ENV_ID = "freeflight/FreeFlight-v0"
+#: Between an env id and a recipe's name in an entry's key (``freeflight/FreeFlight-v0@fast``). Gymnasium
+#: ids cannot contain it, so a recipe's key is never an env id that rl-zoo3 would look up; rl-zoo3 also
+#: falls back to a key ``default`` for any env, which is why the default recipe is the env id's entry.
+RECIPE_SEPARATOR = "@"
+#: The name of the env id's own entry.
+DEFAULT_RECIPE = "default"
 
 #: FreeFlightEnv's reward parameters. Training may shape the reward; evaluation always measures with
 #: the env's default reward (the paper's), so these are what evaluation drops from the training settings.
@@ -87,6 +97,7 @@ class TrainingSettings:
     :param policy: the policy name.
     :param env_kwargs: the training env's settings.
     :param hyperparameters: the algorithm's constructor arguments (``policy_kwargs`` as a dict).
+    :param recipe: the entry's recipe name (:data:`DEFAULT_RECIPE` for the env id's own entry).
     """
 
     algorithm: str
@@ -96,6 +107,7 @@ class TrainingSettings:
     policy: str
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     hyperparameters: dict[str, Any] = field(default_factory=dict)
+    recipe: str = DEFAULT_RECIPE
 
     @property
     def eval_env_kwargs(self) -> dict[str, Any]:
@@ -124,28 +136,69 @@ def evaluation_env_kwargs(env_kwargs: dict[str, Any]) -> dict[str, Any]:
     return {key: value for key, value in env_kwargs.items() if key not in REWARD_PARAMETERS}
 
 
-def load_settings(algorithm: str = "safedqn", env_id: str = ENV_ID, path: str | Path | None = None) -> TrainingSettings:
-    """Read ``<algorithm>.yml`` of :mod:`sb3_safedqn.hyperparams` (or ``path``) and return its ``env_id`` entry.
+def recipe_key(env_id: str, recipe: str) -> str:
+    """The YAML key of ``env_id``'s recipe ``recipe``: the env id itself for :data:`DEFAULT_RECIPE`.
 
-    :param algorithm: the file's name, case-insensitive (``"SafeDQN"`` reads ``safedqn.yml``).
-    :param env_id: the entry's key.
-    :param path: another YAML file in the same format.
-    :raises ValueError: for a missing entry, an rl-zoo3 key the experiments do not apply, or a bad value.
+    :param env_id: the env's id.
+    :param recipe: the recipe's name: a non-empty string without :data:`RECIPE_SEPARATOR`.
+    :raises ValueError: for another name.
     """
+    if not isinstance(recipe, str) or not recipe or RECIPE_SEPARATOR in recipe:
+        raise ValueError(f"a recipe name must be a non-empty string without {RECIPE_SEPARATOR!r}, got {recipe!r}")
+    return env_id if recipe == DEFAULT_RECIPE else f"{env_id}{RECIPE_SEPARATOR}{recipe}"
+
+
+def _entries(algorithm: str, path: str | Path | None) -> tuple[Path | Traversable, dict[str, Any]]:
+    """The YAML file of ``algorithm`` (or ``path``) and its entries."""
     file: Path | Traversable = Path(path) if path is not None else hyperparams.file(algorithm)
     if not file.is_file():
         raise ValueError(f"no hyperparameter file {file} for algorithm {algorithm!r}; available: {hyperparams.available()}")
     with file.open() as f:
-        entries = yaml.safe_load(f) or {}
-    if env_id not in entries:
+        return file, yaml.safe_load(f) or {}
+
+
+def recipes(algorithm: str = "safedqn", env_id: str = ENV_ID, path: str | Path | None = None) -> list[str]:
+    """The names of ``env_id``'s recipes in ``<algorithm>.yml`` (or ``path``): :data:`DEFAULT_RECIPE` first
+    where the env has its own entry, then the others in the file's order.
+
+    :param algorithm: the file's name, case-insensitive.
+    :param env_id: the env's id.
+    :param path: another YAML file in the same format.
+    """
+    _, entries = _entries(algorithm, path)
+    prefix = env_id + RECIPE_SEPARATOR
+    named = [key[len(prefix) :] for key in entries if isinstance(key, str) and key.startswith(prefix)]
+    return [DEFAULT_RECIPE] * (env_id in entries) + named
+
+
+def load_settings(
+    algorithm: str = "safedqn", env_id: str = ENV_ID, path: str | Path | None = None, recipe: str = DEFAULT_RECIPE
+) -> TrainingSettings:
+    """Read ``<algorithm>.yml`` of :mod:`sb3_safedqn.hyperparams` (or ``path``) and return ``env_id``'s entry
+    for ``recipe`` (the key :func:`recipe_key` gives).
+
+    :param algorithm: the file's name, case-insensitive (``"SafeDQN"`` reads ``safedqn.yml``).
+    :param env_id: the env's id.
+    :param path: another YAML file in the same format.
+    :param recipe: the recipe's name; :data:`DEFAULT_RECIPE` is the env id's own entry.
+    :raises ValueError: for a missing entry (naming the env's recipes), an rl-zoo3 key the experiments do not
+        apply, or a bad value.
+    """
+    name = recipe_key(env_id, recipe)
+    file, entries = _entries(algorithm, path)
+    if name not in entries:
+        if recipe != DEFAULT_RECIPE:
+            raise ValueError(
+                f"{file} has no recipe {recipe!r} for env {env_id!r}; its recipes: {recipes(algorithm, env_id, path)}"
+            )
         raise ValueError(f"{file} has no entry for env {env_id!r}; entries: {sorted(entries)}")
-    entry = dict(entries[env_id])
+    entry = dict(entries[name])
     unsupported = sorted(set(entry) & set(_UNSUPPORTED_KEYS))
     if unsupported:
-        raise ValueError(f"{file} [{env_id}]: the experiments do not apply the rl-zoo3 keys {unsupported}")
+        raise ValueError(f"{file} [{name}]: the experiments do not apply the rl-zoo3 keys {unsupported}")
     for key in ("n_timesteps", "policy"):
         if key not in entry:
-            raise ValueError(f"{file} [{env_id}] needs {key!r}, as every rl-zoo3 entry does")
+            raise ValueError(f"{file} [{name}] needs {key!r}, as every rl-zoo3 entry does")
     n_timesteps = entry["n_timesteps"]
     if not (
         isinstance(n_timesteps, (int, float))
@@ -153,10 +206,10 @@ def load_settings(algorithm: str = "safedqn", env_id: str = ENV_ID, path: str | 
         and n_timesteps >= 1
         and n_timesteps == int(n_timesteps)
     ):
-        raise ValueError(f"{file} [{env_id}]: n_timesteps must be a whole number >= 1, got {n_timesteps!r}")
+        raise ValueError(f"{file} [{name}]: n_timesteps must be a whole number >= 1, got {n_timesteps!r}")
     n_envs = entry.get("n_envs", 1)
     if not isinstance(n_envs, int) or isinstance(n_envs, bool) or n_envs < 1:
-        raise ValueError(f"{file} [{env_id}]: n_envs must be an int >= 1, got {n_envs!r}")
+        raise ValueError(f"{file} [{name}]: n_envs must be an int >= 1, got {n_envs!r}")
     hyperparameters = {key: value for key, value in entry.items() if key not in _RUN_KEYS}
     if isinstance(hyperparameters.get("policy_kwargs"), str):
         hyperparameters["policy_kwargs"] = parse_kwargs_string(hyperparameters["policy_kwargs"])
@@ -168,4 +221,5 @@ def load_settings(algorithm: str = "safedqn", env_id: str = ENV_ID, path: str | 
         policy=str(entry["policy"]),
         env_kwargs=as_json_data(entry.get("env_kwargs") or {}, "env_kwargs"),
         hyperparameters=as_json_data(hyperparameters, "hyperparameters"),
+        recipe=recipe,
     )

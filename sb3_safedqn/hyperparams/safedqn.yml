@@ -21,7 +21,16 @@
 #
 # n_envs: 16 FreeFlight envs stepped together; train_freq 1 is one step of all 16, so two
 # gradient steps per 16 transitions. n_timesteps is the default budget of the experiments.
-freeflight/FreeFlight-v0:
+#
+# Other recipes for FreeFlight are entries keyed freeflight/FreeFlight-v0@<name> (the demo's
+# --recipe <name>; experiments.jobs.settings reads them). rl-zoo3 reads only the env id's entry (and
+# a key "default" for envs without one, so no recipe is named that). A recipe can take this entry's
+# values through YAML's merge key and change some; a changed env_kwargs replaces the whole mapping:
+#   freeflight/FreeFlight-v0@<name>:
+#     <<: *freeflight
+#     n_timesteps: <the budget its schedules were tuned for>
+#     learning_rate: <...>
+freeflight/FreeFlight-v0: &freeflight
   n_timesteps: !!float 8e5
   policy: 'MlpPolicy'
   n_envs: 16
