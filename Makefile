@@ -31,8 +31,11 @@ explore: $(STAMP)
 		tests/test_freeflight_equality.py tests/test_multi_agent_vec_env.py tests/test_robust.py tests/test_safety_rule.py \
 		tests/test_wrappers.py
 
+# make demo RECIPE=NAME trains with the recipe NAME of hyperparams/safedqn.yml (its entry freeflight/FreeFlight-v0@NAME).
+RECIPE ?= default
+
 demo: $(STAMP)
-	$(PY) examples/train_safedqn_freeflight.py
+	$(PY) examples/train_safedqn_freeflight.py --recipe $(RECIPE)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -1,11 +1,12 @@
 """Train SafeDQN-X on FreeFlight, evaluate it on paired scenarios, explain one state, save and load it (``make demo``).
 
 SafeDQN-X: random 3-25 routes in every training episode, the 3 nearest intruders as state.
-The training settings are the experiments' (hyperparams/safedqn.yml). The default budget takes
+The training settings are the experiments' (hyperparams/safedqn.yml), or another recipe of that file
+(``--recipe NAME``: its entry ``freeflight/FreeFlight-v0@NAME``). The default budget takes
 2-5 minutes on 2 CPU cores. Outputs go to ``--out``: the model, and a PNG of one episode with the
 safety value along the trajectory.
 
-    python examples/train_safedqn_freeflight.py [--timesteps 400000] [--seed 0] [--out demo_output]
+    python examples/train_safedqn_freeflight.py [--recipe default] [--timesteps 400000] [--seed 0] [--out demo_output]
 """
 
 import argparse
@@ -30,12 +31,21 @@ from sb3_safedqn.evaluation import evaluate_safety  # noqa: E402
 # The training settings live in hyperparams/*.yml (rl-zoo3's format); experiments.jobs.settings is
 # their one reader. The experiments package sits at the repository root, next to examples/.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from experiments.jobs.settings import load_settings  # noqa: E402
+from experiments.jobs.settings import DEFAULT_RECIPE, TrainingSettings, load_settings  # noqa: E402
 
 SETTINGS = load_settings("safedqn")
+#: The default recipe's budget here: half the experiments' (its n_timesteps), a few minutes on 2 cores.
+DEMO_TIMESTEPS = 400_000
 
 
-def main(timesteps: int, seed: int, out: str) -> None:
+def main(timesteps: int, seed: int, out: str, settings: TrainingSettings = SETTINGS) -> None:
+    """Train, evaluate, explain, save and draw (the module docstring).
+
+    :param timesteps: training transitions.
+    :param seed: the model's seed.
+    :param out: the output folder.
+    :param settings: the training settings (a recipe of hyperparams/safedqn.yml).
+    """
     os.makedirs(out, exist_ok=True)
     # The networks are small: one torch thread trains as fast, and more threads slow a busy machine down many times over.
     th.set_num_threads(1)
@@ -43,20 +53,20 @@ def main(timesteps: int, seed: int, out: str) -> None:
     # 1. Train. 16 FreeFlight envs stepped together; every reset draws 3-25 routes. The env reports
     #    the safety part of each reward in info["safety_reward"], which is all SafeDQN needs.
     #    (hyperparams/safedqn.yml explains the three ways these training settings differ from the paper's.)
-    train_env = VecMonitor(FreeFlightVecEnv(SETTINGS.n_envs, n_routes=(3, 25), **SETTINGS.env_kwargs))
-    model = SafeDQN(SETTINGS.policy, train_env, seed=seed, **SETTINGS.model_kwargs())
+    train_env = VecMonitor(FreeFlightVecEnv(settings.n_envs, n_routes=(3, 25), **settings.env_kwargs))
+    model = SafeDQN(settings.policy, train_env, seed=seed, **settings.model_kwargs())
     model.learn(timesteps, progress_bar=True)
 
     # 2. Evaluate on 100 paired scenarios with 10 routes: any other model evaluated with the same
     #    scenarios meets exactly the same cases (same routes, starts, goals and noise). Evaluation
     #    uses the training observation with the env's default reward.
     scenarios = freeflight.paired_scenarios(100, n_routes=10, base_seed=20_000)
-    metrics = evaluate_safety(model, FreeFlightVecEnv(50, **SETTINGS.eval_env_kwargs), scenarios=scenarios)
-    print(f"\nSafeDQN-X after {timesteps:,} transitions, 100 paired scenarios with 10 routes:")
+    metrics = evaluate_safety(model, FreeFlightVecEnv(50, **settings.eval_env_kwargs), scenarios=scenarios)
+    print(f"\nSafeDQN-X (recipe {settings.recipe}) after {timesteps:,} transitions, 100 paired scenarios with 10 routes:")
     print(metrics)
 
     # 3. Explain one state: the first scenario's start.
-    env = FreeFlightEnv(n_routes=10, **SETTINGS.eval_env_kwargs)
+    env = FreeFlightEnv(n_routes=10, **settings.eval_env_kwargs)
     obs, _ = env.reset(seed=scenarios[0][0], options=scenarios[0][1])
     explanation = model.explain(obs)
     print(f"\nThe start of scenario {scenarios[0][0]}: safety value V_safety = {explanation.safety_value:.4f}, "
@@ -76,7 +86,7 @@ def main(timesteps: int, seed: int, out: str) -> None:
     print(f"\nsaved and reloaded {path}: identical actions on 256 probe observations")
 
     # 5. One episode, drawn with the safety value V_safety(x) of every decision along the trail.
-    env = FreeFlightEnv(n_routes=10, **SETTINGS.eval_env_kwargs)
+    env = FreeFlightEnv(n_routes=10, **settings.eval_env_kwargs)
     obs, _ = env.reset(seed=scenarios[0][0], options=scenarios[0][1])
     safety_values = []
     while True:
@@ -94,10 +104,36 @@ def main(timesteps: int, seed: int, out: str) -> None:
     print(f"wrote {figure_path}")
 
 
-if __name__ == "__main__":
+def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, TrainingSettings]:
+    """The command line's options and the settings of its recipe; an argparse error for an unknown recipe
+    (naming the file's recipes) or a budget below 1.
+
+    :param argv: the arguments (default: the command line).
+    """
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--timesteps", type=int, default=400_000, help="training transitions (all envs together)")
+    parser.add_argument("--recipe", default=DEFAULT_RECIPE, help="a recipe of the hyperparameter file (default: %(default)s)")
+    parser.add_argument("--hyperparams", default=None, help="another file in its format (default: hyperparams/safedqn.yml)")
+    parser.add_argument(
+        "--timesteps",
+        type=int,
+        default=None,
+        help=f"training transitions, all envs together (default: {DEMO_TIMESTEPS:,} for the default recipe, "
+        "another recipe's n_timesteps, the budget its schedules were tuned for)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="demo_output")
-    args = parser.parse_args()
-    main(args.timesteps, args.seed, args.out)
+    args = parser.parse_args(argv)
+    try:
+        settings = load_settings("safedqn", path=args.hyperparams, recipe=args.recipe)
+    except ValueError as error:
+        parser.error(f"--recipe {args.recipe}: {error}")
+    if args.timesteps is None:
+        args.timesteps = DEMO_TIMESTEPS if args.recipe == DEFAULT_RECIPE else settings.n_timesteps
+    if args.timesteps < 1:
+        parser.error(f"--timesteps must be at least 1, got {args.timesteps}")
+    return args, settings
+
+
+if __name__ == "__main__":
+    args, settings = parse_args()
+    main(args.timesteps, args.seed, args.out, settings)
