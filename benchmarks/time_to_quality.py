@@ -2,7 +2,8 @@
 
 Each model trains with the experiments' settings (hyperparams/safedqn.yml, or dqn.yml for the DQNs:
 16 envs, random 3-25 routes, the 3 nearest intruders), with the recipe's changes on top
-(``--set n_steps=3``, any constructor argument, values as JSON). Every ``--every`` transitions it
+(``--set n_steps=3``, any constructor argument, values as JSON, and ``n_envs``: the size of the training
+VecEnv). Every ``--every`` transitions it
 (during one ``learn(--max-timesteps)``, so that the exploration schedule runs over that budget, as
 the studies' runs do) is evaluated on the same 200 paired ten-route validation scenarios (seeds 300000+); at the first
 point that reaches the quality there (at most 1.5% collisions and at least 98% success), it is also
@@ -50,13 +51,28 @@ TEST = (1000, 200_000)
 #: The quality a run must reach: at most this collision rate, at least this success rate.
 MAX_COLLISIONS, MIN_SUCCESS = 0.015, 0.98
 MODELS = ("SafeDQN-X", "SafeDQN-X-mean", "DQN-X-dueling", "DQN-X")
+#: Envs stepped together in one evaluation.
+EVAL_ENVS = 100
+
+
+def n_envs(changes: dict[str, Any]) -> int:
+    """The training envs of a recipe: its ``n_envs`` change, or the settings' (DQN and SafeDQN share them).
+
+    :param changes: the recipe's changes.
+    :raises ValueError: for an ``n_envs`` that is not an int >= 1.
+    """
+    envs = changes.get("n_envs", load_settings("safedqn").n_envs)
+    if not isinstance(envs, int) or isinstance(envs, bool) or envs < 1:
+        raise ValueError(f"n_envs (the training envs) must be an int >= 1, got {envs!r}")
+    return envs
 
 
 def build(model: str, seed: int, changes: dict[str, Any]) -> Any:
-    """The model with the experiments' settings and the recipe's ``changes``, on its 16 training envs."""
+    """The model with the experiments' settings and the recipe's ``changes`` (constructor arguments, and
+    ``n_envs``, the training VecEnv's size), on its training envs."""
     settings = load_settings("dqn" if model.startswith("DQN") else "safedqn")
-    env = VecMonitor(FreeFlightVecEnv(settings.n_envs, n_routes=(3, 25), **settings.env_kwargs))
-    kwargs = {**settings.model_kwargs(), **changes}
+    env = VecMonitor(FreeFlightVecEnv(n_envs(changes), n_routes=(3, 25), **settings.env_kwargs))
+    kwargs = {**settings.model_kwargs(), **{key: value for key, value in changes.items() if key != "n_envs"}}
     if model == "SafeDQN-X-mean":
         kwargs.setdefault("safety_threshold", "mean")
     if model.startswith("SafeDQN"):
@@ -69,6 +85,16 @@ def meets(metrics: Any) -> bool:
     return metrics.collision_rate <= MAX_COLLISIONS and metrics.success_rate >= MIN_SUCCESS
 
 
+def evaluation_env() -> FreeFlightVecEnv:
+    """The env the scenarios are flown in: the training observation with the env's default reward."""
+    return FreeFlightVecEnv(EVAL_ENVS, **load_settings("safedqn").eval_env_kwargs)
+
+
+def scenario_set(which: tuple[int, int], count: int | None = None) -> list[tuple[int, dict[str, Any]]]:
+    """The first ``count`` (default: all) of the ten-route scenarios :data:`VALIDATION` or :data:`TEST`."""
+    return paired_scenarios(which[0] if count is None else count, n_routes=10, base_seed=which[1])
+
+
 class QualityCheck(BaseCallback):
     """Every ``every`` transitions: evaluate on the validation scenarios and, where they meet the quality,
     on the held-out ones; stop training at the first point the held-out ones meet it."""
@@ -76,10 +102,8 @@ class QualityCheck(BaseCallback):
     def __init__(self, every: int, label: str) -> None:
         super().__init__()
         self.every, self.label = every, label
-        eval_kwargs = load_settings("safedqn").eval_env_kwargs
-        self.validation_env, self.test_env = FreeFlightVecEnv(100, **eval_kwargs), FreeFlightVecEnv(100, **eval_kwargs)
-        self.validation = paired_scenarios(VALIDATION[0], n_routes=10, base_seed=VALIDATION[1])
-        self.test = paired_scenarios(TEST[0], n_routes=10, base_seed=TEST[1])
+        self.validation_env, self.test_env = evaluation_env(), evaluation_env()
+        self.validation, self.test = scenario_set(VALIDATION), scenario_set(TEST)
         self.points: list[dict[str, Any]] = []
         self.reached: int | None = None
         self.eval_wall = self.eval_cpu = 0.0
@@ -136,16 +160,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", nargs="+", choices=MODELS, default=["SafeDQN-X", "DQN-X-dueling"])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--every", type=int, default=50_000, help="transitions between evaluations (a multiple of 16)")
+    parser.add_argument("--every", type=int, default=50_000, help="transitions between evaluations (a multiple of n_envs)")
     parser.add_argument("--max-timesteps", type=int, default=1_600_000, help="give up after this many transitions")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON", help="the recipe's changes to the settings")
     parser.add_argument("--json", default=None, help="also write every run's record here")
     args = parser.parse_args()
-    if args.every <= 0 or args.every % 16:
-        parser.error(f"--every must be a positive multiple of the 16 training envs, got {args.every}")
+    changes = parse_changes(args.set)
+    try:
+        envs = n_envs(changes)
+    except ValueError as error:
+        parser.error(f"--set {error}")
+    if args.every <= 0 or args.every % envs:
+        parser.error(f"--every must be a positive multiple of the {envs} training envs, got {args.every}")
     if args.max_timesteps < args.every:
         parser.error(f"--max-timesteps ({args.max_timesteps}) must be at least --every ({args.every})")
-    changes = parse_changes(args.set)
     th.set_num_threads(1)
     print(f"time to quality ({machine()}); recipe changes: {changes or 'none'}", flush=True)
     runs = [time_to_quality(m, s, changes, args.every, args.max_timesteps) for m in args.models for s in args.seeds]
