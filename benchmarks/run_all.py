@@ -5,7 +5,9 @@ import subprocess
 import sys
 
 here = pathlib.Path(__file__).parent
-scripts = sorted(p for p in here.glob("*.py") if not p.name.startswith("_") and p.name != "run_all.py")
+# tune_recipe.py is a search of many training runs into a study, not a measurement: it runs on its own.
+skipped = ("run_all.py", "tune_recipe.py")
+scripts = sorted(p for p in here.glob("*.py") if not p.name.startswith("_") and p.name not in skipped)
 failed = []
 for script in scripts:
     print(f"\n=== {script.name} ===", flush=True)
