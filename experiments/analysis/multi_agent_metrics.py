@@ -24,8 +24,12 @@ from typing import Any
 import numpy as np
 from freeflight.multi_agent_vec_env import ScenarioSummary
 
-from sb3_safedqn.evaluation import EpisodeRecords
+from experiments.analysis.comparison import significance
+from experiments.analysis.formatting import percent
+from sb3_safedqn.evaluation import EpisodeRecords, cross_seed_statistics
 
+#: The cross-seed measures, with their direction.
+MEASURES = {"nmac_per_flight": False, "success_per_flight": True, "max_step_per_flight": False}
 #: Resamples of the cluster bootstrap, and its seed.
 N_BOOTSTRAP = 2000
 CI_SEED = 0
@@ -140,3 +144,91 @@ def paired_difference(
     differences = (a[picks].sum(axis=1) - b[picks].sum(axis=1)) / flights[picks].sum(axis=1)
     low, high = np.quantile(differences, [0.025, 0.975])
     return {"difference": float((a.sum() - b.sum()) / flights.sum()), "ci": [float(low), float(high)]}
+
+
+def per_seed_entries(entries: Sequence[Mapping[str, Any]], model: str, n: int) -> dict[int, Mapping[str, Any]]:
+    """``model``'s entries at ``n`` aircraft by seed (clean entries: those with a seed and no attack)."""
+    mine = (e for e in entries if e["model"] == model and e["aircraft"] == n and e["seed"] is not None)
+    return {e["seed"]: e for e in mine if e.get("attack") is None}
+
+
+def cross_seed(entries: Sequence[Mapping[str, Any]], pairs: Sequence[tuple[str, str]], reps: int) -> list[dict[str, Any]]:
+    """Per aircraft count and pair: each side's per-seed values, IQMs and the probability of improvement
+    over seeds, and the exact permutation test of the per-seed values (where both sides have two seeds or more)."""
+    out = []
+    for n in sorted({e["aircraft"] for e in entries}):
+        for model, baseline in pairs:
+            mine, theirs = per_seed_entries(entries, model, n), per_seed_entries(entries, baseline, n)
+            if len(mine) < 2 or len(theirs) < 2:
+                continue
+            per_seed = {
+                name: {m: [side[s][m] for s in sorted(side)] for m in MEASURES}
+                for name, side in ((model, mine), (baseline, theirs))
+            }
+            stats = cross_seed_statistics(per_seed, list(MEASURES), [(model, baseline)], dict(MEASURES), reps=reps)
+            seeds = [sorted(mine), sorted(theirs)]
+            out.append({"aircraft": n, "model": model, "baseline": baseline, "seeds": seeds, **stats.as_dict()})
+    return out
+
+
+def paired(entries_records: Mapping[tuple[str, int, int], Any], pairs: Sequence[tuple[str, str]]) -> list[dict[str, Any]]:
+    """Per seed, aircraft count and pair, model minus baseline on the same flights (intervals over scenarios)."""
+    out = []
+    for model, baseline in pairs:
+        for (name, seed, n), records in sorted(entries_records.items(), key=lambda item: (item[0][2], item[0][1])):
+            other = entries_records.get((baseline, seed, n))
+            if name != model or other is None:
+                continue
+            out.append(
+                {
+                    "model": model,
+                    "baseline": baseline,
+                    "seed": seed,
+                    "aircraft": n,
+                    "nmac_per_flight": paired_difference(records, other, n, "collision"),
+                    "success_per_flight": paired_difference(records, other, n, "success"),
+                }
+            )
+    return out
+
+
+def cross_seed_markdown(rows: Sequence[Mapping[str, Any]], heading: str = "##") -> list[str]:
+    """The Markdown section of :func:`cross_seed`'s rows (none where there are none)."""
+    if not rows:
+        return []
+    lines = ["", f"{heading} Across seeds (rliable; the exact permutation test of the per-seed values)", "",
+             "| aircraft | model | baseline | measure | per-seed model | per-seed baseline | IQM model [over seeds] | "
+             "IQM baseline [over seeds] | P(model better) [over seeds] | exact test p (two-sided) | significant |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for c in rows:
+        for row in c["probability_of_improvement"]:
+            metric = row["metric"]
+            mine, theirs = c["iqm"][c["model"]][metric], c["iqm"][c["baseline"]][metric]
+            seeds = [
+                ", ".join(f"{100 * v[0]:.2f}" for v in c["per_seed"][name][metric]) for name in (c["model"], c["baseline"])
+            ]
+            p = row["probability"]
+            lines.append(
+                f"| {c['aircraft']} | {c['model']} | {c['baseline']} | {metric} | {seeds[0]} | {seeds[1]} | "
+                f"{percent(mine[0], mine[1:], 2)} | {percent(theirs[0], theirs[1:], 2)} | "
+                f"{p[0]:.2f} [{p[1]:.2f}, {p[2]:.2f}] | "
+                f"{row['p_two_sided']:.3f} | {significance(row['p_two_sided'], row['testable'], row['runs'])} |"
+            )
+    return lines
+
+
+def paired_markdown(rows: Sequence[Mapping[str, Any]], heading: str = "##") -> list[str]:
+    """The Markdown section of :func:`paired`'s rows (none where there are none)."""
+    if not rows:
+        return []
+    lines = ["", f"{heading} Paired differences on the same flights (model minus baseline, 95% interval over scenarios)", "",
+             "| aircraft | model | baseline | seed | NMAC / flight | success / flight |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for c in rows:
+        nmac, success = c["nmac_per_flight"], c["success_per_flight"]
+        lines.append(
+            f"| {c['aircraft']} | {c['model']} | {c['baseline']} | {c['seed']} | {100 * nmac['difference']:+.2f} pp "
+            f"[{100 * nmac['ci'][0]:+.2f}, {100 * nmac['ci'][1]:+.2f}] | {100 * success['difference']:+.1f} pp "
+            f"[{100 * success['ci'][0]:+.1f}, {100 * success['ci'][1]:+.1f}] |"
+        )
+    return lines

@@ -14,13 +14,17 @@ from typing import Any
 
 import numpy as np
 
-from experiments.analysis.comparison import significance
 from experiments.analysis.formatting import percent
-from experiments.analysis.multi_agent_metrics import evaluation_records, flight_metrics, paired_difference
-from sb3_safedqn.evaluation import cross_seed_statistics
+from experiments.analysis.multi_agent_metrics import (
+    cross_seed,
+    cross_seed_markdown,
+    evaluation_records,
+    flight_metrics,
+    paired,
+    paired_markdown,
+    per_seed_entries,
+)
 
-#: The cross-seed measures, with their direction.
-MEASURES = {"nmac_per_flight": False, "success_per_flight": True, "max_step_per_flight": False}
 #: The targets of shared SafeDQN-X by aircraft count: at most this NMAC and at least this success per flight.
 TARGETS = {10: (0.005, 0.97), 20: (0.010, 0.95), 50: (0.030, 0.90)}
 #: Bootstrap resamples of rliable's intervals over seeds.
@@ -51,57 +55,13 @@ def entry_of(evaluation: Mapping[str, Any], flights: np.ndarray | None = None, *
     }
 
 
-def _per_seed(entries: Sequence[Mapping[str, Any]], model: str, n: int) -> dict[int, Mapping[str, Any]]:
-    return {e["seed"]: e for e in entries if e["model"] == model and e["aircraft"] == n and e["seed"] is not None}
-
-
-def cross_seed(entries: Sequence[Mapping[str, Any]], pairs: Sequence[tuple[str, str]], reps: int) -> list[dict[str, Any]]:
-    """Per aircraft count and pair: each side's per-seed values, IQMs and the probability of improvement
-    over seeds, and the exact permutation test of the per-seed values (where both sides have two seeds or more)."""
-    out = []
-    for n in sorted({e["aircraft"] for e in entries}):
-        for model, baseline in pairs:
-            mine, theirs = _per_seed(entries, model, n), _per_seed(entries, baseline, n)
-            if len(mine) < 2 or len(theirs) < 2:
-                continue
-            per_seed = {
-                name: {m: [side[s][m] for s in sorted(side)] for m in MEASURES}
-                for name, side in ((model, mine), (baseline, theirs))
-            }
-            stats = cross_seed_statistics(per_seed, list(MEASURES), [(model, baseline)], dict(MEASURES), reps=reps)
-            seeds = [sorted(mine), sorted(theirs)]
-            out.append({"aircraft": n, "model": model, "baseline": baseline, "seeds": seeds, **stats.as_dict()})
-    return out
-
-
-def paired(entries_records: Mapping[tuple[str, int, int], Any], pairs: Sequence[tuple[str, str]]) -> list[dict[str, Any]]:
-    """Per seed, aircraft count and pair, model minus baseline on the same flights (intervals over scenarios)."""
-    out = []
-    for model, baseline in pairs:
-        for (name, seed, n), records in sorted(entries_records.items(), key=lambda item: (item[0][2], item[0][1])):
-            other = entries_records.get((baseline, seed, n))
-            if name != model or other is None:
-                continue
-            out.append(
-                {
-                    "model": model,
-                    "baseline": baseline,
-                    "seed": seed,
-                    "aircraft": n,
-                    "nmac_per_flight": paired_difference(records, other, n, "collision"),
-                    "success_per_flight": paired_difference(records, other, n, "success"),
-                }
-            )
-    return out
-
-
 def target_verdicts(entries: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """For every SafeDQN model and target count: its mean over seeds against the target (each seed's value beside)."""
     verdicts = []
     models = sorted({e["model"] for e in entries if str(e["model"]).startswith("SafeDQN")})
     for model in models:
         for n, (max_nmac, min_success) in TARGETS.items():
-            seeds = _per_seed(entries, model, n)
+            seeds = per_seed_entries(entries, model, n)
             if not seeds:
                 continue
             nmac = [seeds[s]["nmac_per_flight"] for s in sorted(seeds)]
@@ -220,31 +180,7 @@ def markdown(data: Mapping[str, Any]) -> str:
                 f"{_pct(float(np.mean(success)))} ({', '.join(_pct(v) for v in success)}) | "
                 f">= {_pct(t['target']['success_per_flight'], None, 0)} | {'yes' if t['success_met'] else 'no'} |"
             )
-    if data["cross_seed"]:
-        lines += ["", "## Across seeds (rliable; the exact permutation test of the per-seed values)", "",
-                  "| aircraft | model | baseline | measure | IQM model [over seeds] | IQM baseline [over seeds] | "
-                  "P(model better) [over seeds] | exact test p (two-sided) | significant |",
-                  "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-        for c in data["cross_seed"]:
-            for row in c["probability_of_improvement"]:
-                mine, theirs = c["iqm"][c["model"]][row["metric"]], c["iqm"][c["baseline"]][row["metric"]]
-                p = row["probability"]
-                lines.append(
-                    f"| {c['aircraft']} | {c['model']} | {c['baseline']} | {row['metric']} | "
-                    f"{_pct(mine[0], mine[1:], 2)} | {_pct(theirs[0], theirs[1:], 2)} | {p[0]:.2f} [{p[1]:.2f}, {p[2]:.2f}] | "
-                    f"{row['p_two_sided']:.3f} | {significance(row['p_two_sided'], row['testable'], row['runs'])} |"
-                )
-    if data["paired"]:
-        lines += ["", "## Paired differences on the same flights (model minus baseline, over scenarios)", "",
-                  "| aircraft | model | baseline | seed | NMAC / flight | success / flight |",
-                  "|---|---|---|---|---|---|"]  # fmt: skip
-        for c in data["paired"]:
-            nmac, success = c["nmac_per_flight"], c["success_per_flight"]
-            lines.append(
-                f"| {c['aircraft']} | {c['model']} | {c['baseline']} | {c['seed']} | {100 * nmac['difference']:+.2f} pp "
-                f"[{100 * nmac['ci'][0]:+.2f}, {100 * nmac['ci'][1]:+.2f}] | {100 * success['difference']:+.1f} pp "
-                f"[{100 * success['ci'][0]:+.1f}, {100 * success['ci'][1]:+.1f}] |"
-            )
+    lines += cross_seed_markdown(data["cross_seed"]) + paired_markdown(data["paired"])
     if data["budget_points"]:
         lines += ["", f"## Budget (the long runs at {budget['train_aircraft']} aircraft)", "",
                   "| model | seed | transitions | checkpoint | NMAC / flight | success / flight | max-step / flight |",

@@ -27,7 +27,14 @@ from typing import Any
 import numpy as np
 
 from experiments.analysis.formatting import percent
-from experiments.analysis.multi_agent_metrics import evaluation_records, flight_metrics, paired_difference
+from experiments.analysis.multi_agent_metrics import (
+    cross_seed,
+    cross_seed_markdown,
+    evaluation_records,
+    flight_metrics,
+    paired,
+    paired_markdown,
+)
 from experiments.figures.common import read_output
 from experiments.figures.multi_agent import figure_scenario
 from experiments.jobs.evaluation import load_checkpoint
@@ -35,7 +42,8 @@ from experiments.jobs.flights import scenario_flight
 from experiments.jobs.records import ResultsLayout
 from experiments.jobs.settings import evaluation_env_kwargs, load_settings
 from experiments.jobs.specs import AttackSpec, EvalSpec, ScenarioSet, TrainSpec, training_spec
-from experiments.studies.common import MODELS, ST_EPSILON
+from experiments.studies import networks
+from experiments.studies.common import MODELS, ST_EPSILON, add_reps_argument
 from experiments.studies.study import Evidence, MissingResults, Phase, Plan, Study
 
 #: Controlled aircraft per airspace in training, and the scaling evaluation's counts.
@@ -50,20 +58,24 @@ TRAIN_AIRSPACES = 4
 GRADIENT_STEPS = 5
 #: The VecEnv of every job, by the name the trained runs' specs hold (experiments.jobs.vec_envs.aircraft_rows).
 VEC_ENV = "experiments.multi_agent:aircraft_rows"
-#: The shared models (SafeDQN-X with the paper's rule, DQN-X), in the order they train.
-SHARED_MODELS = ("SafeDQN-X", "DQN-X")
+#: The shared models (SafeDQN-X with the paper's rule, DQN-X, and DQN-X with SafeDQN's dueling head: the
+#: networks study's variant, the control of the same architecture without the safety head), in the order they train.
+DUELING = networks.VARIANTS["dueling"]
+SHARED_MODELS = ("SafeDQN-X", "DQN-X", *DUELING.models)
+#: The pairs compared on the same flights and across seeds (model, baseline).
+PAIRS = (("SafeDQN-X", "DQN-X-dueling"), ("SafeDQN-X", "DQN-X"), ("DQN-X-dueling", "DQN-X"))
 #: Airspace scenario seeds (flight seeds are airspace seed * n_aircraft + aircraft): validation, test.
 VALIDATION_AIRSPACES = (20, 30_000)
 TEST_AIRSPACES = 1000
 TEST_BASE_SEED = 100_000
-SEEDS = (0, 1)
+SEEDS = (0, 1, 2)
 #: Rows of the evaluation VecEnv (airspaces = rows // n_aircraft, played out side by side).
 EVAL_ROWS = 1000
 #: The attack on one compromised aircraft per scenario (aircraft 0): FGSM with the paper
 #: experiments' epsilon, strategically timed with beta the (1 - ATTACK_FREQUENCY) quantile of the
 #: model's clean preferences on the validation flights, aimed at SafeDQN's safety head (DQN: its Q).
 ATTACK_FREQUENCY = 0.25
-ATTACK_TARGETS = {"SafeDQN-X": "safety", "DQN-X": "total"}
+ATTACK_TARGETS = {"SafeDQN-X": "safety", "DQN-X": "total", "DQN-X-dueling": "total"}
 ATTACKED_AIRCRAFT = 0
 PROBE_STEPS = 60
 #: The two baselines that need no training (a pilot with SB3's predict): the repository's heuristic
@@ -94,7 +106,7 @@ def training_specs(timesteps: int, seeds: Sequence[int] = SEEDS, models: Sequenc
     specs = []
     for seed in seeds:
         for model in models:
-            definition = MODELS[model]
+            definition = MODELS[DUELING.models.get(model, model)]
             spec = training_spec(
                 run_name(model, seed),
                 definition.algorithm,
@@ -106,7 +118,8 @@ def training_specs(timesteps: int, seeds: Sequence[int] = SEEDS, models: Sequenc
                 hyperparameters={**definition.hyperparameters, "gradient_steps": GRADIENT_STEPS},
                 tags={"model": model, "aircraft": TRAIN_AIRCRAFT},
             )
-            specs.append(dataclasses.replace(spec, n_envs=rows, vec_env=VEC_ENV, validation_n_envs=100))
+            spec = dataclasses.replace(spec, n_envs=rows, vec_env=VEC_ENV, validation_n_envs=100)
+            specs.append(DUELING.change(spec) if model in DUELING.models else spec)
     return specs
 
 
@@ -188,21 +201,27 @@ def _line(entry: Mapping[str, Any]) -> str:
 
 
 def entries_of(
-    evaluations: Sequence[Mapping[str, Any]], models: Sequence[str], seeds: Sequence[int], aircraft: Sequence[int]
+    evaluations: Sequence[Mapping[str, Any]],
+    models: Sequence[str],
+    seeds: Sequence[int],
+    aircraft: Sequence[int],
+    reps: int = 2000,
 ) -> dict[str, Any]:
     """Every player's metrics per aircraft count (the baselines, then each model's seeds, each attack after
-    its clean entries), and SafeDQN-X against DQN-X on the same flights."""
+    its clean entries), each pair of :data:`PAIRS` on the same flights, and across seeds (``reps`` bootstrap resamples)."""
     clean = {(e["model"], e["seed"], e["aircraft"]): e for e in evaluations if e["spec"].get("attack") is None}
     attacked = {(e["model"], e["seed"]): e for e in evaluations if e["spec"].get("attack") is not None}
     players: list[tuple[str, int | None]] = [(name, None) for name in BASELINES]
     players += [(model, seed) for model in models for seed in seeds]
-    entries, records = [], {}
+    entries: list[dict[str, Any]] = []
+    records: dict[tuple[str, int, int], Any] = {}
     for name, seed in players:
         for n in aircraft:
             if (name, seed, n) not in clean:
                 continue
             flown, summaries = evaluation_records(clean[(name, seed, n)])
-            records[(name, seed, n)] = flown
+            if seed is not None:
+                records[(name, seed, n)] = flown
             entries.append({"model": name, "seed": seed, "aircraft": n, "attack": None, **flight_metrics(flown, summaries, n)})
         if (name, seed) in attacked:
             evaluation = attacked[(name, seed)]
@@ -226,22 +245,8 @@ def entries_of(
                         **flight_metrics(flown, summaries, n, mask),
                     }
                 )
-    comparisons = []
-    for seed in seeds:
-        for n in aircraft:
-            if ("SafeDQN-X", seed, n) in records and ("DQN-X", seed, n) in records:
-                a, b = records[("SafeDQN-X", seed, n)], records[("DQN-X", seed, n)]
-                comparisons.append(
-                    {
-                        "seed": seed,
-                        "aircraft": n,
-                        "a": "SafeDQN-X",
-                        "b": "DQN-X",
-                        "nmac_per_flight": paired_difference(a, b, n, "collision"),
-                        "success_per_flight": paired_difference(a, b, n, "success"),
-                    }
-                )
-    return {"entries": entries, "comparisons": comparisons}
+    comparisons = paired({key: flown for key, flown in records.items() if key[1] in seeds and key[2] in aircraft}, PAIRS)
+    return {"entries": entries, "comparisons": comparisons, "cross_seed": cross_seed(entries, PAIRS, reps)}
 
 
 def run_summary(record: Mapping[str, Any]) -> dict[str, Any]:
@@ -272,15 +277,16 @@ def target_verdicts(data: Mapping[str, Any], budget: Mapping[str, Any]) -> list[
             f"{'met' if success >= TARGETS['success_per_flight'] else f'missed by {100 * (0.95 - success):.1f} pp'}"
         )
     for c in data["comparisons"]:
-        if c["aircraft"] == TRAIN_AIRCRAFT:
+        if c["aircraft"] == TRAIN_AIRCRAFT and c["model"] == "SafeDQN-X":
             high = c["nmac_per_flight"]["ci"][1]
             verdicts.append(
-                f"seed {c['seed']}: safer than DQN-X (NMAC difference's interval below 0): {'met' if high < 0 else 'not met'} "
+                f"seed {c['seed']}: safer than {c['baseline']} (NMAC difference's interval below 0): "
+                f"{'met' if high < 0 else 'not met'} "
                 f"({100 * c['nmac_per_flight']['difference']:+.2f} pp, interval upper end {100 * high:+.2f} pp)"
             )
     # The protocol the study was set (written as the results committed with it write it).
     verdicts.append(
-        f"protocol: {budget['scenarios']} scenarios (target: 1000), {len(budget['seeds'])} seed(s) (target: 2), aircraft "
+        f"protocol: {budget['scenarios']} scenarios (target: 1000), {len(budget['seeds'])} seed(s) (target: 3), aircraft "
         f"{list(budget['aircraft'])} (target: 5, 10, 20), training {budget['timesteps']:,} transitions per model"
     )
     return verdicts
@@ -294,7 +300,7 @@ def markdown(data: Mapping[str, Any]) -> str:
     """multi_agent.md from multi_agent.json."""
     budget = data["budget"]
     lines = [
-        "# Multi-agent FreeFlight: shared SafeDQN-X and DQN-X against the baselines",
+        "# Multi-agent FreeFlight: shared SafeDQN-X, DQN-X and DQN-X-dueling against the baselines",
         "",
         f"Written by `{data['command']}`. Training: {budget['timesteps']:,} transitions per model (all aircraft "
         f"rows together), seeds {budget['seeds']}, {TRAIN_AIRCRAFT} aircraft, no route traffic, k = 3. "
@@ -343,21 +349,7 @@ def markdown(data: Mapping[str, Any]) -> str:
                 f"{_pct(e['success_per_flight'], e['ci']['success_per_flight'])} | {_pct(e['conflict_rate'], None, 3)} | "
                 f"{_pct(e['attack_frequency'])} | {e['attack']['beta']:.4g} |"
             )
-    if data["comparisons"]:
-        lines += [
-            "",
-            "SafeDQN-X minus DQN-X on the same flights (95% interval over scenarios):",
-            "",
-            "| seed | aircraft | NMAC / flight | success / flight |",
-            "|---|---|---|---|",
-        ]
-        for c in data["comparisons"]:
-            nmac, success = c["nmac_per_flight"], c["success_per_flight"]
-            lines.append(
-                f"| {c['seed']} | {c['aircraft']} | {100 * nmac['difference']:+.2f} pp "
-                f"[{100 * nmac['ci'][0]:+.2f}, {100 * nmac['ci'][1]:+.2f}] | {100 * success['difference']:+.1f} pp "
-                f"[{100 * success['ci'][0]:+.1f}, {100 * success['ci'][1]:+.1f}] |"
-            )
+    lines += paired_markdown(data["comparisons"], "###") + cross_seed_markdown(data["cross_seed"], "###")
     # The targets' heading, as the results committed with the study write it.
     lines += ["", "Targets (shared SafeDQN-X, 10 aircraft):", ""]
     for line in data["targets"]:
@@ -382,6 +374,7 @@ class MultiAgentStudy(Study):
         parser.add_argument("--aircraft", type=int, nargs="+", default=list(SCALING_AIRCRAFT))
         parser.add_argument("--no-attack", action="store_true", help="skip the attack on one aircraft per scenario")
         parser.add_argument("--report", default="results", help="folder of multi_agent.json and .md")
+        add_reps_argument(parser)
 
     def check(self, parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         args.timesteps = args.timesteps or load_settings("safedqn").n_timesteps
@@ -425,7 +418,7 @@ class MultiAgentStudy(Study):
         return (OUTPUT,)
 
     def report(self, args: argparse.Namespace, evidence: Evidence) -> dict[str, Any]:
-        data = entries_of(evidence.evaluations, list(args.models), list(args.seeds), list(args.aircraft))
+        data = entries_of(evidence.evaluations, list(args.models), list(args.seeds), list(args.aircraft), args.reps)
         for entry in data["entries"]:
             print(_line(entry), flush=True)
         budget: dict[str, Any] = {

@@ -176,8 +176,10 @@ def table_document(
 def _budget_header(budget: Budget, rows: Sequence[dict[str, Any]], main_runs: Sequence[dict[str, Any]]) -> str:
     """One budget's paragraph: its training, checkpoint selection, seeds and scenarios."""
     episodes = [r["training_episodes"] for r in rows if r.get("training_episodes") is not None]
-    if not episodes:  # rows written before they kept it: this folder's runs of the budget
-        episodes = [r["training_episodes"] for r in main_runs if r.get("timesteps", budget.timesteps) == budget.timesteps]
+    if not episodes:  # rows written before they kept it: this folder's runs of the table's models and seeds
+        table_seeds = sorted({seed for r in rows for seed in r["seeds"]})
+        names = {spec.name for spec in training_specs(budget_of(budget, table_seeds), k_curves=False)}
+        episodes = [r["training_episodes"] for r in main_runs if r["name"] in names and r.get("timesteps") == budget.timesteps]
     mean_episodes = f"mean {np.mean(episodes):,.0f} training episodes" if episodes else "training episodes not recorded"
     selection = (
         f"each evaluated at its checkpoint with the best score on {budget.validation_scenarios} validation scenarios "
