@@ -8,6 +8,7 @@ import json
 import os
 
 import pytest
+from stable_baselines3.common.callbacks import BaseCallback
 
 from experiments.jobs.records import ResultsLayout, milestone_checkpoint, read_json
 from experiments.jobs.runner import LocalBackend
@@ -17,6 +18,7 @@ from experiments.studies import STUDIES, multi_agent_scaling
 from experiments.studies.study import run
 from sb3_safedqn import SafeDQN
 from sb3_safedqn.common.neighbour_attention import NeighbourAttentionExtractor
+from sb3_safedqn.common.resume import continuation_seed
 from tests.callbacks import Interrupt, InterruptAfter
 from tests.test_experiments import one_torch_thread, study_args  # noqa: F401 (a fixture)
 
@@ -47,16 +49,27 @@ def test_the_study_trains_each_model_at_20_aircraft_with_its_observation_curricu
 
 
 def curriculum_spec(**overrides) -> TrainSpec:
-    """Multi-agent SafeDQN with the attention observation: 2 then 4 aircraft per airspace on 8 rows, kept at 128."""
-    env = {"n_aircraft": 4, "n_routes": 0, "k_neighbors": 4, "neighbour_mask": True, "relative_positions": True}
+    """Multi-agent SafeDQN with the attention observation on 8 rows: 2, then 4, then 8 aircraft per airspace
+    (the spec's own), kept at 128 transitions."""
+    env = {"n_aircraft": 8, "n_routes": 0, "k_neighbors": 4, "neighbour_mask": True, "relative_positions": True}
     policy = {"features_extractor_class": "NeighbourAttentionExtractor",
               "features_extractor_kwargs": {"n_neighbours": 4, "neighbour_dim": 4}, "net_arch": [16]}  # fmt: skip
     spec = TrainSpec(
         "MAS-curriculum-seed0", "SafeDQN", 256, 0, env, {**TINY, "policy_kwargs": policy}, ScenarioSet(8, None, 40),
         64, n_envs=8, vec_env="experiments.jobs.vec_envs:aircraft_rows", validation_n_envs=8,
-        curriculum=[[0, {"n_aircraft": 2}], [128, {"n_aircraft": 4}]], milestones=[128],
+        curriculum=[[0, {"n_aircraft": 2}], [96, {"n_aircraft": 4}], [192, {}]], milestones=[128],
     )  # fmt: skip
     return dataclasses.replace(spec, **overrides)
+
+
+class AircraftAtStart(BaseCallback):
+    """Records the aircraft per airspace of the env that training starts (or resumes) in."""
+
+    def _on_training_start(self) -> None:
+        self.aircraft = self.model.env.get_attr("n_aircraft", 0)[0]
+
+    def _on_step(self) -> bool:
+        return True
 
 
 def test_a_run_trains_through_its_curriculum_keeps_its_milestones_and_resumes_in_its_stage(tmp_path):
@@ -69,17 +82,36 @@ def test_a_run_trains_through_its_curriculum_keeps_its_milestones_and_resumes_in
     layout = ResultsLayout(str(tmp_path / "whole"))
     kept = SafeDQN.load(layout.checkpoint(spec.name, milestone_checkpoint(128)), device="cpu")
     assert kept.num_timesteps == 128 and isinstance(kept.policy.q_net.features_extractor, NeighbourAttentionExtractor)
-    # Interrupted in the second stage, it resumes there (4 aircraft per airspace) and on the same run.
-    cut = str(tmp_path / "cut")
-    with pytest.raises(Interrupt):
-        train(spec, cut, callback=InterruptAfter(192))
-    assert read_json(os.path.join(ResultsLayout(cut).work_dir(spec.name), "state.json"))["timesteps"] == 192
-    resumed = train(spec, cut)
-    assert json.dumps(resumed["curve"][:3]) == json.dumps(whole["curve"][:3])
-    assert [p["timesteps"] for p in resumed["curve"]] == [64, 128, 192, 256]
-    assert os.path.exists(ResultsLayout(cut).checkpoint(spec.name, "t128"))
+    # Interrupted in the middle stage, it resumes there (4 aircraft per airspace, not the spec's 8), and two
+    # runs interrupted at the same point go on identically.
+    resumed = []
+    for folder in ("cut", "cut-again"):
+        cut = str(tmp_path / folder)
+        with pytest.raises(Interrupt):
+            train(spec, cut, callback=InterruptAfter(128))
+        assert read_json(os.path.join(ResultsLayout(cut).work_dir(spec.name), "state.json"))["timesteps"] == 128
+        start = AircraftAtStart()
+        resumed.append(train(spec, cut, callback=start))
+        assert start.aircraft == 4
+        assert os.path.exists(ResultsLayout(cut).checkpoint(spec.name, "t128"))
+    assert json.dumps(resumed[0]["curve"][:2]) == json.dumps(whole["curve"][:2])
+    assert [p["timesteps"] for p in resumed[0]["curve"]] == [64, 128, 192, 256]
+    assert json.dumps(resumed[0]["curve"]) == json.dumps(resumed[1]["curve"])
     evaluation = EvalSpec(spec.name, "SafeDQN", spec.validation_env_kwargs, ScenarioSet(2, None, 7), checkpoint="t128")
     assert spec_from_dict(spec_to_dict(evaluation)) == evaluation
+
+
+def test_a_curriculum_stage_that_cannot_replace_the_env_fails_when_the_job_starts(tmp_path):
+    for stage, message in (({"n_aircraft": 3}, "multiple of n_aircraft"), ({"k_neighbors": 2}, "observation space")):
+        spec = curriculum_spec(curriculum=[[0, {}], [64, stage]])
+        with pytest.raises(ValueError, match=message):
+            train(spec, str(tmp_path / "bad"), callback=InterruptAfter(0))
+
+
+def test_a_continued_runs_env_seed_is_its_own_and_clear_of_the_evaluation_seeds():
+    seeds = [continuation_seed(seed, t) for seed in (0, 1) for t in (100_000, 200_000)]
+    assert seeds == [continuation_seed(seed, t) for seed in (0, 1) for t in (100_000, 200_000)]
+    assert len(set(seeds)) == 4 and all(0 <= s < 2**31 and not 100_000 <= s < 400_000 for s in seeds)
 
 
 @pytest.mark.parametrize(
@@ -87,6 +119,7 @@ def test_a_run_trains_through_its_curriculum_keeps_its_milestones_and_resumes_in
     [
         ({"curriculum": [[64, {"n_aircraft": 2}]]}, "must start at 0 and increase"),
         ({"curriculum": [[0, {}], [256, {}]]}, "all below timesteps"),
+        ({"curriculum": [[0, {}], [100, {}]]}, "multiples of n_envs"),
         ({"curriculum": [[0, 2]]}, "first transition, env settings"),
         ({"curriculum": [[0, {}]], "warm_start": {"run": "natural-seed0"}, "hyperparameters": {}}, "has no curriculum"),
         ({"milestones": [100]}, "multiples of eval_every"),

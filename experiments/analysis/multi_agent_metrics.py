@@ -51,6 +51,11 @@ def ratio_interval(
     return [float(low), float(high)]
 
 
+def attacked_flights(evaluation: Mapping[str, Any]) -> np.ndarray:
+    """The mask of an evaluation's flights flown by its attacked aircraft (``attacked_aircraft`` of every airspace)."""
+    return np.asarray(evaluation["records"]["seeds"]) % int(evaluation["aircraft"]) == evaluation["attacked_aircraft"]
+
+
 def evaluation_records(evaluation: Mapping[str, Any]) -> tuple[EpisodeRecords, list[ScenarioSummary]]:
     """A multi-agent evaluation record's per-flight records and scenario summaries (as the evaluation job keeps them)."""
     summaries = [ScenarioSummary(**{**s, "tags": tuple(s["tags"])}) for s in evaluation["scenario_summaries"]]

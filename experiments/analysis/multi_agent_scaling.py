@@ -16,6 +16,7 @@ import numpy as np
 
 from experiments.analysis.formatting import percent
 from experiments.analysis.multi_agent_metrics import (
+    attacked_flights,
     cross_seed,
     cross_seed_markdown,
     evaluation_records,
@@ -98,8 +99,7 @@ def scaling_report(
             records[(evaluation["model"], evaluation["seed"], int(evaluation["aircraft"]))] = evaluation_records(evaluation)[0]
     under_attack = []
     for evaluation in attacked:
-        n = int(evaluation["aircraft"])
-        hit = np.asarray(evaluation["records"]["seeds"]) % n == evaluation["attacked_aircraft"]
+        hit = attacked_flights(evaluation)
         attack = {k: evaluation[k] for k in ("target", "epsilon", "value", "attacked_aircraft")}
         for group, mask in (("attacked aircraft", hit), ("other aircraft", ~hit)):
             under_attack.append(entry_of(evaluation, mask, attack={**attack, "flights": group}))
@@ -168,7 +168,7 @@ def markdown(data: Mapping[str, Any]) -> str:
             f"{e['flights_completed_per_1000_env_steps']:.2f} | {_speed_cell(e)} |"
         )
     if data["targets"]:
-        lines += ["", "## Targets (mean over seeds; per seed in brackets)", "",
+        lines += ["", "## Targets (mean over seeds; per seed in parentheses)", "",
                   "| model | aircraft | NMAC / flight | target | met? | success / flight | target | met? |",
                   "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for t in data["targets"]:
@@ -193,7 +193,8 @@ def markdown(data: Mapping[str, Any]) -> str:
             )
     if data["attacked"]:
         lines += ["", f"## One compromised aircraft per airspace ({budget['train_aircraft']} aircraft)", "",
-                  "Strategically-timed FGSM on aircraft 0 of every airspace (SafeDQN: its safety head; DQN: its Q), "
+                  f"Strategically-timed FGSM on aircraft {data['attacked'][0]['attack']['attacked_aircraft']} of every "
+                  "airspace (SafeDQN: its safety head; DQN: its Q), "
                   "beta from the model's clean preferences on the validation airspaces.", "",
                   "| model | seed | flights | NMAC / flight | success / flight | attack frequency |",
                   "|---|---|---|---|---|---|"]  # fmt: skip

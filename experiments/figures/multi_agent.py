@@ -41,7 +41,7 @@ SCALING_FILE = "multi_agent_scaling.png"
 
 def figure_scaling(data: Mapping[str, Any], results: str) -> str:
     """NMAC and success per flight against the aircraft count: each trained model's mean over seeds with
-    the range over seeds, each pilot with its 95% interval over scenarios; into ``results``/figures."""
+    the range over seeds (min to max), each pilot with its 95% interval over scenarios; into ``results``/figures."""
     entries = data["entries"]
     models = list(dict.fromkeys(e["model"] for e in entries))
     with plt.style.context("default"):
@@ -69,7 +69,8 @@ def figure_scaling(data: Mapping[str, Any], results: str) -> str:
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=7)
         figure.suptitle(
-            "shared models trained at 20 aircraft; bars: range over seeds (models), 95% interval over scenarios (pilots)",
+            "shared models (training ends at 20 aircraft): mean over seeds with the range over seeds; "
+            "pilots: 95% interval over scenarios",
             fontsize=9,
         )
         folder = ResultsLayout(results).figures

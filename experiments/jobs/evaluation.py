@@ -19,7 +19,7 @@ from typing import Any, cast
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from experiments.jobs.records import ResultsLayout, read_json, write_json
+from experiments.jobs.records import CHECKPOINTS, ResultsLayout, read_json, write_json
 from experiments.jobs.specs import AttackSpec, EvalSpec, resolve_algorithm, resolve_vec_env, spec_key, spec_to_dict
 from sb3_safedqn.attacks import FGSM, PGD, Always, StrategicallyTimed, Uniform, VecAttack
 from sb3_safedqn.evaluation import evaluate_safety
@@ -27,10 +27,12 @@ from sb3_safedqn.robust import ViolationPGD, WorstCaseSafety
 
 
 def load_checkpoint(results: str, run: str, algorithm: str, checkpoint: str = "selected") -> Any:
-    """A run's ``"selected"`` (best validation score) or ``"last"`` checkpoint, on the CPU."""
+    """A run's ``"selected"`` (best validation score), ``"last"`` or milestone (``"t<transitions>"``) checkpoint,
+    on the CPU."""
     path = ResultsLayout(results).checkpoint(run, checkpoint)
     if not os.path.exists(path):
-        raise FileNotFoundError(f"run {run!r} has no {checkpoint} checkpoint at {path}: train it first")
+        hint = "train it first" if checkpoint in CHECKPOINTS else "a run keeps the milestones its TrainSpec.milestones name"
+        raise FileNotFoundError(f"run {run!r} has no {checkpoint} checkpoint at {path}: {hint}")
     return cast(type[BaseAlgorithm], resolve_algorithm(algorithm)).load(path, device="cpu")
 
 
@@ -118,9 +120,9 @@ def evaluate(spec: EvalSpec, results: str) -> dict[str, Any]:
         model, env, scenarios=spec.scenarios.pairs(), certify_epsilon=spec.certify_epsilon, **certificate
     )
     record: dict[str, Any] = {"name": spec.run, "checkpoint": spec.checkpoint, "scenarios": spec.scenarios.n}
-    # What playing the scenarios cost this process (the model's decisions, the env and any attack): the
-    # evaluation's speed, not part of what it measures.
-    record["seconds"] = {"wall": time.perf_counter() - wall, "cpu": time.process_time() - cpu}
+    if spec.timed:
+        # What playing the scenarios cost this process (the model's decisions, the env and any attack).
+        record["seconds"] = {"wall": time.perf_counter() - wall, "cpu": time.process_time() - cpu}
     if spec.robust_selection is not None:
         record["robust_selection"] = dict(spec.robust_selection)
     if spec.certificate is not None:

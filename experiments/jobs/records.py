@@ -5,6 +5,7 @@ Layout (``--results DIR``, ``results`` by default)::
     runs/<run>.json                   a finished training run (its curve, settings and spec)
     checkpoints/<run>.selected.zip    the checkpoint with the best validation score
     checkpoints/<run>.last.zip        the model at the end of training
+    checkpoints/<run>.t<n>.zip        the model at n transitions (a milestone of the run's spec)
     checkpoints/<run>/                an unfinished run: SB3 checkpoints, replay buffer, state.json
     cache/evaluations/*.json          finished evaluation jobs (skipped when run again)
     table1.json, table1.md, routes.json, attacks.json, figures/*.png, analysis.md

@@ -158,10 +158,10 @@ def _check_curriculum(spec: TrainSpec) -> None:
             f"TrainSpec {spec.name}: curriculum must be None or a non-empty list of [first transition, env settings] "
             f"pairs, got {stages!r}"
         )
-    if starts[0] != 0 or starts != sorted(set(starts)) or starts[-1] >= spec.timesteps:
+    if starts[0] != 0 or starts != sorted(set(starts)) or starts[-1] >= spec.timesteps or any(t % spec.n_envs for t in starts):
         raise ValueError(
             f"TrainSpec {spec.name}: the curriculum's first transitions must start at 0 and increase, all below "
-            f"timesteps ({spec.timesteps}), got {starts}"
+            f"timesteps ({spec.timesteps}) and on a step of the {spec.n_envs} envs (multiples of n_envs), got {starts}"
         )
     if spec.warm_start is not None:
         raise ValueError(f"TrainSpec {spec.name}: a warm-started run has no curriculum (it fine-tunes in env_kwargs)")
@@ -397,6 +397,8 @@ class EvalSpec:
     :param certificate: how ``certify_epsilon`` certifies: ``evaluate_safety``'s ``certify_method``,
         ``certify_part`` and ``certify_every`` without the prefix (``{"method": "crown", "part": "safety",
         "every": 25}``); None: IBP, the whole decision, every step.
+    :param timed: also record the CPU and wall seconds of playing the scenarios (``seconds``): the speed of
+        an evaluation, which differs from run to run, so it is kept only where a study reports it.
     """
 
     kind: ClassVar[str] = "evaluate"
@@ -417,6 +419,7 @@ class EvalSpec:
     probe_seed: int | None = None
     robust_selection: dict[str, Any] | None = None
     certificate: dict[str, Any] | None = None
+    timed: bool = False
 
     def __post_init__(self) -> None:
         _check_name("EvalSpec.run", self.run)
@@ -440,8 +443,9 @@ class EvalSpec:
             raise ValueError(f"EvalSpec.certify_epsilon must be None or a finite number >= 0, got {self.certify_epsilon!r}")
         if self.pilot is not None and not isinstance(self.pilot, dict):
             raise TypeError(f"EvalSpec.pilot must be None or the pilot's keyword arguments (a dict), got {self.pilot!r}")
-        if not isinstance(self.keep_scenarios, bool):
-            raise TypeError(f"EvalSpec.keep_scenarios must be a bool, got {self.keep_scenarios!r}")
+        for name in ("keep_scenarios", "timed"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"EvalSpec.{name} must be a bool, got {getattr(self, name)!r}")
         if self.probe_seed is not None:
             _check_int("EvalSpec.probe_seed", self.probe_seed, 0)
         if self.robust_selection is not None:
@@ -484,7 +488,14 @@ _KINDS: dict[str, type] = {TrainSpec.kind: TrainSpec, EvalSpec.kind: EvalSpec}
 
 #: Fields added after the first results were written, with their defaults: a spec's dict leaves them out
 #: while they have their default, so that it reads (and digests) as before they existed.
-_RECORD_DEFAULTS = {"pilot": None, "keep_scenarios": False, "probe_seed": None, "robust_selection": None, "certificate": None}
+_RECORD_DEFAULTS = {
+    "pilot": None,
+    "keep_scenarios": False,
+    "probe_seed": None,
+    "robust_selection": None,
+    "certificate": None,
+    "timed": False,
+}
 _TRAIN_RECORD_DEFAULTS: dict[str, Any] = {"warm_start": None, "curriculum": None, "milestones": []}
 _ATTACK_RECORD_DEFAULTS = {"aircraft": None}
 

@@ -42,6 +42,7 @@ from experiments.jobs.specs import (
     warm_start_learning_starts,
 )
 from sb3_safedqn.common.curriculum import EnvCurriculum
+from sb3_safedqn.common.resume import continuation_seed
 from sb3_safedqn.evaluation import SafetyEvalCallback
 
 STATE = "state.json"
@@ -199,6 +200,27 @@ def _curriculum(spec: TrainSpec, vec_env: Any) -> EnvCurriculum | None:
     def stage(settings: dict[str, Any]) -> Any:
         return lambda: VecMonitor(vec_env(spec.n_envs, **{**spec.env_kwargs, **settings}))
 
+    # Every stage's env is built once here, so that a stage that cannot take the model's place fails at
+    # the start of the job, not when training reaches it.
+    target = vec_env(spec.n_envs, **spec.env_kwargs)
+    for start, settings in spec.curriculum:
+        try:
+            env = vec_env(spec.n_envs, **{**spec.env_kwargs, **settings})
+        except (TypeError, ValueError) as error:
+            raise ValueError(
+                f"{spec.name}: the curriculum's stage from {start:,} transitions ({settings}): {error}"
+            ) from error
+        same = (env.num_envs, env.observation_space, env.action_space) == (
+            target.num_envs, target.observation_space, target.action_space
+        )  # fmt: skip
+        env.close()
+        if not same:
+            raise ValueError(
+                f"{spec.name}: the curriculum's stage from {start:,} transitions ({settings}) gives an env of "
+                f"{env.num_envs} rows and observation space {env.observation_space}; every stage needs the spec's "
+                f"{target.num_envs} rows and {target.observation_space} (the replay buffer and the network are the run's)"
+            )
+    target.close()
     return EnvCurriculum([(start, stage(settings)) for start, settings in spec.curriculum], verbose=1)
 
 
@@ -238,8 +260,8 @@ def train(spec: TrainSpec, results: str, callback: BaseCallback | None = None) -
         model = cls.load(_checkpoint(work, spec.name, state["timesteps"]), env=train_env, device="cpu")
         model.load_replay_buffer(_checkpoint(work, spec.name, state["timesteps"], "replay_buffer_", "pkl"))
         # A fresh training env replaces the interrupted one; seeding it from the resume point keeps a
-        # resumed run a function of its spec and where it stopped.
-        model.set_random_seed(spec.seed + model.num_timesteps)
+        # resumed run a function of its spec and where it stopped (and off the evaluation scenarios' seeds).
+        model.set_random_seed(continuation_seed(spec.seed, model.num_timesteps))
         # The evaluation may have replaced best_model.zip after the committed checkpoint was written:
         # restore the best of the committed curve from its checkpoint.
         best = selected_point(state["curve"])

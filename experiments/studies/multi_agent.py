@@ -28,6 +28,7 @@ import numpy as np
 
 from experiments.analysis.formatting import percent
 from experiments.analysis.multi_agent_metrics import (
+    attacked_flights,
     cross_seed,
     cross_seed_markdown,
     evaluation_records,
@@ -35,11 +36,12 @@ from experiments.analysis.multi_agent_metrics import (
     paired,
     paired_markdown,
 )
+from experiments.analysis.robustness import st_target_of
 from experiments.figures.common import read_output
 from experiments.figures.multi_agent import figure_scenario
 from experiments.jobs.evaluation import load_checkpoint
 from experiments.jobs.flights import scenario_flight
-from experiments.jobs.records import ResultsLayout
+from experiments.jobs.records import ResultsLayout, record_algorithm
 from experiments.jobs.settings import evaluation_env_kwargs, load_settings
 from experiments.jobs.specs import AttackSpec, EvalSpec, ScenarioSet, TrainSpec, training_spec
 from experiments.studies import networks
@@ -75,7 +77,6 @@ EVAL_ROWS = 1000
 #: experiments' epsilon, strategically timed with beta the (1 - ATTACK_FREQUENCY) quantile of the
 #: model's clean preferences on the validation flights, aimed at SafeDQN's safety head (DQN: its Q).
 ATTACK_FREQUENCY = 0.25
-ATTACK_TARGETS = {"SafeDQN-X": "safety", "DQN-X": "total", "DQN-X-dueling": "total"}
 ATTACKED_AIRCRAFT = 0
 PROBE_STEPS = 60
 #: The two baselines that need no training (a pilot with SB3's predict): the repository's heuristic
@@ -141,6 +142,7 @@ def evaluation_spec(
     n_scenarios: int,
     attack: AttackSpec | None = None,
     checkpoint: str = "selected",
+    timed: bool = False,
     **tags: Any,
 ) -> EvalSpec:
     """Every flight of ``n_scenarios`` test airspaces of ``n_aircraft``, played out side by side, by a
@@ -158,6 +160,7 @@ def evaluation_spec(
         n_envs=airspaces * n_aircraft,
         attack=attack,
         checkpoint=checkpoint,
+        timed=timed,
         keep_episodes=True,
         keep_scenarios=True,
         vec_env=VEC_ENV,
@@ -165,11 +168,14 @@ def evaluation_spec(
     )
 
 
-def probe_spec(
-    model: str, seed: int, record: Mapping[str, Any], n_aircraft: int = TRAIN_AIRCRAFT, target: str | None = None
-) -> EvalSpec:
+def attack_target(record: Mapping[str, Any]) -> str:
+    """The head an attack on a run aims at: its safety head where it has one, else its Q."""
+    return st_target_of(record_algorithm(dict(record)))
+
+
+def probe_spec(model: str, seed: int, record: Mapping[str, Any], n_aircraft: int = TRAIN_AIRCRAFT) -> EvalSpec:
     """The model's clean preferences over :data:`PROBE_STEPS` decisions of the validation airspaces of
-    ``n_aircraft``, on ``target``'s scores (by default :data:`ATTACK_TARGETS`' of ``model``)."""
+    ``n_aircraft``, on the scores an attack on it aims at (:func:`attack_target`)."""
     n_airspaces, base = VALIDATION_AIRSPACES
     return EvalSpec(
         run=record["name"],
@@ -177,7 +183,7 @@ def probe_spec(
         env_kwargs={**evaluation_env(record), "n_aircraft": n_aircraft},
         scenarios=flights(n_airspaces, base, n_aircraft),
         n_envs=n_airspaces * n_aircraft,
-        attack=AttackSpec(0.0, "always", target or ATTACK_TARGETS[model]),
+        attack=AttackSpec(0.0, "always", attack_target(record)),
         probe_steps=PROBE_STEPS,
         probe_seed=base,
         vec_env=VEC_ENV,
@@ -234,7 +240,7 @@ def entries_of(
                 "aircraft": evaluation["attacked_aircraft"],
                 "nominal_frequency": ATTACK_FREQUENCY,
             }
-            hit = np.asarray(flown.seeds) % n == ATTACKED_AIRCRAFT
+            hit = attacked_flights(evaluation)
             for group, mask in (("attacked aircraft", hit), ("other aircraft", ~hit)):
                 entries.append(
                     {
@@ -296,11 +302,17 @@ def _pct(value: float | None, ci: Sequence[float] | None = None, digits: int = 1
     return percent(value, ci, digits, missing="-")
 
 
+def _names(models: Sequence[str]) -> str:
+    return models[0] if len(models) == 1 else ", ".join(models[:-1]) + " and " + models[-1]
+
+
 def markdown(data: Mapping[str, Any]) -> str:
     """multi_agent.md from multi_agent.json."""
     budget = data["budget"]
+    baselines = set(BASELINES)
+    models = list(dict.fromkeys(str(e["model"]) for e in data["entries"] if e["model"] not in baselines))
     lines = [
-        "# Multi-agent FreeFlight: shared SafeDQN-X, DQN-X and DQN-X-dueling against the baselines",
+        f"# Multi-agent FreeFlight: shared {_names(models)} against the baselines",
         "",
         f"Written by `{data['command']}`. Training: {budget['timesteps']:,} transitions per model (all aircraft "
         f"rows together), seeds {budget['seeds']}, {TRAIN_AIRCRAFT} aircraft, no route traffic, k = 3. "
@@ -402,7 +414,7 @@ class MultiAgentStudy(Study):
         probes = yield Phase("preference probes", [probe_spec(model, seed, record) for model, seed, record in trained])
         attacks = []
         for (model, seed, record), probe in zip(trained, probes, strict=True):
-            attack = AttackSpec(ST_EPSILON, "st", ATTACK_TARGETS[model], attack_beta(probe), aircraft=ATTACKED_AIRCRAFT)
+            attack = AttackSpec(ST_EPSILON, "st", attack_target(record), attack_beta(probe), aircraft=ATTACKED_AIRCRAFT)
             attacks.append(evaluation_spec(model, seed, record, TRAIN_AIRCRAFT, args.scenarios, attack))
         yield Phase("one attacked aircraft", attacks)
 

@@ -47,6 +47,7 @@ from experiments.jobs.records import milestone_checkpoint
 from experiments.jobs.specs import AttackSpec, EvalSpec, TrainSpec, training_spec
 from experiments.studies.common import add_reps_argument
 from experiments.studies.multi_agent import (
+    ATTACKED_AIRCRAFT,
     BASELINES,
     GRADIENT_STEPS,
     MULTI_AGENT_ENV,
@@ -54,6 +55,7 @@ from experiments.studies.multi_agent import (
     VALIDATION_AIRSPACES,
     VEC_ENV,
     attack_beta,
+    attack_target,
     evaluation_spec,
     flights,
     probe_spec,
@@ -81,8 +83,6 @@ TIMESTEPS = 1_000_000
 LONG_TIMESTEPS = 4_000_000
 SEEDS = (0, 1, 2)
 TEST_AIRSPACES = 1000
-#: The compromised aircraft's attack: the multi-agent study's, at the target density.
-ATTACK_TARGETS = {"SafeDQN": "safety", "DQN": "total"}
 OUTPUT = "multi_agent_scaling.json"
 
 
@@ -152,6 +152,7 @@ def training_specs(
             every = _eval_every(budget, 20 if definition.long else 10)
             curriculum = None
             if definition.curriculum:
+                # Each stage from a step of the rows (a curriculum starts a stage on a step).
                 curriculum = [[int(share * budget) // TRAIN_ROWS * TRAIN_ROWS, {"n_aircraft": n}] for share, n in CURRICULUM]
             spec = training_spec(
                 run_name(model, seed),
@@ -227,28 +228,28 @@ class MultiAgentScalingStudy(Study):
         players += [(model, seed, record) for model, seed, record in trained]
         yield Phase(
             "clean flights",
-            [evaluation_spec(name, seed, record, n, args.scenarios) for name, seed, record in players for n in args.aircraft],
+            [
+                evaluation_spec(name, seed, record, n, args.scenarios, timed=True)
+                for name, seed, record in players
+                for n in args.aircraft
+            ],
         )
         long_runs = [(m, s, r) for m, s, r in trained if MODELS[m].long]
         if long_runs:
             yield Phase(
                 "budget",
                 [
-                    evaluation_spec(m, s, r, TARGET_AIRCRAFT, args.scenarios, checkpoint=c, transitions=t)
+                    evaluation_spec(m, s, r, TARGET_AIRCRAFT, args.scenarios, checkpoint=c, timed=True, transitions=t)
                     for m, s, r in long_runs
                     for t, c in budget_checkpoints(r)
                 ],
             )
         if args.no_attack or not trained:
             return
-        targets = [ATTACK_TARGETS[MODELS[m].algorithm] for m, _, _ in trained]
-        probes = yield Phase(
-            "preference probes",
-            [probe_spec(m, s, r, TARGET_AIRCRAFT, t) for (m, s, r), t in zip(trained, targets, strict=True)],
-        )
+        probes = yield Phase("preference probes", [probe_spec(m, s, r, TARGET_AIRCRAFT) for m, s, r in trained])
         attacks: list[EvalSpec] = []
-        for (model, seed, record), target, probe in zip(trained, targets, probes, strict=True):
-            attack = AttackSpec(ST_EPSILON, "st", target, attack_beta(probe), aircraft=0)
+        for (model, seed, record), probe in zip(trained, probes, strict=True):
+            attack = AttackSpec(ST_EPSILON, "st", attack_target(record), attack_beta(probe), aircraft=ATTACKED_AIRCRAFT)
             attacks.append(evaluation_spec(model, seed, record, TARGET_AIRCRAFT, args.scenarios, attack))
         yield Phase("one attacked aircraft", attacks)
 

@@ -178,7 +178,9 @@ def _budget_header(budget: Budget, rows: Sequence[dict[str, Any]], main_runs: Se
     episodes = [r["training_episodes"] for r in rows if r.get("training_episodes") is not None]
     if not episodes:  # rows written before they kept it: this folder's runs of the table's models and seeds
         table_seeds = sorted({seed for r in rows for seed in r["seeds"]})
-        names = {spec.name for spec in training_specs(budget_of(budget, table_seeds), k_curves=False)}
+        patterns = dict(ROW_MODELS)
+        models = sorted({patterns[r["model"]].format(routes=r["routes"]) for r in rows if r["model"] in patterns})
+        names = {spec.name for spec in training_specs(budget_of(budget, table_seeds), models, k_curves=False)}
         episodes = [r["training_episodes"] for r in main_runs if r["name"] in names and r.get("timesteps") == budget.timesteps]
     mean_episodes = f"mean {np.mean(episodes):,.0f} training episodes" if episodes else "training episodes not recorded"
     selection = (

@@ -14,7 +14,7 @@ The switch happens at the end of a rollout (never inside one), so every stored t
 a single env; the episodes running in the old env end there without a ``done``, as when a run is
 interrupted. A resumed run (``learn(..., reset_num_timesteps=False)``) switches at once to the stage
 its transition count is in, unless it was loaded with :meth:`EnvCurriculum.env_at` of that count. A
-switched-to env is seeded from the model's seed and the transition count (when the model has a seed),
+switched-to env is seeded from the model's seed and the transition count (``continuation_seed``, when the model has a seed),
 so a run with a curriculum is as reproducible as one without.
 """
 
@@ -27,6 +27,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
 from sb3_safedqn._checks import is_integer
+from sb3_safedqn.common.resume import continuation_seed
 
 
 class EnvCurriculum(BaseCallback):
@@ -93,7 +94,7 @@ class EnvCurriculum(BaseCallback):
             )
         model.set_env(env, force_reset=False)  # checks the spaces
         if model.seed is not None:
-            env.seed(model.seed + model.num_timesteps)
+            env.seed(continuation_seed(model.seed, model.num_timesteps))
         model._last_obs = env.reset()  # type: ignore[assignment]
         model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
         normalizer = unwrap_vec_normalize(env)

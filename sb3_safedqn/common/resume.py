@@ -34,6 +34,21 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_safedqn.common.dqn_arguments import check_learn_budget
 from sb3_safedqn.common.progress import ProgressLines
 
+
+def continuation_seed(seed: int, timesteps: int) -> int:
+    """A seed for the env of a seeded run that goes on at ``timesteps`` transitions (resumed, or switched
+    to another env), derived from both with NumPy's ``SeedSequence``.
+
+    ``seed + timesteps`` would seed the env's scenarios with the very seeds a user evaluates on (a run
+    resumed at 200,000 transitions would train on scenarios 200000+); this one falls anywhere in
+    [0, 2**31), a function of the run's seed and where it goes on.
+
+    :param seed: the run's seed.
+    :param timesteps: its transition count.
+    """
+    return int(np.random.SeedSequence([seed, timesteps]).generate_state(1, np.uint32)[0] >> 1)
+
+
 #: The locals of SB3's ``collect_rollouts`` that finishing a step early reads.
 _STEP_LOCALS = ("replay_buffer", "buffer_actions", "new_obs", "rewards", "dones", "infos", "num_collected_steps")
 
