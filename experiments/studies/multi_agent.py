@@ -424,7 +424,9 @@ class MultiAgentStudy(Study):
             return {}
         model = load_checkpoint(args.results, name, runs[name]["algorithm"])
         flight = scenario_flight(model, evaluation_env(runs[name]), TRAIN_AIRCRAFT, TEST_BASE_SEED)
-        return {ResultsLayout(args.results).output(FLIGHT): {"seed": args.seeds[0], **flight}}
+        # Into --results, beside the runs (the outputs are written relative to the report folder).
+        path = os.path.relpath(ResultsLayout(args.results).output(FLIGHT), self.output_folder(args))
+        return {path: {"seed": args.seeds[0], **flight}}
 
     def outputs(self, args: argparse.Namespace) -> tuple[str, ...]:
         return (OUTPUT,)
