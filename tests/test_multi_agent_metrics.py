@@ -152,3 +152,30 @@ def test_the_scenario_figure_is_drawn_from_the_saved_flight_alone(tmp_path):
     second = figure_scenario(flight, str(tmp_path / "b"), "title")
     with open(first, "rb") as a, open(second, "rb") as b:
         assert a.read() == b.read()  # the saved flight replays to the same picture
+
+
+def test_the_multi_agent_claims_are_marked_by_the_exact_test_of_the_per_seed_nmac(tmp_path):
+    from experiments.analysis.multi_agent_metrics import cross_seed
+    from experiments.jobs.records import write_json
+    from experiments.studies.analysis import mark, multi_agent_evidence
+
+    def entries(seeds: int) -> list[dict]:
+        rates = {"SafeDQN-X": 0.01, "DQN-X-dueling": 0.04, "DQN-X": 0.05}
+        return [
+            {"model": model, "seed": seed, "aircraft": 10, "attack": None, "nmac_per_flight": rate + 0.001 * seed,
+             "success_per_flight": 0.9, "max_step_per_flight": 0.05}
+            for model, rate in rates.items()
+            for seed in range(seeds)
+        ]  # fmt: skip
+
+    pairs = [("SafeDQN-X", "DQN-X-dueling"), ("SafeDQN-X", "DQN-X")]
+    for seeds, expected in ((3, "not testable"), (5, "reproduced")):
+        write_json(
+            str(tmp_path / "multi_agent.json"),
+            {"budget": {"timesteps": 400_000}, "cross_seed": cross_seed(entries(seeds), pairs, 50)},
+        )
+        claims = multi_agent_evidence(str(tmp_path))
+        assert all(len(evidence) == 1 and mark(evidence) == expected for evidence in claims.values()), (seeds, claims)
+    (control,) = claims[next(c for c in claims if "dueling" in c)]
+    assert control.better_value == pytest.approx(0.012) and control.worse_value == pytest.approx(0.042)
+    assert control.smallest_p == pytest.approx(1 / 252) and control.p_better == pytest.approx(1 / 252)

@@ -9,7 +9,9 @@ budget's comparisons (3 seeds, 1000 scenarios: the X models and the 10-route one
 safety-head study's five seeds of SafeDQN-X with both rules, DQN-X-dueling and DQN-X,
 ``paper/safety_head.json``, which take precedence over the same models' older entries), each
 at the selected and at the last checkpoint; models are paired on the
-same scenarios only. Each claim is stated in advance in one direction, so each piece of evidence is
+same scenarios only. The multi-agent claims read the multi-agent study's own cross-seed comparisons
+of NMAC per flight (``multi_agent.json``, one piece per aircraft count; the values shown are the means
+of the per-seed rates). Each claim is stated in advance in one direction, so each piece of evidence is
 tested one-sided, by the exact permutation test of the per-seed values (every split of the seeds):
 it *supports* the claim when that test's p-value of "the claimed model is better" is below 5%,
 *contradicts* it when the p-value of the other direction is, and is *inconclusive* otherwise; it is
@@ -29,10 +31,13 @@ Output: ``--results``/analysis.md, which the paper study's table stage appends t
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from experiments.analysis.formatting import small_percent
 from experiments.jobs.records import read_json
@@ -130,6 +135,56 @@ CLAIMS = (
         "collision_rate",
     ),
 )
+
+
+#: The multi-agent study's claims, tested on its data (``multi_agent.json``: its cross-seed comparisons of
+#: NMAC per flight at each aircraft count, which it computes with the same statistics).
+MULTI_AGENT_SOURCE = "multi_agent.json"
+MULTI_AGENT_CLAIMS = (
+    ("in multi-agent airspace, shared SafeDQN-X has fewer NMAC per flight than shared DQN-X", "SafeDQN-X", "DQN-X"),
+    (
+        "in multi-agent airspace, shared SafeDQN-X has fewer NMAC per flight than a shared DQN-X with the same "
+        "dueling head (our control)",
+        "SafeDQN-X",
+        "DQN-X-dueling",
+    ),
+)
+
+
+def multi_agent_evidence(results: str) -> dict[str, list[ClaimEvidence]]:
+    """Each multi-agent claim's evidence: the multi-agent study's cross-seed comparison at every aircraft count."""
+    claims: dict[str, list[ClaimEvidence]] = {claim: [] for claim, _, _ in MULTI_AGENT_CLAIMS}
+    path = os.path.join(results, MULTI_AGENT_SOURCE)
+    if not os.path.exists(path):
+        return claims
+    data = read_json(path)
+    timesteps = data["budget"]["timesteps"]
+    for claim, better, worse in MULTI_AGENT_CLAIMS:
+        for c in data.get("cross_seed", []):
+            if (c["model"], c["baseline"]) != (better, worse):
+                continue
+            (row,) = [r for r in c["probability_of_improvement"] if r["metric"] == "nmac_per_flight"]
+            runs = row["runs"]
+            values = [float(np.mean(c["per_seed"][name]["nmac_per_flight"])) for name in (better, worse)]
+            probability = row["probability"]
+            claims[claim].append(
+                ClaimEvidence(
+                    source=f"`{MULTI_AGENT_SOURCE}`",
+                    setting=f"{timesteps:,} transitions, {c['aircraft']} aircraft, selected checkpoints, {min(runs)} seeds",
+                    better=better,
+                    worse=worse,
+                    metric="nmac_per_flight",
+                    better_value=values[0],
+                    worse_value=values[1],
+                    probability=probability[0],
+                    ci=(probability[1], probability[2]),
+                    seeds=min(runs),
+                    p_better=row["p_better"],
+                    p_worse=row["p_worse"],
+                    smallest_p=1 / math.comb(runs[0] + runs[1], runs[0]),
+                )
+            )
+    return claims
 
 
 #: (budget, routes, (scenario base seed, count), checkpoint) -> model -> (source file, its comparison entry).
@@ -235,7 +290,7 @@ def target_rows(results: str) -> list[str]:
 
 def analysis_markdown(results: str, reps: int = 2000) -> str:
     """analysis.md from the studies' data under ``results``."""
-    claims = collect(results, reps)
+    claims = {**collect(results, reps), **multi_agent_evidence(results)}
     lines = [
         "## What reproduced, and what did not",
         "",
@@ -263,7 +318,7 @@ def analysis_markdown(results: str, reps: int = 2000) -> str:
     for claim, evidence in claims.items():
         cells = "<br>".join(
             f"{e.setting} ({e.source}): {small_percent(e.better_value)} against {small_percent(e.worse_value)} "
-            f"{e.metric.replace('_rate', '')}"
+            f"{e.metric.replace('_rate', '').replace('_per_flight', ' per flight')}"
             + (f", P = {e.probability:.2f} [{e.ci[0]:.2f}, {e.ci[1]:.2f}], p = {e.p_better:.3g}" if e.seeds >= 2 else "")
             + f" ({e.verdict})"
             for e in evidence
