@@ -196,6 +196,16 @@ def attack_beta(probe: Mapping[str, Any]) -> float:
     return float(np.quantile(probe["preferences"], 1 - ATTACK_FREQUENCY))
 
 
+def add_evaluation_arguments(parser: argparse.ArgumentParser, aircraft: Sequence[int], output: str) -> None:
+    """The options of a multi-agent study's evaluation: scenarios, aircraft counts, the attack, the report
+    folder of ``output`` (and its Markdown), and the bootstrap resamples."""
+    parser.add_argument("--scenarios", type=int, default=TEST_AIRSPACES, help="paired airspace scenarios per aircraft count")
+    parser.add_argument("--aircraft", type=int, nargs="+", default=list(aircraft))
+    parser.add_argument("--no-attack", action="store_true", help="skip the attack on one aircraft per scenario")
+    parser.add_argument("--report", default="results", help=f"folder of {output} and its .md")
+    add_reps_argument(parser)
+
+
 def _line(entry: Mapping[str, Any]) -> str:
     group = "" if entry["attack"] is None else f" ({entry['attack']['flights']}, attacked)"
     seed = "" if entry["seed"] is None else f" seed {entry['seed']}"
@@ -380,13 +390,7 @@ class MultiAgentStudy(Study):
             "--timesteps", type=int, default=None, help="training transitions per model (the YAML's by default)"
         )
         parser.add_argument("--models", nargs="+", default=list(SHARED_MODELS), choices=list(SHARED_MODELS))
-        parser.add_argument(
-            "--scenarios", type=int, default=TEST_AIRSPACES, help="paired airspace scenarios per aircraft count"
-        )
-        parser.add_argument("--aircraft", type=int, nargs="+", default=list(SCALING_AIRCRAFT))
-        parser.add_argument("--no-attack", action="store_true", help="skip the attack on one aircraft per scenario")
-        parser.add_argument("--report", default="results", help="folder of multi_agent.json and .md")
-        add_reps_argument(parser)
+        add_evaluation_arguments(parser, SCALING_AIRCRAFT, OUTPUT)
 
     def check(self, parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         args.timesteps = args.timesteps or load_settings("safedqn").n_timesteps

@@ -45,7 +45,6 @@ from experiments.figures.common import read_output
 from experiments.figures.multi_agent import figure_scaling
 from experiments.jobs.records import milestone_checkpoint
 from experiments.jobs.specs import AttackSpec, EvalSpec, TrainSpec, training_spec
-from experiments.studies.common import add_reps_argument
 from experiments.studies.multi_agent import (
     ATTACKED_AIRCRAFT,
     BASELINES,
@@ -54,6 +53,7 @@ from experiments.studies.multi_agent import (
     ST_EPSILON,
     VALIDATION_AIRSPACES,
     VEC_ENV,
+    add_evaluation_arguments,
     attack_beta,
     attack_target,
     evaluation_spec,
@@ -82,7 +82,6 @@ ATTENTION_POLICY = {
 TIMESTEPS = 1_000_000
 LONG_TIMESTEPS = 4_000_000
 SEEDS = (0, 1, 2)
-TEST_AIRSPACES = 1000
 OUTPUT = "multi_agent_scaling.json"
 
 
@@ -192,13 +191,7 @@ class MultiAgentScalingStudy(Study):
         parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
         parser.add_argument("--timesteps", type=int, default=TIMESTEPS, help="training transitions of every model")
         parser.add_argument("--long-timesteps", type=int, default=LONG_TIMESTEPS, help="training transitions of the long runs")
-        parser.add_argument(
-            "--scenarios", type=int, default=TEST_AIRSPACES, help="paired airspace scenarios per aircraft count"
-        )
-        parser.add_argument("--aircraft", type=int, nargs="+", default=list(SCALING_AIRCRAFT))
-        parser.add_argument("--no-attack", action="store_true", help="skip the compromised aircraft")
-        parser.add_argument("--report", default="results", help="folder of multi_agent_scaling.json and .md")
-        add_reps_argument(parser)
+        add_evaluation_arguments(parser, SCALING_AIRCRAFT, OUTPUT)
 
     def check(self, parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         for name in ("timesteps", "long_timesteps", "scenarios"):
