@@ -48,6 +48,7 @@ TABLES = [
     pytest.param(["analysis.md"], "analysis --results results", marks=pytest.mark.slow),
     (["attack_labels.md"], "attack_labels --results results --tables-only"),
     (["multi_agent.md"], "multi_agent --report results --tables-only"),
+    (["multi_agent_scaling.md"], "multi_agent_scaling --report results --tables-only"),
     (["path_length.md"], "path_length --results results --tables-only"),
     (["path_length_repeat2.md"], "path_length --results results --action-repeat 2 --tables-only"),
     (["residual.md"], "networks --variant residual --seeds 0 1 --results results --tables-only"),
@@ -72,6 +73,7 @@ PAPER_FIGURES = ["fig4_routes", "training_curves_k", "attack_epsilon", "attack_f
 PAPER_FIGURES += ["st_all_models", "heatmaps", "robustness_epsilon", "attack_labels"]
 FIGURES = [
     ([f"figures/{name}.png" for name in PAPER_FIGURES], "paper --results results --figures-only"),
+    (["multi_agent_scaling/figures/multi_agent_scaling.png"], "multi_agent_scaling --report results --figures-only"),
     (
         ["paper/figures/heatmaps.png", "paper/figures/training_curves_k.png"],
         "paper --results results/paper --budget paper --figures-only",
