@@ -17,10 +17,21 @@ import matplotlib.pyplot as plt  # noqa: E402  (after choosing the Agg backend)
 
 from experiments.jobs.records import ResultsLayout, read_json  # noqa: E402
 
-__all__ = ["matplotlib", "plt", "read_output"]
+__all__ = ["matplotlib", "plt", "read_output", "save_figure"]
 
 
 def read_output(results: str, name: str) -> Any:
     """A saved output of the results folder (``routes.json``, ...), or ``[]`` when the folder has none."""
     path = ResultsLayout(results).output(name)
     return read_json(path) if os.path.exists(path) else []
+
+
+def save_figure(figure: Any, results: str, name: str, dpi: int = 110) -> str:
+    """Lay ``figure`` out, write it as ``results``/figures/``name`` and close it; return the path."""
+    folder = ResultsLayout(results).figures
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, name)
+    figure.tight_layout()
+    figure.savefig(path, dpi=dpi)
+    plt.close(figure)
+    return path

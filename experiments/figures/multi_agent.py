@@ -3,7 +3,6 @@ the safety value (from the data :func:`experiments.jobs.flights.scenario_flight`
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping
 from typing import Any
 
@@ -11,8 +10,7 @@ import freeflight
 import numpy as np
 from freeflight.rendering import draw_flights
 
-from experiments.figures.common import plt
-from experiments.jobs.records import ResultsLayout
+from experiments.figures.common import plt, save_figure
 
 FILE = "multi_agent_scenario.png"
 
@@ -27,13 +25,7 @@ def figure_scenario(flight: Mapping[str, Any], results: str, title: str) -> str:
         figure, axes = plt.subplots(figsize=(6.4, 6))
         draw_flights(axes, env, [np.asarray(v, dtype=float) for v in flight["trail_values"]], "safety value V_g(x)")
         axes.set_title(title, fontsize=9)
-        folder = ResultsLayout(results).figures
-        os.makedirs(folder, exist_ok=True)
-        path = os.path.join(folder, FILE)
-        figure.tight_layout()
-        figure.savefig(path, dpi=110)
-        plt.close(figure)
-    return path
+        return save_figure(figure, results, FILE)
 
 
 SCALING_FILE = "multi_agent_scaling.png"
@@ -73,10 +65,4 @@ def figure_scaling(data: Mapping[str, Any], results: str) -> str:
             "pilots: 95% interval over scenarios",
             fontsize=9,
         )
-        folder = ResultsLayout(results).figures
-        os.makedirs(folder, exist_ok=True)
-        path = os.path.join(folder, SCALING_FILE)
-        figure.tight_layout()
-        figure.savefig(path, dpi=110)
-        plt.close(figure)
-    return path
+        return save_figure(figure, results, SCALING_FILE)
