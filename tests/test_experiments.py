@@ -719,8 +719,10 @@ def test_the_robustness_study_fine_tunes_the_vanilla_runs_it_shares_with_the_oth
     assert spec_key(default["SafeDQN-X-meanmargin5pct-seed0"]) == spec_key(margin["SafeDQN-X-meanmargin5pct-seed0"])
     # The worst-case rule's models train nothing: they act on their source's runs.
     models = robustness.study_models(specs, robustness.DEFAULT_MODELS)
-    assert models[-2:] == ["SafeDQN-X-margin-wc", "SafeDQN-X-margin-sa-wc"]
-    assert robustness.study_models(specs, ["SafeDQN-X-margin-advft-wc"]) == [*models[:-2], "SafeDQN-X-margin-advft-wc"]
+    rules = [f"SafeDQN-X-margin{source}{rule}" for rule in ("-wc", "-wc03") for source in ("", "-sa", "-advft")]
+    assert models[-6:] == rules
+    assert robustness.study_models(specs, ["SafeDQN-X-margin-sa-wc03"]) == [*models[:-6], "SafeDQN-X-margin-sa-wc03"]
+    assert robustness.evaluation_options("SafeDQN-X-margin-wc03", "selected")["robust_selection"]["epsilon"] == 0.03
     assert robustness.study_run_name("SafeDQN-X-margin-sa-wc", 2) == "SafeDQN-X-margin-sa-seed2"
     assert robustness.study_run_name("SafeDQN-X-margin-wc", 1) == "SafeDQN-X-meanmargin5pct-seed1"
     assert robustness.evaluation_options("SafeDQN-X-margin-wc", "selected") == {
@@ -772,12 +774,13 @@ def test_the_robustness_study_trains_evaluates_certifies_and_reports_the_stronge
     assert attacks == [
         ("clean", 0.0, 2), ("clean", 0.0, 4),
         ("fgsm", 0.01, 3), ("fgsm", 0.03, 3),
-        ("pgd-2x2", 0.01, 2), ("pgd-2x2", 0.01, 3), ("pgd-2x2", 0.03, 3),
+        ("pgd-2x2", 0.01, 2), ("pgd-2x2", 0.01, 3), ("pgd-2x2", 0.03, 2), ("pgd-2x2", 0.03, 3),
         ("st-pgd-2", 0.03, 3),
-        ("violation-pgd-2x2", 0.01, 2), ("violation-pgd-2x2", 0.01, 3), ("violation-pgd-2x2", 0.03, 3),
+        ("violation-pgd-2x2", 0.01, 2), ("violation-pgd-2x2", 0.01, 3), ("violation-pgd-2x2", 0.03, 2),
+        ("violation-pgd-2x2", 0.03, 3),
     ]  # fmt: skip
     # PGD meets every target a model has; the adaptive attack, whose loss is the decision's, runs once.
-    pgd = [r for r in rows if r["attack"] == "pgd-2x2" and r["epsilon"] == 0.03]
+    pgd = [r for r in rows if r["attack"] == "pgd-2x2" and r["epsilon"] == 0.03 and r.get("subset") is None]
     assert sorted((r["model"], r["target"]) for r in pgd) == sorted(
         [("DQN-X", "total"), ("DQN-X-advft", "total")]
         + [(m, t) for m in ("SafeDQN-X-margin", "SafeDQN-X-margin-sa") for t in ("goal", "safety", "total")]
@@ -786,9 +789,11 @@ def test_the_robustness_study_trains_evaluates_certifies_and_reports_the_stronge
     adaptive = [r for r in rows if r["attack"] == "violation-pgd-2x2" and r.get("subset") is None]
     assert sorted(r["model"] for r in adaptive if r["epsilon"] == 0.03) == ["DQN-X", "DQN-X-advft", "SafeDQN-X-margin",
                                                                            "SafeDQN-X-margin-sa"]  # fmt: skip
-    # The worst-case rule acts on its source's checkpoint, on the first 2 scenarios, beside its source there.
+    # The worst-case rule acts on its source's checkpoint, on the first 2 scenarios, beside its source there,
+    # under attack at every epsilon with a target.
     worst_case = [r for r in rows if r["model"] == "SafeDQN-X-margin-wc"]
     assert worst_case and all(r.get("subset") == 2 and r["run"] == "SafeDQN-X-meanmargin5pct-seed0" for r in worst_case)
+    assert sorted({r["epsilon"] for r in worst_case}) == [0.0, 0.01, 0.03]
     # The fine-tunings are compared in the selected checkpoints' cells at their last checkpoint; the others at their selected.
     assert all(r["checkpoint"] == "selected" for r in rows)
     assert {r["checkpoint_path"].rsplit(".", 2)[1] for r in rows if r["model"] in ("SafeDQN-X-margin-sa", "DQN-X-advft")} == {
@@ -821,6 +826,8 @@ def test_the_robustness_study_trains_evaluates_certifies_and_reports_the_stronge
     assert "## Targets (selected checkpoints, the fine-tunings' last" in text
     assert "| SafeDQN-X-margin-wc (first 2 scenarios) | met? |" in text
     assert "| collisions, strongest every-decision attack at 0.01 (8 px) | <= 2.0% |" in text
+    at_03 = next(row for row in text.splitlines() if row.startswith("| collisions, strongest every-decision attack at 0.03"))
+    assert "n/a" not in at_03  # the worst-case rule's column too
     assert "| certified decisions at 0.03 (24 px) (CROWN, clean) | >= 50.0% |" in text
     assert "| SafeDQN-X-margin-sa | 0.01 (8 px) |" in text
     assert os.path.exists(os.path.join(layout.figures, "robustness_epsilon.png"))

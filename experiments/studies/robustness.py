@@ -104,8 +104,9 @@ ADVERSARIAL_FINE_TUNING_03 = {**ADVERSARIAL_FINE_TUNING, "epsilon": 0.03}
 #: full epsilon for the last fifth of the budget.
 FINE_TUNED_CHECKPOINT = "last"
 #: The worst-case safety rule at the training epsilon, with CROWN bounds (IBP's keep no action safe on
-#: naturally trained networks: docs/robustness.md).
+#: naturally trained networks: docs/robustness.md); ``-wc03`` models act on the worst case over the 0.03 ball.
 WORST_CASE_RULE = {"epsilon": TRAINING_EPSILON, "method": "crown"}
+WORST_CASE_RULE_03 = {**WORST_CASE_RULE, "epsilon": 0.03}
 
 
 @dataclass(frozen=True)
@@ -134,7 +135,8 @@ class StudyModel:
 #: mean rule and with the margin rule, and DQN-X as RobustDQN, each with :data:`ROBUST`); the vanilla
 #: SafeDQN-X-margin (the default rule) and DQN-X fine-tuned with SA-DQN's regulariser (``-sa``) and
 #: adversarially (``-advft``; ``-advft03`` at 0.03); and the SafeDQN models again with the worst-case
-#: rule (``-wc``). SafeDQN-X-margin is the threshold-rules study's run.
+#: rule over the 0.01 ball (``-wc``) and over the 0.03 ball (``-wc03``). SafeDQN-X-margin is the
+#: threshold-rules study's run.
 STUDY_MODELS = {
     "DQN-X": StudyModel("DQN-X"),
     "SafeDQN-X": StudyModel("SafeDQN-X"),
@@ -150,7 +152,8 @@ STUDY_MODELS = {
     "DQN-X-sa": StudyModel("DQN-X", {"robust": SA_FINE_TUNING_DQN}, algorithm="RobustDQN", fine_tunes="DQN-X"),
     "DQN-X-advft": StudyModel("DQN-X", {"robust": ADVERSARIAL_FINE_TUNING}, algorithm="RobustDQN", fine_tunes="DQN-X"),
     **{
-        f"{model}-wc": StudyModel("SafeDQN-X", evaluates=model, robust_selection=WORST_CASE_RULE)
+        f"{model}{suffix}": StudyModel("SafeDQN-X", evaluates=model, robust_selection=rule)
+        for suffix, rule in (("-wc", WORST_CASE_RULE), ("-wc03", WORST_CASE_RULE_03))
         for model in ("SafeDQN-X-margin", "SafeDQN-X-margin-sa", "SafeDQN-X-margin-advft")
     },
 }
@@ -164,9 +167,8 @@ DEFENDS = {
 ROBUST_MODELS = tuple(DEFENDS)
 #: The models trained from scratch with a defence, the first study's (seeds 0 and 1 committed).
 FROM_SCRATCH = ("SafeDQN-X-adv", "SafeDQN-X-margin-adv", "DQN-X-adv")
-#: The study's robust models by default: the warm-started ones and the worst-case rule (on the vanilla and the
-#: SA-fine-tuned model: SafeDQN-X-margin-advft-wc, whose CROWN decisions cost as much, is left to ``--models``).
-DEFAULT_MODELS = tuple(m for m in ROBUST_MODELS if m not in (*FROM_SCRATCH, "SafeDQN-X-margin-advft-wc"))
+#: The study's robust models by default: the warm-started ones and the worst-case rules on their sources.
+DEFAULT_MODELS = tuple(m for m in ROBUST_MODELS if m not in FROM_SCRATCH)
 #: The strategically-timed attacks' beta is calibrated on other scenarios than the test ones.
 PROBE_SCENARIOS = ScenarioSet(100, 10, 400_000)
 #: PGD's steps, in the every-decision and the strategically-timed attacks.
@@ -843,22 +845,22 @@ class RobustnessStudy(Study):
                 Block(None, tuple(plain), True, checkpoint),
             )
             # A plain loop, not ``yield from``: the runner sends each phase's records into this generator.
-            with_targets = [e for e in epsilons if e in MAX_ATTACKED_COLLISIONS]
-            for epsilon in with_targets[:1]:
+            # At each epsilon with a target: the plain models on the attack scenarios, then every worst-case
+            # rule's model (whatever its own ball) beside its source on the subset, clean first.
+            sources = [source for m in variants for source in [_study_model(m).evaluates] if source is not None]
+            compared = list(dict.fromkeys([*sources, *variants]))
+            for index, epsilon in enumerate(e for e in epsilons if e in MAX_ATTACKED_COLLISIONS):
                 for phase in every_decision(plain, epsilon):
                     yield phase
-            if variants:
-                sources = [source for m in variants for source in [_study_model(m).evaluates] if source is not None]
-                compared = list(dict.fromkeys([*sources, *variants]))
-                yield Phase(
-                    f"clean on {subset.n} scenarios",
-                    specs(compared, None, subset),
-                    Block(Cell(checkpoint, "clean", 0.0, None, subset.n), tuple(compared)),
-                )  # fmt: skip
-                for phase in every_decision(compared, TRAINING_EPSILON, subset, skip=("fgsm",)):
-                    yield phase
-            for epsilon in with_targets[1:]:
-                for phase in every_decision(plain, epsilon):
+                if not variants:
+                    continue
+                if index == 0:
+                    yield Phase(
+                        f"clean on {subset.n} scenarios",
+                        specs(compared, None, subset),
+                        Block(Cell(checkpoint, "clean", 0.0, None, subset.n), tuple(compared)),
+                    )  # fmt: skip
+                for phase in every_decision(compared, epsilon, subset, skip=("fgsm",)):
                     yield phase
             probes = yield Phase(
                 "preference probes", self.probe_specs(args, runs, plain, seeds, checkpoint), Block(None, tuple(plain))
