@@ -19,6 +19,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from experiments import command
 from experiments.analysis import table1
 from experiments.analysis.comparison import compare_evaluations
+from experiments.analysis.robustness import px
 from experiments.jobs.records import ResultsLayout, read_json, record_algorithm, write_json
 from experiments.jobs.runner import JobsFailed, LocalBackend
 from experiments.jobs.schedules import ExponentialSchedule, build_learning_rate
@@ -744,7 +745,7 @@ def test_the_robustness_study_fine_tunes_the_vanilla_runs_it_shares_with_the_oth
     assert shorter[1].hyperparameters == {**dqn.hyperparameters, "robust": robustness.ROBUST}
     with pytest.raises(ValueError, match="unknown robust models \\['SafeDQN-X'\\]"):
         robustness.study_specs([0], TINY_BUDGET, models=["SafeDQN-X"])
-    assert robustness.px(0.03) == "0.03 (24 px)"
+    assert px(0.03) == "0.03 (24 px)"
 
 
 def robustness_study(results: str, backend) -> dict:
