@@ -56,6 +56,10 @@ SHORTFALL_UNIT = 0.01
 #: The median pruner's start: trials completed before it prunes, and evaluations before it does (see main).
 PRUNER_STARTUP_TRIALS = 5
 PRUNER_WARMUP_EVALUATIONS = 2
+#: A stored study's trials beat every HEARTBEAT_S; one silent for HEARTBEAT_GRACE_S (its process was
+#: killed) is failed when the study is next opened, and run again once with the same knobs.
+HEARTBEAT_S = 60
+HEARTBEAT_GRACE_S = 180
 
 #: The search space. Powers of two for the envs and the transitions per gradient step, so that one divides
 #: the other and ``train_freq`` and ``gradient_steps`` are whole numbers.
@@ -227,8 +231,16 @@ def open_study(
     :param load_if_exists: resume a study of that name.
     :raises ValueError: for a resumed study run with another protocol.
     """
+    rdb = None
+    if storage is not None:
+        rdb = optuna.storages.RDBStorage(
+            storage,
+            heartbeat_interval=HEARTBEAT_S,
+            grace_period=HEARTBEAT_GRACE_S,
+            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=1),
+        )
     study = optuna.create_study(
-        storage=storage,
+        storage=rdb,
         study_name=study_name,
         direction="minimize",
         sampler=optuna.samplers.TPESampler(seed=seed),
@@ -242,6 +254,9 @@ def open_study(
             study.enqueue_trial({knob: value for knob, value in baseline().items() if knob in protocol["knobs"]})
     elif saved != protocol:
         raise ValueError(f"study {study_name!r} was run with {saved}, not {protocol}: its trials would not compare")
+    if rdb is not None:
+        # A trial whose process died stays RUNNING without this, in every report and forever.
+        optuna.storages.fail_stale_trials(study)
     return study
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -85,6 +86,23 @@ def test_a_run_of_no_trials_creates_the_study_and_a_resumed_one_keeps_its_protoc
         tune_recipe.open_study(storage, "tiny", 0, 512, {**protocol, "budget": 2048}, load_if_exists=True)
     with pytest.raises(ValueError, match="'budget': 1024"):
         tune_recipe.main(["--budget", "2048", *TINY[2:], "--storage", storage, "--study-name", "tiny", "--load-if-exists"])
+
+
+def test_a_trial_whose_process_died_is_failed_and_run_again_when_the_study_is_resumed(tmp_path, monkeypatch):
+    storage = f"sqlite:///{tmp_path / 'tune.db'}"
+    tune_recipe.main([*TINY[:-1], "0", "--storage", storage, "--study-name", "tiny"])
+    monkeypatch.setattr(tune_recipe, "HEARTBEAT_GRACE_S", 1)
+    # The queued first trial starts, beats once, and its process dies: no result, no more beats.
+    rdb = optuna.storages.RDBStorage(storage, heartbeat_interval=60, grace_period=1)
+    dead = optuna.Study(study_name="tiny", storage=rdb).ask()
+    tune_recipe.suggest(dead, tune_recipe.KNOBS)
+    rdb.record_heartbeat(dead._trial_id)
+    time.sleep(2.5)  # the SQLite clock counts whole seconds
+    tune_recipe.main([*TINY, "--storage", storage, "--study-name", "tiny", "--load-if-exists"])
+    trials = optuna.load_study(study_name="tiny", storage=storage).get_trials()
+    assert trials[0].state == optuna.trial.TrialState.FAIL
+    assert trials[1].state == optuna.trial.TrialState.COMPLETE and trials[1].params == trials[0].params
+    assert not [t for t in trials if t.state == optuna.trial.TrialState.RUNNING]
 
 
 def test_the_knobs_become_the_models_arguments():
