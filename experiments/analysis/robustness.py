@@ -94,8 +94,6 @@ def strongest_rows(output: Mapping[str, Any], checkpoint: str = "selected") -> d
 
 #: The strategically-timed attacks' nominal frequencies: about 5% and 25% of decisions.
 ST_FREQUENCIES = (0.05, 0.25)
-
-
 #: The targets a robust model was set (selected checkpoints, rates pooled over seeds, 10 routes): the issue's.
 MAX_CLEAN_COLLISIONS = 0.015
 MIN_CLEAN_SUCCESS = 0.97

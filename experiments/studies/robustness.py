@@ -191,7 +191,7 @@ CERTIFY_EVERY = 50
 EVAL_N_ENVS = 500
 #: The worst-case rule's CROWN bounds cost about 3 ms a decision: its models meet the first
 #: WORST_CASE_SCENARIOS of the test scenarios (paired with every other model's), under PGD and the
-#: adaptive attack at the two largest epsilons.
+#: adaptive attack at every epsilon with a target (MAX_ATTACKED_COLLISIONS).
 WORST_CASE_SCENARIOS = 100
 #: The attacks (PGD-20 with 3 restarts costs about 60 forward and backward passes a decision) play the first
 #: ATTACK_SCENARIOS of the test scenarios, paired across models; clean evaluations and certificates play all.
